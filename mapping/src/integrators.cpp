@@ -1,0 +1,640 @@
+#include "adit/mapping/integrators.hpp"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "block_table.hpp"
+#include "volume_impl.hpp"
+
+namespace adit::mapping {
+
+namespace {
+
+constexpr int kLeafDim = TsdfVolume::kLeafDim;
+constexpr float kInf = std::numeric_limits<float>::infinity();
+
+// ---------------------------------------------------------------------------------------------
+// Validation helpers.
+
+Status validatePose(const Eigen::Isometry3d& T, const char* field) {
+  const Eigen::Matrix4d& m = T.matrix();
+  if (!m.allFinite()) return Status::invalidArgument(field, "contains NaN or infinite values");
+  const Eigen::Matrix3d R = T.linear();
+  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 || R.determinant() < 0)
+    return Status::invalidArgument(field, "rotation part is not orthonormal with determinant +1");
+  if (std::abs(m(3, 0)) + std::abs(m(3, 1)) + std::abs(m(3, 2)) > 0 || m(3, 3) != 1.0)
+    return Status::invalidArgument(field, "last row must be [0 0 0 1]");
+  return Status::ok();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Grid traversal (Amanatides & Woo) in "grid space" g = p / voxel_size + 0.5, where voxel i
+// covers [i, i + 1). Visits the cells of size `cell` crossed by start + t dir, t in [0, t_end].
+// visit(cell_index, t_enter, t_exit) -> void.
+template <class Visit>
+void traverseCells(const Eigen::Vector3f& start, const Eigen::Vector3f& dir, float t_end, float cell,
+                   Visit&& visit) {
+  Eigen::Vector3i idx;
+  Eigen::Vector3i step;
+  Eigen::Vector3f t_max, t_delta;
+  for (int a = 0; a < 3; ++a) {
+    idx[a] = static_cast<int>(std::floor(start[a] / cell));
+    if (dir[a] > 0) {
+      step[a] = 1;
+      t_max[a] = (static_cast<float>(idx[a] + 1) * cell - start[a]) / dir[a];
+      t_delta[a] = cell / dir[a];
+    } else if (dir[a] < 0) {
+      step[a] = -1;
+      t_max[a] = (static_cast<float>(idx[a]) * cell - start[a]) / dir[a];
+      t_delta[a] = -cell / dir[a];
+    } else {
+      step[a] = 0;
+      t_max[a] = kInf;
+      t_delta[a] = kInf;
+    }
+  }
+  float t = 0;
+  // A segment of length L crosses at most about L / cell * 3 + 3 cells; the bound only
+  // protects against float pathologies.
+  const int max_steps = static_cast<int>(t_end / cell * 3.0f) + 8;
+  for (int n = 0; n < max_steps; ++n) {
+    int a = 0;
+    if (t_max[1] < t_max[a]) a = 1;
+    if (t_max[2] < t_max[a]) a = 2;
+    const float t_exit = std::min(t_max[a], t_end);
+    visit(idx, t, t_exit);
+    if (t_max[a] >= t_end) return;
+    t = t_max[a];
+    idx[a] += step[a];
+    t_max[a] += t_delta[a];
+  }
+}
+
+// Ray/box clip in grid space: returns false when [t0, t1] misses the box [lo, lo + size).
+bool clipToBox(const Eigen::Vector3f& o, const Eigen::Vector3f& u, const Eigen::Vector3f& lo, float size,
+               float& t0, float& t1) {
+  for (int a = 0; a < 3; ++a) {
+    if (u[a] == 0) {
+      if (o[a] < lo[a] || o[a] >= lo[a] + size) return false;
+      continue;
+    }
+    float ta = (lo[a] - o[a]) / u[a];
+    float tb = (lo[a] + size - o[a]) / u[a];
+    if (ta > tb) std::swap(ta, tb);
+    t0 = std::max(t0, ta);
+    t1 = std::min(t1, tb);
+  }
+  return t0 <= t1;
+}
+
+inline std::uint32_t leafOffset(int lx, int ly, int lz) {
+  return static_cast<std::uint32_t>((lx << 6) | (ly << 3) | lz);  // OpenVDB LeafNode::coordToOffset
+}
+
+// ---------------------------------------------------------------------------------------------
+// Per-leaf writer: the only code that changes voxel values. One instance per task and leaf.
+class LeafWriter {
+ public:
+  LeafWriter(DistanceLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight, float background)
+      : leaf_(leaf),
+        side_(side),
+        dist_(leaf.buffer().data()),
+        deint_(deintegrate),
+        max_weight_(max_weight),
+        background_(background) {
+    bit_ = deintegrate ? paletteFindBit(side, view) : paletteSlotBit(side, view);
+  }
+
+  // Observations lighter than this change nothing measurable and are skipped (in both
+  // directions, so de-integration stays symmetric).
+  static constexpr float kMinUpdateWeight = 1e-3f;
+  // A voxel whose weight falls below this after de-integration is unobserved again: float
+  // round-off of the weights that were added and removed leaves at most this much.
+  static constexpr float kResidualWeight = 1e-3f;
+
+  // One weighted observation `sdf_m` of voxel `offset` (w > 0; de-integration negates it).
+  void update(std::uint32_t offset, float sdf_m, float w) {
+    if (w < kMinUpdateWeight) return;
+    float& W = side_.weight[offset];
+    float& D = dist_[offset];
+    if (!deint_) {
+      const float sum = W + w;
+      D = (D * W + sdf_m * w) / sum;
+      W = std::min(sum, max_weight_);
+      side_.view_mask[offset] = static_cast<std::uint16_t>(side_.view_mask[offset] | bit_);
+      leaf_.setValueOn(offset);
+    } else {
+      if (W <= 0) return;
+      const float rest = W - w;
+      if (rest <= std::max(kResidualWeight, W * 1e-5f)) {
+        D = background_;
+        W = 0;
+        side_.view_mask[offset] = 0;
+        leaf_.setValueOff(offset);
+      } else {
+        D = (D * W - sdf_m * w) / rest;
+        W = rest;
+        side_.view_mask[offset] = static_cast<std::uint16_t>(side_.view_mask[offset] & ~bit_);
+      }
+    }
+    changed_ = true;
+  }
+
+  // Adds (or removes) a surface point to the voxel's moments; d_m is point - voxel centre.
+  void addMoment(std::uint32_t offset, const Eigen::Vector3f& d_m, float w) {
+    auto& ms = side_.moments;
+    const auto off16 = static_cast<std::uint16_t>(offset);
+    auto it = std::lower_bound(ms.begin(), ms.end(), off16,
+                               [](const VoxelMoments& m, std::uint16_t o) { return m.offset < o; });
+    if (it == ms.end() || it->offset != off16) {
+      if (deint_) return;
+      it = ms.insert(it, VoxelMoments{});
+      it->offset = off16;
+    }
+    const float s = deint_ ? -w : w;
+    it->weight += s;
+    for (int a = 0; a < 3; ++a) it->sum[static_cast<std::size_t>(a)] += s * d_m[a];
+    it->sum_sq[0] += s * d_m.x() * d_m.x();
+    it->sum_sq[1] += s * d_m.x() * d_m.y();
+    it->sum_sq[2] += s * d_m.x() * d_m.z();
+    it->sum_sq[3] += s * d_m.y() * d_m.y();
+    it->sum_sq[4] += s * d_m.y() * d_m.z();
+    it->sum_sq[5] += s * d_m.z() * d_m.z();
+    if (deint_ && it->weight <= 1e-6f) ms.erase(it);
+    changed_ = true;
+  }
+
+  bool changed() const { return changed_; }
+
+ private:
+  DistanceLeaf& leaf_;
+  LeafSide& side_;
+  float* dist_;
+  std::uint16_t bit_ = 0;
+  bool deint_;
+  float max_weight_;
+  float background_;
+  bool changed_ = false;
+};
+
+// Weight of one observation at signed distance sdf (linear drop-off behind the surface).
+inline float dropOff(float base_w, float sdf_m, bool enabled, float start_m, float trunc_m) {
+  if (!enabled || sdf_m >= -start_m) return base_w;
+  return base_w * std::max(0.0f, (trunc_m + sdf_m) / (trunc_m - start_m));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Shared phases 2 and 4: allocate the leaves of a binned table, and afterwards remove leaves
+// left without observed voxels (new leaves the band missed, or leaves emptied by
+// de-integration). Both serial: they are the only places that change topology.
+
+struct LeafSlots {
+  std::vector<DistanceLeaf*> leaf;
+  std::vector<std::uint8_t> is_new;
+  std::vector<std::uint8_t> changed;
+};
+
+LeafSlots allocateLeaves(TsdfVolume::Impl& impl, const BlockTable& table, bool create) {
+  LeafSlots slots;
+  const std::size_t n = table.size();
+  slots.leaf.assign(n, nullptr);
+  slots.is_new.assign(n, 0);
+  slots.changed.assign(n, 0);
+  openvdb::tree::ValueAccessor<DistanceTree> acc(impl.distance->tree());
+  for (std::size_t s = 0; s < n; ++s) {
+    const openvdb::Coord origin = blockOriginFromKey(table.key(s));
+    DistanceLeaf* leaf = acc.probeLeaf(origin);
+    if (!leaf && create) {
+      leaf = acc.touchLeaf(origin);
+      impl.attachSide(*leaf);
+      slots.is_new[s] = 1;
+    }
+    slots.leaf[s] = leaf;
+  }
+  return slots;
+}
+
+ChangedBlocks finishLeaves(TsdfVolume::Impl& impl, const LeafSlots& slots) {
+  ChangedBlocks changed;
+  std::vector<openvdb::Coord> remove;
+  for (std::size_t s = 0; s < slots.leaf.size(); ++s) {
+    DistanceLeaf* leaf = slots.leaf[s];
+    if (!leaf) continue;
+    const bool empty = leaf->isEmpty();
+    if (empty) remove.push_back(leaf->origin());
+    // A new leaf that stayed empty never existed for anyone: not a change.
+    if (slots.changed[s] && !(empty && slots.is_new[s])) changed.push_back(toBlockIndex(leaf->origin()));
+  }
+  for (const auto& origin : remove) impl.removeLeaf(origin);
+  std::sort(changed.begin(), changed.end());
+  return changed;
+}
+
+// Deterministic chunking: work is cut into fixed-size chunks whatever the thread count, and
+// chunk outputs are merged in chunk order.
+constexpr std::size_t kChunk = 2048;
+
+struct BinEntry {
+  std::uint64_t key;
+  std::uint32_t item;
+};
+
+// Merges per-chunk (key, item) lists into a table with CSR item lists per leaf, preserving
+// input order within each leaf.
+void buildCsr(const std::vector<std::vector<BinEntry>>& chunks, BlockTable& table, std::vector<std::uint32_t>& begin,
+              std::vector<std::uint32_t>& items) {
+  std::vector<std::uint32_t> counts;
+  std::size_t total = 0;
+  for (const auto& chunk : chunks) total += chunk.size();
+  std::vector<std::uint32_t> slot_of(total);
+  std::size_t k = 0;
+  for (const auto& chunk : chunks) {
+    std::uint64_t last_key = ~0ULL;
+    std::uint32_t last_slot = 0;
+    for (const BinEntry& e : chunk) {
+      if (e.key != last_key) {
+        last_slot = table.insert(e.key);
+        last_key = e.key;
+        if (last_slot >= counts.size()) counts.push_back(0);
+      }
+      ++counts[last_slot];
+      slot_of[k++] = last_slot;
+    }
+  }
+  begin.assign(counts.size() + 1, 0);
+  for (std::size_t s = 0; s < counts.size(); ++s) begin[s + 1] = begin[s] + counts[s];
+  items.resize(total);
+  std::vector<std::uint32_t> fill(begin.begin(), begin.end() - 1);
+  k = 0;
+  for (const auto& chunk : chunks)
+    for (const BinEntry& e : chunk) items[fill[slot_of[k++]]++] = e.item;
+}
+
+}  // namespace
+
+Status WeightModel::validate() const {
+  if (!(constant_weight > 0) || !std::isfinite(constant_weight))
+    return Status::invalidArgument("weights.constant_weight", "must be positive and finite");
+  if (kind == Kind::kStereoNoise) {
+    if (!(focal_px > 0) || !std::isfinite(focal_px)) return Status::invalidArgument("weights.focal_px", "must be positive");
+    if (!(baseline_m > 0) || !std::isfinite(baseline_m))
+      return Status::invalidArgument("weights.baseline_m", "must be positive");
+    if (!(sigma_disparity_px > 0) || !std::isfinite(sigma_disparity_px))
+      return Status::invalidArgument("weights.sigma_disparity_px", "must be positive");
+    if (!(sigma_ref_m > 0) || !std::isfinite(sigma_ref_m))
+      return Status::invalidArgument("weights.sigma_ref_m", "must be positive");
+  }
+  if (!std::isfinite(drop_off_start_m)) return Status::invalidArgument("weights.drop_off_start_m", "must be finite");
+  return Status::ok();
+}
+
+namespace {
+
+// Weight of a measurement at depth z (m) before drop-off.
+inline float modelWeight(const WeightModel& m, float z_m) {
+  if (m.kind == WeightModel::Kind::kConstant) return m.constant_weight;
+  // sigma_z = z^2 sigma_d / (f b)  (stereo depth noise; 002 Sect. III, 001 Z = f b / d)
+  const double sigma_z = static_cast<double>(z_m) * z_m * m.sigma_disparity_px / (m.focal_px * m.baseline_m);
+  const double r = m.sigma_ref_m / std::max(sigma_z, 1e-9);
+  return static_cast<float>(m.constant_weight * r * r);
+}
+
+}  // namespace
+
+// =============================================================================================
+// Points / laser lines: ray-cast over the truncation band.
+
+StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometry3d& T_W_S,
+                                        const Eigen::Vector3d& origin_S,
+                                        std::span<const Eigen::Vector3f> points_S,
+                                        const PointIntegrationOptions& options) {
+  if (Status s = validatePose(T_W_S, "T_W_S"); !s) return s;
+  if (!origin_S.allFinite()) return Status::invalidArgument("origin_S", "contains NaN or infinite values");
+  if (Status s = options.weights.validate(); !s) return s;
+  if (!options.sigma_m.empty() && options.sigma_m.size() != points_S.size())
+    return Status::invalidArgument("sigma_m", "must be empty or have one value per point");
+  if (points_S.size() >= (1ULL << 31)) return Status::invalidArgument("points_S", "too many points in one call");
+
+  TsdfVolume::Impl& impl = volume.impl();
+  const auto& cfg = volume.config();
+  const double vs = cfg.voxel_size_m;
+  const float trunc_m = static_cast<float>(cfg.truncation_m);
+  const float trunc_v = static_cast<float>(cfg.truncation_m / vs);
+  const float drop_start_m =
+      static_cast<float>(options.weights.drop_off_start_m >= 0 ? options.weights.drop_off_start_m : vs);
+  const float leaf_size = static_cast<float>(kLeafDim);
+  const bool carve = options.space_carving && !options.deintegrate;
+
+  // Grid-space transform: g = (T_W_S p_S) / vs + 0.5.
+  const Eigen::Matrix3f A = (T_W_S.linear() / vs).cast<float>();
+  const Eigen::Vector3f b = (T_W_S.translation() / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
+  const Eigen::Vector3f o_g = ((T_W_S * origin_S) / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
+  const std::size_t n = points_S.size();
+  const double sigma_ref = options.weights.sigma_ref_m;
+
+  // Ray of point k in grid space; false when the point is unusable.
+  auto ray = [&](std::size_t k, Eigen::Vector3f& p_g, Eigen::Vector3f& u, float& r) {
+    if (!points_S[k].allFinite()) return false;
+    p_g = A * points_S[k] + b;
+    const Eigen::Vector3f v = p_g - o_g;
+    r = v.norm();
+    if (!(r >= 1.0f)) return false;
+    u = v / r;
+    return true;
+  };
+  auto pointWeight = [&](std::size_t k, float r) {
+    float w = modelWeight(options.weights, static_cast<float>(r * vs));
+    if (!options.sigma_m.empty()) {
+      const double s = options.sigma_m[k];
+      if (!(s > 0) || !std::isfinite(s)) return 0.0f;
+      w *= static_cast<float>((sigma_ref / s) * (sigma_ref / s));
+    }
+    return w;
+  };
+
+  // Phase 1: bin every ray into the leaves its band (and carving span) crosses.
+  const std::size_t n_chunks = (n + kChunk - 1) / kChunk;
+  std::vector<std::vector<BinEntry>> bins(n_chunks);
+  const DistanceTree& tree = impl.distance->tree();
+  tbb::parallel_for(std::size_t{0}, n_chunks, [&](std::size_t c) {
+    auto& out = bins[c];
+    out.reserve(kChunk * 3);
+    openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
+    const std::size_t end = std::min(n, (c + 1) * kChunk);
+    for (std::size_t k = c * kChunk; k < end; ++k) {
+      Eigen::Vector3f p_g, u;
+      float r;
+      if (!ray(k, p_g, u, r)) continue;
+      const float t_band = std::max(0.0f, r - trunc_v);
+      const float t_start = carve ? 0.0f : t_band;
+      const Eigen::Vector3f start = o_g + u * t_start;
+      traverseCells(start, u, r + trunc_v - t_start, leaf_size, [&](const Eigen::Vector3i& cell, float, float t_exit) {
+        const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
+        // Carving alone never allocates: leaves wholly in front of the band must exist.
+        if (carve && t_start + t_exit < t_band) {
+          const openvdb::Coord origin(cell.x() * kLeafDim, cell.y() * kLeafDim, cell.z() * kLeafDim);
+          if (!acc.probeConstLeaf(origin)) return;
+        }
+        out.push_back({key, static_cast<std::uint32_t>(k)});
+      });
+    }
+  });
+
+  // Phase 2: leaf table, per-leaf ray lists (input order), leaf allocation.
+  BlockTable table;
+  std::vector<std::uint32_t> begin, items;
+  buildCsr(bins, table, begin, items);
+  bins.clear();
+  LeafSlots slots = allocateLeaves(impl, table, /*create=*/!options.deintegrate);
+
+  // Phase 3: each task owns one leaf and walks the voxels of its rays inside it.
+  const float background = impl.background();
+  const bool moments = cfg.track_moments;
+  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 4), [&](const tbb::blocked_range<std::size_t>& range) {
+    for (std::size_t s = range.begin(); s != range.end(); ++s) {
+      DistanceLeaf* leaf = slots.leaf[s];
+      if (!leaf) continue;
+      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate, cfg.max_weight, background);
+      const openvdb::Coord origin = leaf->origin();
+      const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+      const Eigen::Vector3f lo = lo_i.cast<float>();
+      for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
+        const std::size_t k = items[e];
+        Eigen::Vector3f p_g, u;
+        float r;
+        if (!ray(k, p_g, u, r)) continue;
+        const float w_point = pointWeight(k, r);
+        if (!(w_point > 0)) continue;
+        float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
+        float t1 = r + trunc_v;
+        if (!clipToBox(o_g, u, lo, leaf_size, t0, t1)) continue;
+        const Eigen::Vector3f start = o_g + u * t0;
+        traverseCells(start, u, t1 - t0, 1.0f, [&](const Eigen::Vector3i& vox, float, float) {
+          const Eigen::Vector3i l = vox - lo_i;
+          if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) return;  // float edge of the clip
+          const Eigen::Vector3f centre = vox.cast<float>() + Eigen::Vector3f::Constant(0.5f);
+          float sdf_m = (r - (centre - o_g).dot(u)) * static_cast<float>(vs);
+          if (sdf_m < -trunc_m) return;
+          if (sdf_m > trunc_m) {
+            if (!carve) return;
+            sdf_m = trunc_m;
+          }
+          // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel on
+          // the ray; off the ray it errs by (lateral offset . normal) / cos(incidence). Rays
+          // are weighted down with their squared distance from the voxel centre (zero at the
+          // voxel's half diagonal), which cuts that error where rays are dense and leaves
+          // voxels grazed by one ray at its edge with little weight (see README, accuracy).
+          const Eigen::Vector3f rel = centre - o_g;
+          const float t_c = rel.dot(u);
+          const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
+          const float kernel = std::max(0.0f, 1.0f - lateral_sq * (1.0f / 0.75f));
+          const float w = kernel * dropOff(w_point, sdf_m, options.weights.drop_off, drop_start_m, trunc_m);
+          if (w > 0) writer.update(leafOffset(l.x(), l.y(), l.z()), sdf_m, w);
+        });
+        if (moments) {
+          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+          const Eigen::Vector3i l = vox - lo_i;
+          if ((l.array() >= 0).all() && (l.array() < kLeafDim).all()) {
+            const Eigen::Vector3f d_m =
+                (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * static_cast<float>(vs);
+            writer.addMoment(leafOffset(l.x(), l.y(), l.z()), d_m, w_point);
+          }
+        }
+      }
+      slots.changed[s] = writer.changed() ? 1 : 0;
+    }
+  });
+
+  return finishLeaves(impl, slots);
+}
+
+// =============================================================================================
+// Depth images: projective integration over the leaves the band touches.
+
+StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView& depth,
+                                       const PinholeIntrinsics& K, const Eigen::Isometry3d& T_W_C,
+                                       const DepthIntegrationOptions& options) {
+  if (Status s = validatePose(T_W_C, "T_W_C"); !s) return s;
+  if (Status s = options.weights.validate(); !s) return s;
+  if ((depth.depth_m == nullptr) == (depth.depth_raw == nullptr))
+    return Status::invalidArgument("depth", "set exactly one of depth_m and depth_raw");
+  if (depth.depth_raw && (!(depth.raw_per_m > 0) || !std::isfinite(depth.raw_per_m)))
+    return Status::invalidArgument("depth.raw_per_m", "must be positive");
+  if (K.width_px <= 0 || K.height_px <= 0) return Status::invalidArgument("intrinsics.width_px", "image size must be positive");
+  if (depth.width_px != K.width_px || depth.height_px != K.height_px)
+    return Status::invalidArgument("depth.width_px", "depth image size differs from the intrinsics' size");
+  for (double v : {K.fx_px, K.fy_px})
+    if (!(v > 0) || !std::isfinite(v)) return Status::invalidArgument("intrinsics.fx_px", "focal lengths must be positive");
+  if (!std::isfinite(K.cx_px) || !std::isfinite(K.cy_px))
+    return Status::invalidArgument("intrinsics.cx_px", "principal point must be finite");
+  if (!(options.min_depth_m >= 0) || !(options.max_depth_m > options.min_depth_m) || !std::isfinite(options.max_depth_m))
+    return Status::invalidArgument("max_depth_m", "need 0 <= min_depth_m < max_depth_m, finite");
+
+  TsdfVolume::Impl& impl = volume.impl();
+  const auto& cfg = volume.config();
+  const double vs = cfg.voxel_size_m;
+  const float trunc_m = static_cast<float>(cfg.truncation_m);
+  const float drop_start_m =
+      static_cast<float>(options.weights.drop_off_start_m >= 0 ? options.weights.drop_off_start_m : vs);
+  const int W = K.width_px, H = K.height_px;
+  const float fx = static_cast<float>(K.fx_px), fy = static_cast<float>(K.fy_px);
+  const float cx = static_cast<float>(K.cx_px), cy = static_cast<float>(K.cy_px);
+  const float zmin = static_cast<float>(std::max(options.min_depth_m, 1e-6));
+  const float zmax = static_cast<float>(options.max_depth_m);
+
+  // Depth in metres, invalid = 0 (one pass; reused buffer per thread).
+  thread_local std::vector<float> depth_buf;
+  depth_buf.resize(static_cast<std::size_t>(W) * static_cast<std::size_t>(H));
+  float observed_max = 0;
+  {
+    const float inv_scale = depth.depth_raw ? static_cast<float>(1.0 / depth.raw_per_m) : 1.0f;
+    for (std::size_t i = 0; i < depth_buf.size(); ++i) {
+      float d = depth.depth_raw ? static_cast<float>(depth.depth_raw[i]) * inv_scale : depth.depth_m[i];
+      if (!(d >= zmin && d <= zmax)) d = 0;  // also rejects NaN
+      depth_buf[i] = d;
+      observed_max = std::max(observed_max, d);
+    }
+  }
+  if (observed_max == 0) return ChangedBlocks{};
+  const float* D = depth_buf.data();
+
+  // Phase 1: candidate leaves. Pixels are sampled with a stride such that a leaf at the
+  // farthest observed depth still spans at least two samples.
+  const double leaf_m = vs * kLeafDim;
+  const int stride =
+      std::clamp(static_cast<int>(std::min(K.fx_px, K.fy_px) * leaf_m / (2.0 * observed_max)), 1, 8);
+  const Eigen::Matrix3f R_g = (T_W_C.linear() / vs).cast<float>();  // camera metres -> grid
+  const Eigen::Vector3f o_g = (T_W_C.translation() / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
+  const int moment_stride = 2;  // surface points for moments: every second pixel and row
+  const bool moments = cfg.track_moments;
+  const int rows_per_chunk = std::max(stride, 8 / stride * stride);
+  const int n_chunks = (H + rows_per_chunk - 1) / rows_per_chunk;
+  std::vector<std::vector<BinEntry>> bins(static_cast<std::size_t>(n_chunks));
+  tbb::parallel_for(0, n_chunks, [&](int c) {
+    auto& out = bins[static_cast<std::size_t>(c)];
+    BlockTable seen;  // per-chunk de-duplication
+    const int v_end = std::min(H, (c + 1) * rows_per_chunk);
+    for (int v = c * rows_per_chunk; v < v_end; ++v) {
+      const bool sample_row = (v % stride) == 0;
+      const bool moment_row = moments && (v % moment_stride) == 0;
+      if (!sample_row && !moment_row) continue;
+      for (int u = 0; u < W; ++u) {
+        const float d = D[static_cast<std::size_t>(v) * static_cast<std::size_t>(W) + static_cast<std::size_t>(u)];
+        if (d == 0) continue;
+        const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx, (static_cast<float>(v) - cy) / fy, 1.0f);
+        const Eigen::Vector3f dir_g = R_g * ray_C;  // grid units per metre of depth
+        if (sample_row && (u % stride) == 0) {
+          const float z0 = std::max(zmin, d - trunc_m), z1 = d + trunc_m;
+          const float len = dir_g.norm();
+          const Eigen::Vector3f u_g = dir_g / len;
+          traverseCells(o_g + dir_g * z0, u_g, (z1 - z0) * len, static_cast<float>(kLeafDim),
+                        [&](const Eigen::Vector3i& cell, float, float) {
+                          const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
+                          if (seen.insertIsNew(key)) out.push_back({key, ~0u});
+                        });
+        }
+        if (moment_row && (u % moment_stride) == 0) {
+          const Eigen::Vector3f p_g = o_g + dir_g * d;
+          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+          const std::uint64_t key = blockKey(vox.x() >> 3, vox.y() >> 3, vox.z() >> 3);
+          out.push_back({key, static_cast<std::uint32_t>(v * W + u)});
+        }
+      }
+    }
+  });
+
+  BlockTable table;
+  std::vector<std::uint32_t> begin, items;
+  buildCsr(bins, table, begin, items);
+  bins.clear();
+  LeafSlots slots = allocateLeaves(impl, table, /*create=*/!options.deintegrate);
+
+  // Phase 3: every voxel of every candidate leaf is projected into the image.
+  // Voxel i (index space) has camera coordinates p_C = M i + t with M = R_CW vs.
+  const Eigen::Isometry3d T_C_W = T_W_C.inverse();
+  const Eigen::Matrix3f M = (T_C_W.linear() * vs).cast<float>();
+  const Eigen::Vector3f t_C = T_C_W.translation().cast<float>();
+  const float step_max = static_cast<float>(options.bilinear_max_step_m);
+  const bool carve = options.space_carving && !options.deintegrate;
+  const float background = impl.background();
+
+  auto lookup = [&](float uf, float vf) -> float {
+    if (options.bilinear) {
+      const float u0f = std::floor(uf), v0f = std::floor(vf);
+      const int u0 = static_cast<int>(u0f), v0 = static_cast<int>(v0f);
+      if (u0 >= 0 && v0 >= 0 && u0 + 1 < W && v0 + 1 < H) {
+        const float* p = D + static_cast<std::ptrdiff_t>(v0) * W + u0;
+        const float d00 = p[0], d10 = p[1], d01 = p[W], d11 = p[W + 1];
+        const float lo = std::min(std::min(d00, d10), std::min(d01, d11));
+        const float hi = std::max(std::max(d00, d10), std::max(d01, d11));
+        if (lo > 0 && hi - lo <= step_max) {
+          const float a = uf - u0f, c = vf - v0f;
+          return (d00 * (1 - a) + d10 * a) * (1 - c) + (d01 * (1 - a) + d11 * a) * c;
+        }
+      }
+    }
+    const int ui = static_cast<int>(std::lround(uf)), vi = static_cast<int>(std::lround(vf));
+    if (ui < 0 || vi < 0 || ui >= W || vi >= H) return 0;
+    return D[static_cast<std::ptrdiff_t>(vi) * W + ui];
+  };
+
+  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 2), [&](const tbb::blocked_range<std::size_t>& range) {
+    for (std::size_t s = range.begin(); s != range.end(); ++s) {
+      DistanceLeaf* leaf = slots.leaf[s];
+      if (!leaf) continue;
+      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate, cfg.max_weight, background);
+      const openvdb::Coord origin = leaf->origin();
+      const Eigen::Vector3f base =
+          M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()), static_cast<float>(origin.z())) + t_C;
+      for (int x = 0; x < kLeafDim; ++x) {
+        for (int y = 0; y < kLeafDim; ++y) {
+          Eigen::Vector3f p = base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
+          for (int z = 0; z < kLeafDim; ++z, p += M.col(2)) {
+            if (p.z() < zmin) continue;
+            const float inv_z = 1.0f / p.z();
+            const float uf = fx * p.x() * inv_z + cx;
+            const float vf = fy * p.y() * inv_z + cy;
+            if (!(uf > -0.5f && vf > -0.5f && uf < static_cast<float>(W) - 0.5f && vf < static_cast<float>(H) - 0.5f))
+              continue;
+            const float d = lookup(uf, vf);
+            if (d == 0) continue;
+            float sdf = d - p.z();
+            if (sdf < -trunc_m) continue;
+            if (sdf > trunc_m) {
+              if (!carve) continue;
+              sdf = trunc_m;
+            }
+            const float w = dropOff(modelWeight(options.weights, d), sdf, options.weights.drop_off, drop_start_m, trunc_m);
+            if (w > 0) writer.update(leafOffset(x, y, z), sdf, w);
+          }
+        }
+      }
+      if (moments) {
+        const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+        for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
+          const std::uint32_t pix = items[e];
+          if (pix == ~0u) continue;
+          const int u = static_cast<int>(pix % static_cast<std::uint32_t>(W));
+          const int v = static_cast<int>(pix / static_cast<std::uint32_t>(W));
+          const float d = D[pix];
+          const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx, (static_cast<float>(v) - cy) / fy, 1.0f);
+          const Eigen::Vector3f p_g = o_g + R_g * ray_C * d;
+          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+          const Eigen::Vector3i l = vox - lo_i;
+          if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) continue;
+          const Eigen::Vector3f d_m = (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * static_cast<float>(vs);
+          writer.addMoment(leafOffset(l.x(), l.y(), l.z()), d_m, modelWeight(options.weights, d));
+        }
+      }
+      slots.changed[s] = writer.changed() ? 1 : 0;
+    }
+  });
+
+  return finishLeaves(impl, slots);
+}
+
+}  // namespace adit::mapping
