@@ -19,4 +19,5 @@ adit_add_test(mapping_tests
   SOURCES
     unit/mapping/test_integrators.cpp
     unit/mapping/test_volume.cpp
+    unit/mapping/test_snapshot.cpp
   LIBS adit_mapping)

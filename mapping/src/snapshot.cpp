@@ -33,6 +33,9 @@ typename GridT::Ptr findGrid(const openvdb::GridPtrVecPtr& grids, const std::str
   return nullptr;
 }
 
+// Palette slot s of the leaf at `origin` is stored inside that leaf, at (0, s / 8, s % 8).
+openvdb::Coord paletteCoord(const openvdb::Coord& origin, int s) { return origin.offsetBy(0, s / 8, s % 8); }
+
 }  // namespace
 
 std::string keyframesPathFor(const std::string& vdb_path) {
@@ -73,7 +76,7 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes, c
       const openvdb::Coord o = leaf->origin();
       for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
         if (side.palette[static_cast<std::size_t>(s)] != kNoView)
-          pa.setValue(o.offsetBy(0, 0, s), static_cast<std::int64_t>(side.palette[static_cast<std::size_t>(s)]));
+          pa.setValue(paletteCoord(o, s), static_cast<std::int64_t>(side.palette[static_cast<std::size_t>(s)]));
       for (const VoxelMoments& m : side.moments) {
         const openvdb::Coord c = DistanceLeaf::offsetToLocalCoord(m.offset) + o;
         mwa.setValue(c, m.weight);
@@ -177,7 +180,7 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
       side.view_mask[it.pos()] = static_cast<std::uint16_t>(ma.getValue(c));
     }
     for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
-      side.palette[static_cast<std::size_t>(s)] = static_cast<ViewId>(pa.getValue(o.offsetBy(0, 0, s)));
+      side.palette[static_cast<std::size_t>(s)] = static_cast<ViewId>(pa.getValue(paletteCoord(o, s)));
     if (const auto* mleaf = m_weight->tree().probeConstLeaf(o)) {
       for (auto it = mleaf->cbeginValueOn(); it; ++it) {
         const openvdb::Coord c = it.getCoord();

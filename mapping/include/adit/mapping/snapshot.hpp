@@ -5,7 +5,7 @@
 //   distance      FloatGrid, level-set class: the signed distance (m); active = observed
 //   weight        FloatGrid: accumulated weight, same topology as `distance`
 //   view_mask     Int32Grid: per-voxel bitmask into the leaf palette
-//   view_palette  Int64Grid: for each leaf, palette slot s at (origin.x, origin.y, origin.z + s)
+//   view_palette  Int64Grid: palette slot s of a leaf at origin + (0, s / 8, s % 8)
 //   moment_weight FloatGrid, moment_sum / moment_sq_a / moment_sq_b Vec3SGrids: per-voxel
 //                 point moments relative to the voxel centre (sum; xx xy xz; yy yz zz)
 // and file metadata: adit_format (1), voxel_size_m, truncation_m, max_weight, track_moments,
