@@ -21,3 +21,11 @@ adit_add_test(mapping_tests
     unit/mapping/test_volume.cpp
     unit/mapping/test_snapshot.cpp
   LIBS adit_mapping)
+
+# Module graph: headers and sources include only what their module may use.
+add_test(NAME ModuleIncludeRules
+         COMMAND ${CMAKE_COMMAND} -DROOT=${PROJECT_SOURCE_DIR} -P ${CMAKE_CURRENT_SOURCE_DIR}/structure/check_module_includes.cmake)
+add_test(NAME ModuleIncludeRulesCatchViolations
+         COMMAND ${CMAKE_COMMAND} -DROOT=${CMAKE_CURRENT_SOURCE_DIR}/structure/violation_fixture
+                 -P ${CMAKE_CURRENT_SOURCE_DIR}/structure/check_module_includes.cmake)
+set_tests_properties(ModuleIncludeRulesCatchViolations PROPERTIES WILL_FAIL TRUE)
