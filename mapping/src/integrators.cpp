@@ -4,8 +4,13 @@
 #include <tbb/parallel_for.h>
 
 #include <algorithm>
+#include <bit>
 #include <cmath>
 #include <limits>
+
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 
 #include "block_table.hpp"
 #include "volume_impl.hpp"
@@ -455,6 +460,139 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
 // =============================================================================================
 // Depth images: projective integration over the leaves the band touches.
 
+namespace {
+
+// Projects the eight voxels of one leaf column, p_C(z) = p0 + z * dz (camera frame, metres),
+// into the depth image and returns a bit mask of the voxels inside the truncation band (or in
+// front of it when carving), with their signed distance (depth minus z, clamped to
+// +truncation) and the depth they were measured at. The AVX2 version does all eight lanes at
+// once with gathers; the scalar one is the reference and the fallback for other CPUs.
+struct ColumnProjector {
+  const float* D = nullptr;  // depth in metres, 0 = none, row-major W x H
+  int W = 0, H = 0;
+  float fx = 0, fy = 0, cx = 0, cy = 0, zmin = 0, trunc_m = 0, step_max = 0;
+  bool bilinear = true, carve = false;
+
+  // Depth at the sub-pixel projection (uf, vf) in (-0.5, W - 0.5) x (-0.5, H - 0.5): bilinear
+  // when the four neighbours are valid and agree within step_max, else the nearest pixel.
+  // Floors use integer conversion of positive values (std::floor and lround are library
+  // calls on baseline x86-64 and cost a sixth of the integration time).
+  float lookup(float uf, float vf) const {
+    if (bilinear) {
+      const int u0 = static_cast<int>(uf + 1.0f) - 1, v0 = static_cast<int>(vf + 1.0f) - 1;
+      if (u0 >= 0 && v0 >= 0 && u0 + 1 < W && v0 + 1 < H) {
+        const float* p = D + static_cast<std::ptrdiff_t>(v0) * W + u0;
+        const float d00 = p[0], d10 = p[1], d01 = p[W], d11 = p[W + 1];
+        const float lo = std::min(std::min(d00, d10), std::min(d01, d11));
+        const float hi = std::max(std::max(d00, d10), std::max(d01, d11));
+        if (lo > 0 && hi - lo <= step_max) {
+          const float a = uf - static_cast<float>(u0), c = vf - static_cast<float>(v0);
+          const float top = d00 + a * (d10 - d00), bottom = d01 + a * (d11 - d01);
+          return top + c * (bottom - top);
+        }
+      }
+    }
+    const int ui = static_cast<int>(uf + 0.5f), vi = static_cast<int>(vf + 0.5f);
+    return D[static_cast<std::ptrdiff_t>(vi) * W + ui];
+  }
+
+  unsigned projectScalar(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf, float* depth) const {
+    unsigned mask = 0;
+    Eigen::Vector3f p = p0;
+    for (int z = 0; z < kLeafDim; ++z, p += dz) {
+      if (p.z() < zmin) continue;
+      const float inv_z = 1.0f / p.z();
+      const float uf = fx * p.x() * inv_z + cx;
+      const float vf = fy * p.y() * inv_z + cy;
+      if (!(uf > -0.5f && vf > -0.5f && uf < static_cast<float>(W) - 0.5f && vf < static_cast<float>(H) - 0.5f))
+        continue;
+      const float d = lookup(uf, vf);
+      if (d == 0) continue;
+      const float s = d - p.z();
+      if (s < -trunc_m || (s > trunc_m && !carve)) continue;
+      sdf[z] = std::min(s, trunc_m);
+      depth[z] = d;
+      mask |= 1u << z;
+    }
+    return mask;
+  }
+
+#if defined(__AVX2__)
+  unsigned project(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf, float* depth) const {
+    const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
+    const __m256 px = _mm256_fmadd_ps(lane, _mm256_set1_ps(dz.x()), _mm256_set1_ps(p0.x()));
+    const __m256 py = _mm256_fmadd_ps(lane, _mm256_set1_ps(dz.y()), _mm256_set1_ps(p0.y()));
+    const __m256 pz = _mm256_fmadd_ps(lane, _mm256_set1_ps(dz.z()), _mm256_set1_ps(p0.z()));
+    __m256 ok = _mm256_cmp_ps(pz, _mm256_set1_ps(zmin), _CMP_GE_OQ);
+    if (_mm256_movemask_ps(ok) == 0) return 0;
+    const __m256 inv_z = _mm256_div_ps(_mm256_set1_ps(1.0f), pz);
+    const __m256 uf = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(fx), px), inv_z, _mm256_set1_ps(cx));
+    const __m256 vf = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(fy), py), inv_z, _mm256_set1_ps(cy));
+    const __m256 half = _mm256_set1_ps(0.5f);
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(uf, _mm256_set1_ps(-0.5f), _CMP_GT_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(vf, _mm256_set1_ps(-0.5f), _CMP_GT_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(uf, _mm256_set1_ps(static_cast<float>(W) - 0.5f), _CMP_LT_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(vf, _mm256_set1_ps(static_cast<float>(H) - 0.5f), _CMP_LT_OQ));
+    if (_mm256_movemask_ps(ok) == 0) return 0;
+    const __m256i Wv = _mm256_set1_epi32(W);
+    __m256 d = _mm256_setzero_ps();
+    __m256 use_bilinear = _mm256_setzero_ps();
+    if (bilinear) {
+      const __m256 u0f = _mm256_floor_ps(uf), v0f = _mm256_floor_ps(vf);
+      const __m256i u0 = _mm256_cvttps_epi32(u0f), v0 = _mm256_cvttps_epi32(v0f);
+      __m256i inner = _mm256_and_si256(_mm256_cmpgt_epi32(u0, _mm256_set1_epi32(-1)),
+                                       _mm256_cmpgt_epi32(v0, _mm256_set1_epi32(-1)));
+      inner = _mm256_and_si256(inner, _mm256_cmpgt_epi32(_mm256_set1_epi32(W - 1), u0));
+      inner = _mm256_and_si256(inner, _mm256_cmpgt_epi32(_mm256_set1_epi32(H - 1), v0));
+      const __m256 inner_ok = _mm256_and_ps(ok, _mm256_castsi256_ps(inner));
+      if (_mm256_movemask_ps(inner_ok) != 0) {
+        const __m256i idx = _mm256_add_epi32(_mm256_mullo_epi32(v0, Wv), u0);
+        const __m256 zero = _mm256_setzero_ps();
+        const __m256 d00 = _mm256_mask_i32gather_ps(zero, D, idx, inner_ok, 4);
+        const __m256 d10 = _mm256_mask_i32gather_ps(zero, D + 1, idx, inner_ok, 4);
+        const __m256 d01 = _mm256_mask_i32gather_ps(zero, D + W, idx, inner_ok, 4);
+        const __m256 d11 = _mm256_mask_i32gather_ps(zero, D + W + 1, idx, inner_ok, 4);
+        const __m256 lo = _mm256_min_ps(_mm256_min_ps(d00, d10), _mm256_min_ps(d01, d11));
+        const __m256 hi = _mm256_max_ps(_mm256_max_ps(d00, d10), _mm256_max_ps(d01, d11));
+        use_bilinear = _mm256_and_ps(inner_ok, _mm256_cmp_ps(lo, zero, _CMP_GT_OQ));
+        use_bilinear = _mm256_and_ps(
+            use_bilinear, _mm256_cmp_ps(_mm256_sub_ps(hi, lo), _mm256_set1_ps(step_max), _CMP_LE_OQ));
+        const __m256 a = _mm256_sub_ps(uf, u0f), c = _mm256_sub_ps(vf, v0f);
+        const __m256 top = _mm256_fmadd_ps(a, _mm256_sub_ps(d10, d00), d00);
+        const __m256 bottom = _mm256_fmadd_ps(a, _mm256_sub_ps(d11, d01), d01);
+        d = _mm256_and_ps(use_bilinear, _mm256_fmadd_ps(c, _mm256_sub_ps(bottom, top), top));
+      }
+    }
+    const __m256 need_nearest = _mm256_andnot_ps(use_bilinear, ok);
+    if (_mm256_movemask_ps(need_nearest) != 0) {
+      const __m256i ui = _mm256_cvttps_epi32(_mm256_add_ps(uf, half));
+      const __m256i vi = _mm256_cvttps_epi32(_mm256_add_ps(vf, half));
+      const __m256i idx = _mm256_add_epi32(_mm256_mullo_epi32(vi, Wv), ui);
+      const __m256 dn = _mm256_mask_i32gather_ps(_mm256_setzero_ps(), D, idx, need_nearest, 4);
+      d = _mm256_blendv_ps(d, dn, need_nearest);
+    }
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(d, _mm256_setzero_ps(), _CMP_GT_OQ));
+    const __m256 s = _mm256_sub_ps(d, pz);
+    const __m256 trunc = _mm256_set1_ps(trunc_m);
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(s, _mm256_sub_ps(_mm256_setzero_ps(), trunc), _CMP_GE_OQ));
+    if (!carve) ok = _mm256_and_ps(ok, _mm256_cmp_ps(s, trunc, _CMP_LE_OQ));
+    const auto mask = static_cast<unsigned>(_mm256_movemask_ps(ok));
+    if (mask) {
+      _mm256_storeu_ps(sdf, _mm256_min_ps(s, trunc));
+      _mm256_storeu_ps(depth, d);
+    }
+    return mask;
+  }
+#else
+  unsigned project(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf, float* depth) const {
+    return projectScalar(p0, dz, sdf, depth);
+  }
+#endif
+};
+
+}  // namespace
+
+
 StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView& depth,
                                        const PinholeIntrinsics& K, const Eigen::Isometry3d& T_W_C,
                                        const DepthIntegrationOptions& options) {
@@ -486,8 +624,9 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   const float zmin = static_cast<float>(std::max(options.min_depth_m, 1e-6));
   const float zmax = static_cast<float>(options.max_depth_m);
 
-  // Depth in metres, invalid = 0 (one pass; reused buffer per thread).
-  thread_local std::vector<float> depth_buf;
+  // Depth in metres, invalid = 0 (one pass). The buffer belongs to the volume, whose single
+  // writer we are, so it is reused across frames without first-touch page faults.
+  std::vector<float>& depth_buf = impl.depth_scratch;
   depth_buf.resize(static_cast<std::size_t>(W) * static_cast<std::size_t>(H));
   float observed_max = 0;
   {
@@ -562,25 +701,19 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   const bool carve = options.space_carving && !options.deintegrate;
   const float background = impl.background();
 
-  auto lookup = [&](float uf, float vf) -> float {
-    if (options.bilinear) {
-      const float u0f = std::floor(uf), v0f = std::floor(vf);
-      const int u0 = static_cast<int>(u0f), v0 = static_cast<int>(v0f);
-      if (u0 >= 0 && v0 >= 0 && u0 + 1 < W && v0 + 1 < H) {
-        const float* p = D + static_cast<std::ptrdiff_t>(v0) * W + u0;
-        const float d00 = p[0], d10 = p[1], d01 = p[W], d11 = p[W + 1];
-        const float lo = std::min(std::min(d00, d10), std::min(d01, d11));
-        const float hi = std::max(std::max(d00, d10), std::max(d01, d11));
-        if (lo > 0 && hi - lo <= step_max) {
-          const float a = uf - u0f, c = vf - v0f;
-          return (d00 * (1 - a) + d10 * a) * (1 - c) + (d01 * (1 - a) + d11 * a) * c;
-        }
-      }
-    }
-    const int ui = static_cast<int>(std::lround(uf)), vi = static_cast<int>(std::lround(vf));
-    if (ui < 0 || vi < 0 || ui >= W || vi >= H) return 0;
-    return D[static_cast<std::ptrdiff_t>(vi) * W + ui];
-  };
+  ColumnProjector projector;
+  projector.D = D;
+  projector.W = W;
+  projector.H = H;
+  projector.fx = fx;
+  projector.fy = fy;
+  projector.cx = cx;
+  projector.cy = cy;
+  projector.zmin = zmin;
+  projector.trunc_m = trunc_m;
+  projector.step_max = step_max;
+  projector.bilinear = options.bilinear;
+  projector.carve = carve;
 
   tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 2), [&](const tbb::blocked_range<std::size_t>& range) {
     for (std::size_t s = range.begin(); s != range.end(); ++s) {
@@ -590,26 +723,17 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
       const openvdb::Coord origin = leaf->origin();
       const Eigen::Vector3f base =
           M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()), static_cast<float>(origin.z())) + t_C;
+      std::array<float, kLeafDim> sdf, depth_m;
       for (int x = 0; x < kLeafDim; ++x) {
         for (int y = 0; y < kLeafDim; ++y) {
-          Eigen::Vector3f p = base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
-          for (int z = 0; z < kLeafDim; ++z, p += M.col(2)) {
-            if (p.z() < zmin) continue;
-            const float inv_z = 1.0f / p.z();
-            const float uf = fx * p.x() * inv_z + cx;
-            const float vf = fy * p.y() * inv_z + cy;
-            if (!(uf > -0.5f && vf > -0.5f && uf < static_cast<float>(W) - 0.5f && vf < static_cast<float>(H) - 0.5f))
-              continue;
-            const float d = lookup(uf, vf);
-            if (d == 0) continue;
-            float sdf = d - p.z();
-            if (sdf < -trunc_m) continue;
-            if (sdf > trunc_m) {
-              if (!carve) continue;
-              sdf = trunc_m;
-            }
-            const float w = dropOff(modelWeight(options.weights, d), sdf, options.weights.drop_off, drop_start_m, trunc_m);
-            if (w > 0) writer.update(leafOffset(x, y, z), sdf, w);
+          const Eigen::Vector3f p0 = base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
+          unsigned in_band = projector.project(p0, M.col(2), sdf.data(), depth_m.data());
+          while (in_band) {
+            const int z = std::countr_zero(in_band);
+            in_band &= in_band - 1;
+            const float w = dropOff(modelWeight(options.weights, depth_m[static_cast<std::size_t>(z)]),
+                                    sdf[static_cast<std::size_t>(z)], options.weights.drop_off, drop_start_m, trunc_m);
+            if (w > 0) writer.update(leafOffset(x, y, z), sdf[static_cast<std::size_t>(z)], w);
           }
         }
       }

@@ -43,6 +43,7 @@ struct TsdfVolume::Impl {
   DistanceGrid::Ptr distance;
   std::deque<LeafSide> sides;          // stable addresses
   std::vector<std::uint32_t> free_sides;
+  std::vector<float> depth_scratch;  // integrateDepth's converted image (writer-only)
 
   LeafSide& side(const DistanceLeaf& leaf) { return sides[leaf.transientData() - 1]; }
   const LeafSide& side(const DistanceLeaf& leaf) const { return sides[leaf.transientData() - 1]; }
