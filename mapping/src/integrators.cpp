@@ -79,29 +79,30 @@ void traverseCells(const Eigen::Vector3f& start, const Eigen::Vector3f& dir, flo
   }
 }
 
-// Ray/box clip in grid space: returns false when [t0, t1] misses the box [lo, lo + size).
-bool clipToBox(const Eigen::Vector3f& o, const Eigen::Vector3f& u, const Eigen::Vector3f& lo, float size,
-               float& t0, float& t1) {
-  for (int a = 0; a < 3; ++a) {
-    if (u[a] == 0) {
-      if (o[a] < lo[a] || o[a] >= lo[a] + size) return false;
-      continue;
-    }
-    float ta = (lo[a] - o[a]) / u[a];
-    float tb = (lo[a] + size - o[a]) / u[a];
-    if (ta > tb) std::swap(ta, tb);
-    t0 = std::max(t0, ta);
-    t1 = std::min(t1, tb);
-  }
-  return t0 <= t1;
-}
-
 inline std::uint32_t leafOffset(int lx, int ly, int lz) {
   return static_cast<std::uint32_t>((lx << 6) | (ly << 3) | lz);  // OpenVDB LeafNode::coordToOffset
 }
 
 // ---------------------------------------------------------------------------------------------
 // Per-leaf writer: the only code that changes voxel values. One instance per task and leaf.
+struct MomentSample {
+  std::uint16_t offset;
+  Eigen::Vector3f d_m;
+  float w;
+  std::uint32_t seq = 0;
+};
+
+inline void accumulate(VoxelMoments& m, const Eigen::Vector3f& d, float w) {
+  m.weight += w;
+  for (int a = 0; a < 3; ++a) m.sum[static_cast<std::size_t>(a)] += w * d[a];
+  m.sum_sq[0] += w * d.x() * d.x();
+  m.sum_sq[1] += w * d.x() * d.y();
+  m.sum_sq[2] += w * d.x() * d.z();
+  m.sum_sq[3] += w * d.y() * d.y();
+  m.sum_sq[4] += w * d.y() * d.z();
+  m.sum_sq[5] += w * d.z() * d.z();
+}
+
 class LeafWriter {
  public:
   LeafWriter(DistanceLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight, float background)
@@ -149,27 +150,35 @@ class LeafWriter {
     changed_ = true;
   }
 
-  // Adds (or removes) a surface point to the voxel's moments; d_m is point - voxel centre.
-  void addMoment(std::uint32_t offset, const Eigen::Vector3f& d_m, float w) {
+  // Adds (or removes) surface points to their voxels' moments; d_m is point - voxel centre.
+  // The batch is sorted by offset (stable, so sums keep the input order) and merged into the
+  // leaf's sorted moment list in one pass.
+  void addMoments(std::vector<MomentSample>& batch) {
+    if (batch.empty()) return;
+    // Sorted by (offset, input position): deterministic sums without stable_sort's buffer.
+    for (std::size_t i = 0; i < batch.size(); ++i) batch[i].seq = static_cast<std::uint32_t>(i);
+    std::sort(batch.begin(), batch.end(), [](const MomentSample& a, const MomentSample& b) {
+      return a.offset != b.offset ? a.offset < b.offset : a.seq < b.seq;
+    });
     auto& ms = side_.moments;
-    const auto off16 = static_cast<std::uint16_t>(offset);
-    auto it = std::lower_bound(ms.begin(), ms.end(), off16,
-                               [](const VoxelMoments& m, std::uint16_t o) { return m.offset < o; });
-    if (it == ms.end() || it->offset != off16) {
-      if (deint_) return;
-      it = ms.insert(it, VoxelMoments{});
-      it->offset = off16;
+    std::vector<VoxelMoments> merged;
+    merged.reserve(ms.size() + batch.size());
+    std::size_t i = 0;
+    for (std::size_t j = 0; j < batch.size();) {
+      const std::uint16_t off = batch[j].offset;
+      while (i < ms.size() && ms[i].offset < off) merged.push_back(ms[i++]);
+      VoxelMoments m;
+      m.offset = off;
+      const bool existed = i < ms.size() && ms[i].offset == off;
+      if (existed) m = ms[i++];
+      for (; j < batch.size() && batch[j].offset == off; ++j) {
+        if (deint_ && !existed) continue;
+        accumulate(m, batch[j].d_m, deint_ ? -batch[j].w : batch[j].w);
+      }
+      if (m.weight > 1e-6f) merged.push_back(m);
     }
-    const float s = deint_ ? -w : w;
-    it->weight += s;
-    for (int a = 0; a < 3; ++a) it->sum[static_cast<std::size_t>(a)] += s * d_m[a];
-    it->sum_sq[0] += s * d_m.x() * d_m.x();
-    it->sum_sq[1] += s * d_m.x() * d_m.y();
-    it->sum_sq[2] += s * d_m.x() * d_m.z();
-    it->sum_sq[3] += s * d_m.y() * d_m.y();
-    it->sum_sq[4] += s * d_m.y() * d_m.z();
-    it->sum_sq[5] += s * d_m.z() * d_m.z();
-    if (deint_ && it->weight <= 1e-6f) ms.erase(it);
+    while (i < ms.size()) merged.push_back(ms[i++]);
+    ms.swap(merged);
     changed_ = true;
   }
 
@@ -209,15 +218,20 @@ LeafSlots allocateLeaves(TsdfVolume::Impl& impl, const BlockTable& table, bool c
   slots.leaf.assign(n, nullptr);
   slots.is_new.assign(n, 0);
   slots.changed.assign(n, 0);
-  openvdb::tree::ValueAccessor<DistanceTree> acc(impl.distance->tree());
+  // Finding existing leaves only reads the tree: in parallel. Creating the missing ones
+  // changes topology: serially.
+  DistanceTree& tree = impl.distance->tree();
+  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, n, 256), [&](const tbb::blocked_range<std::size_t>& range) {
+    openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
+    for (std::size_t s = range.begin(); s != range.end(); ++s) slots.leaf[s] = acc.probeLeaf(blockOriginFromKey(table.key(s)));
+  });
+  if (!create) return slots;
+  openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
   for (std::size_t s = 0; s < n; ++s) {
-    const openvdb::Coord origin = blockOriginFromKey(table.key(s));
-    DistanceLeaf* leaf = acc.probeLeaf(origin);
-    if (!leaf && create) {
-      leaf = acc.touchLeaf(origin);
-      impl.attachSide(*leaf);
-      slots.is_new[s] = 1;
-    }
+    if (slots.leaf[s]) continue;
+    DistanceLeaf* leaf = acc.touchLeaf(blockOriginFromKey(table.key(s)));
+    impl.attachSide(*leaf);
+    slots.is_new[s] = 1;
     slots.leaf[s] = leaf;
   }
   return slots;
@@ -243,40 +257,87 @@ ChangedBlocks finishLeaves(TsdfVolume::Impl& impl, const LeafSlots& slots) {
 // chunk outputs are merged in chunk order.
 constexpr std::size_t kChunk = 2048;
 
-struct BinEntry {
-  std::uint64_t key;
-  std::uint32_t item;
+// Binning of work items (rays, pixels) into the leaves they touch, done per fixed-size chunk
+// of the input so that it runs in parallel and the result does not depend on the thread
+// count: each chunk keeps its own leaf table and a counting-sorted item list, and the merge
+// into the global table only visits each (chunk, leaf) pair once.
+class ChunkBins {
+ public:
+  // Records that `item` touches the leaf `key`.
+  void add(std::uint64_t key, std::uint32_t item) { entries_.push_back({slotOf(key), item}); }
+  // Records the leaf without an item (a candidate leaf).
+  void touch(std::uint64_t key) { (void)slotOf(key); }
+
+  // Counting sort of the entries by local slot (stable: items keep their input order).
+  void finish() {
+    begin_.assign(table_.size() + 1, 0);
+    for (const auto& e : entries_) ++begin_[e.slot + 1];
+    for (std::size_t j = 0; j < table_.size(); ++j) begin_[j + 1] += begin_[j];
+    items_.resize(entries_.size());
+    std::vector<std::uint32_t> fill(begin_.begin(), begin_.end() - 1);
+    for (const auto& e : entries_) items_[fill[e.slot]++] = e.item;
+    entries_.clear();
+    entries_.shrink_to_fit();
+  }
+
+  const BlockTable& table() const { return table_; }
+  std::uint32_t count(std::size_t j) const { return begin_[j + 1] - begin_[j]; }
+  const std::uint32_t* items(std::size_t j) const { return items_.data() + begin_[j]; }
+
+ private:
+  struct Entry {
+    std::uint32_t slot;
+    std::uint32_t item;
+  };
+  std::uint32_t slotOf(std::uint64_t key) {
+    if (key != last_key_) {
+      last_slot_ = table_.insert(key);
+      last_key_ = key;
+    }
+    return last_slot_;
+  }
+
+  BlockTable table_;
+  std::vector<Entry> entries_;
+  std::vector<std::uint32_t> begin_;
+  std::vector<std::uint32_t> items_;
+  std::uint64_t last_key_ = ~0ULL;
+  std::uint32_t last_slot_ = 0;
 };
 
-// Merges per-chunk (key, item) lists into a table with CSR item lists per leaf, preserving
-// input order within each leaf.
-void buildCsr(const std::vector<std::vector<BinEntry>>& chunks, BlockTable& table, std::vector<std::uint32_t>& begin,
-              std::vector<std::uint32_t>& items) {
+// Merges the chunks (in chunk order) into one leaf table with CSR item lists.
+void mergeBins(std::vector<ChunkBins>& chunks, BlockTable& table, std::vector<std::uint32_t>& begin,
+               std::vector<std::uint32_t>& items) {
+  tbb::parallel_for(std::size_t{0}, chunks.size(), [&](std::size_t c) { chunks[c].finish(); });
+  std::vector<std::vector<std::uint32_t>> global_of(chunks.size());
   std::vector<std::uint32_t> counts;
-  std::size_t total = 0;
-  for (const auto& chunk : chunks) total += chunk.size();
-  std::vector<std::uint32_t> slot_of(total);
-  std::size_t k = 0;
-  for (const auto& chunk : chunks) {
-    std::uint64_t last_key = ~0ULL;
-    std::uint32_t last_slot = 0;
-    for (const BinEntry& e : chunk) {
-      if (e.key != last_key) {
-        last_slot = table.insert(e.key);
-        last_key = e.key;
-        if (last_slot >= counts.size()) counts.push_back(0);
-      }
-      ++counts[last_slot];
-      slot_of[k++] = last_slot;
+  for (std::size_t c = 0; c < chunks.size(); ++c) {
+    const BlockTable& local = chunks[c].table();
+    global_of[c].resize(local.size());
+    for (std::size_t j = 0; j < local.size(); ++j) {
+      const std::uint32_t g = table.insert(local.key(j));
+      if (g >= counts.size()) counts.resize(g + 1, 0);
+      counts[g] += chunks[c].count(j);
+      global_of[c][j] = g;
     }
   }
   begin.assign(counts.size() + 1, 0);
-  for (std::size_t s = 0; s < counts.size(); ++s) begin[s + 1] = begin[s] + counts[s];
-  items.resize(total);
-  std::vector<std::uint32_t> fill(begin.begin(), begin.end() - 1);
-  k = 0;
-  for (const auto& chunk : chunks)
-    for (const BinEntry& e : chunk) items[fill[slot_of[k++]]++] = e.item;
+  for (std::size_t g = 0; g < counts.size(); ++g) begin[g + 1] = begin[g] + counts[g];
+  // Where each (chunk, local slot) list goes: chunks fill a leaf's list in chunk order.
+  std::vector<std::vector<std::uint32_t>> pos(chunks.size());
+  std::vector<std::uint32_t> cursor(begin.begin(), begin.end() - 1);
+  for (std::size_t c = 0; c < chunks.size(); ++c) {
+    pos[c].resize(global_of[c].size());
+    for (std::size_t j = 0; j < global_of[c].size(); ++j) {
+      pos[c][j] = cursor[global_of[c][j]];
+      cursor[global_of[c][j]] += chunks[c].count(j);
+    }
+  }
+  items.resize(begin.back());
+  tbb::parallel_for(std::size_t{0}, chunks.size(), [&](std::size_t c) {
+    for (std::size_t j = 0; j < pos[c].size(); ++j)
+      std::copy_n(chunks[c].items(j), chunks[c].count(j), items.begin() + pos[c][j]);
+  });
 }
 
 }  // namespace
@@ -341,50 +402,45 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   const std::size_t n = points_S.size();
   const double sigma_ref = options.weights.sigma_ref_m;
 
-  // Ray of point k in grid space; false when the point is unusable.
-  auto ray = [&](std::size_t k, Eigen::Vector3f& p_g, Eigen::Vector3f& u, float& r) {
-    if (!points_S[k].allFinite()) return false;
-    p_g = A * points_S[k] + b;
-    const Eigen::Vector3f v = p_g - o_g;
-    r = v.norm();
-    if (!(r >= 1.0f)) return false;
-    u = v / r;
-    return true;
-  };
-  auto pointWeight = [&](std::size_t k, float r) {
-    float w = modelWeight(options.weights, static_cast<float>(r * vs));
-    if (!options.sigma_m.empty()) {
-      const double s = options.sigma_m[k];
-      if (!(s > 0) || !std::isfinite(s)) return 0.0f;
-      w *= static_cast<float>((sigma_ref / s) * (sigma_ref / s));
-    }
-    return w;
-  };
-
-  // Phase 1: bin every ray into the leaves its band (and carving span) crosses.
+  // Phase 1: every ray once -- its direction, range and weight (r = 0 marks an unusable
+  // point) -- and binned into the leaves its band (and carving span) crosses.
+  std::vector<PointRay>& rays = impl.ray_scratch;
+  rays.resize(n);
   const std::size_t n_chunks = (n + kChunk - 1) / kChunk;
-  std::vector<std::vector<BinEntry>> bins(n_chunks);
+  std::vector<ChunkBins> bins(n_chunks);
   const DistanceTree& tree = impl.distance->tree();
   tbb::parallel_for(std::size_t{0}, n_chunks, [&](std::size_t c) {
-    auto& out = bins[c];
-    out.reserve(kChunk * 3);
+    ChunkBins& out = bins[c];
     openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
     const std::size_t end = std::min(n, (c + 1) * kChunk);
     for (std::size_t k = c * kChunk; k < end; ++k) {
-      Eigen::Vector3f p_g, u;
-      float r;
-      if (!ray(k, p_g, u, r)) continue;
+      PointRay& ray = rays[k];
+      ray.r = 0;
+      if (!points_S[k].allFinite()) continue;
+      const Eigen::Vector3f v = A * points_S[k] + b - o_g;
+      const float r = v.norm();
+      if (!(r >= 1.0f)) continue;
+      float w = modelWeight(options.weights, static_cast<float>(r * vs));
+      if (!options.sigma_m.empty()) {
+        const double sigma = options.sigma_m[k];
+        if (!(sigma > 0) || !std::isfinite(sigma)) continue;
+        w *= static_cast<float>((sigma_ref / sigma) * (sigma_ref / sigma));
+      }
+      ray.u = v / r;
+      ray.inv_u = ray.u.cwiseInverse();  // +-inf for axis-parallel rays, handled below
+      ray.r = r;
+      ray.w = w;
       const float t_band = std::max(0.0f, r - trunc_v);
       const float t_start = carve ? 0.0f : t_band;
-      const Eigen::Vector3f start = o_g + u * t_start;
-      traverseCells(start, u, r + trunc_v - t_start, leaf_size, [&](const Eigen::Vector3i& cell, float, float t_exit) {
+      const Eigen::Vector3f start = o_g + ray.u * t_start;
+      traverseCells(start, ray.u, r + trunc_v - t_start, leaf_size, [&](const Eigen::Vector3i& cell, float, float t_exit) {
         const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
         // Carving alone never allocates: leaves wholly in front of the band must exist.
         if (carve && t_start + t_exit < t_band) {
           const openvdb::Coord origin(cell.x() * kLeafDim, cell.y() * kLeafDim, cell.z() * kLeafDim);
           if (!acc.probeConstLeaf(origin)) return;
         }
-        out.push_back({key, static_cast<std::uint32_t>(k)});
+        out.add(key, static_cast<std::uint32_t>(k));
       });
     }
   });
@@ -392,14 +448,16 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   // Phase 2: leaf table, per-leaf ray lists (input order), leaf allocation.
   BlockTable table;
   std::vector<std::uint32_t> begin, items;
-  buildCsr(bins, table, begin, items);
+  mergeBins(bins, table, begin, items);
   bins.clear();
   LeafSlots slots = allocateLeaves(impl, table, /*create=*/!options.deintegrate);
 
   // Phase 3: each task owns one leaf and walks the voxels of its rays inside it.
   const float background = impl.background();
   const bool moments = cfg.track_moments;
+  const float vs_f = static_cast<float>(vs);
   tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 4), [&](const tbb::blocked_range<std::size_t>& range) {
+    std::vector<MomentSample> moment_batch;
     for (std::size_t s = range.begin(); s != range.end(); ++s) {
       DistanceLeaf* leaf = slots.leaf[s];
       if (!leaf) continue;
@@ -407,49 +465,91 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
       const openvdb::Coord origin = leaf->origin();
       const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
       const Eigen::Vector3f lo = lo_i.cast<float>();
+      moment_batch.clear();
       for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
-        const std::size_t k = items[e];
-        Eigen::Vector3f p_g, u;
-        float r;
-        if (!ray(k, p_g, u, r)) continue;
-        const float w_point = pointWeight(k, r);
-        if (!(w_point > 0)) continue;
+        const std::uint32_t k = items[e];
+        const PointRay& ray = rays[k];
+        const Eigen::Vector3f& u = ray.u;
+        const float r = ray.r;
         float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
         float t1 = r + trunc_v;
-        if (!clipToBox(o_g, u, lo, leaf_size, t0, t1)) continue;
-        const Eigen::Vector3f start = o_g + u * t0;
-        traverseCells(start, u, t1 - t0, 1.0f, [&](const Eigen::Vector3i& vox, float, float) {
-          const Eigen::Vector3i l = vox - lo_i;
-          if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) return;  // float edge of the clip
-          const Eigen::Vector3f centre = vox.cast<float>() + Eigen::Vector3f::Constant(0.5f);
-          float sdf_m = (r - (centre - o_g).dot(u)) * static_cast<float>(vs);
-          if (sdf_m < -trunc_m) return;
-          if (sdf_m > trunc_m) {
-            if (!carve) return;
-            sdf_m = trunc_m;
+        // Clip to the leaf box (slabs, with the ray's precomputed reciprocals).
+        bool hit = true;
+        for (int a = 0; a < 3; ++a) {
+          if (u[a] == 0) {
+            hit &= o_g[a] >= lo[a] && o_g[a] < lo[a] + leaf_size;
+            continue;
           }
-          // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel on
-          // the ray; off the ray it errs by (lateral offset . normal) / cos(incidence). Rays
-          // are weighted down with their squared distance from the voxel centre (zero at the
-          // voxel's half diagonal), which cuts that error where rays are dense and leaves
-          // voxels grazed by one ray at its edge with little weight (see README, accuracy).
-          const Eigen::Vector3f rel = centre - o_g;
-          const float t_c = rel.dot(u);
-          const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
-          const float kernel = std::max(0.0f, 1.0f - lateral_sq * (1.0f / 0.75f));
-          const float w = kernel * dropOff(w_point, sdf_m, options.weights.drop_off, drop_start_m, trunc_m);
-          if (w > 0) writer.update(leafOffset(l.x(), l.y(), l.z()), sdf_m, w);
-        });
+          float ta = (lo[a] - o_g[a]) * ray.inv_u[a];
+          float tb = (lo[a] + leaf_size - o_g[a]) * ray.inv_u[a];
+          if (ta > tb) std::swap(ta, tb);
+          t0 = std::max(t0, ta);
+          t1 = std::min(t1, tb);
+        }
+        if (!hit || t0 > t1) continue;
+        // Voxel walk inside the leaf with the voxel centre's offset from the origin (rel),
+        // its projection on the ray (t_c) and the leaf offset kept incrementally.
+        const Eigen::Vector3f start = o_g + u * t0;
+        int l[3], step[3];
+        float t_max[3], t_delta[3];
+        Eigen::Vector3f rel;
+        for (int a = 0; a < 3; ++a) {
+          l[a] = std::clamp(static_cast<int>(start[a] - lo[a] + 1.0f) - 1, 0, kLeafDim - 1);
+          rel[a] = static_cast<float>(lo_i[a] + l[a]) + 0.5f - o_g[a];
+          if (u[a] > 0) {
+            step[a] = 1;
+            t_max[a] = (rel[a] + 0.5f) * ray.inv_u[a];
+            t_delta[a] = ray.inv_u[a];
+          } else if (u[a] < 0) {
+            step[a] = -1;
+            t_max[a] = (rel[a] - 0.5f) * ray.inv_u[a];
+            t_delta[a] = -ray.inv_u[a];
+          } else {
+            step[a] = 0;
+            t_max[a] = kInf;
+            t_delta[a] = kInf;
+          }
+        }
+        constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
+        int offset = l[0] * kStride[0] + l[1] * kStride[1] + l[2];
+        float t_c = rel.dot(u);
+        for (int guard = 0; guard < 3 * kLeafDim; ++guard) {
+          float sdf_m = (r - t_c) * vs_f;
+          if (sdf_m >= -trunc_m && (sdf_m <= trunc_m || carve)) {
+            sdf_m = std::min(sdf_m, trunc_m);
+            // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel
+            // on the ray; off the ray it errs by (lateral offset . normal) / cos(incidence).
+            // Rays are weighted down with their squared distance from the voxel centre (zero
+            // at the voxel's half diagonal), which cuts that error where rays are dense and
+            // leaves voxels grazed by one ray at its edge with little weight.
+            const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
+            const float kernel = 1.0f - lateral_sq * (1.0f / 0.75f);
+            if (kernel > 0) {
+              const float w = kernel * dropOff(ray.w, sdf_m, options.weights.drop_off, drop_start_m, trunc_m);
+              writer.update(static_cast<std::uint32_t>(offset), sdf_m, w);
+            }
+          }
+          int a = t_max[0] < t_max[1] ? 0 : 1;
+          if (t_max[2] < t_max[a]) a = 2;
+          if (t_max[a] > t1) break;
+          l[a] += step[a];
+          if (l[a] < 0 || l[a] >= kLeafDim) break;
+          offset += step[a] * kStride[a];
+          rel[a] += static_cast<float>(step[a]);
+          t_c += static_cast<float>(step[a]) * u[a];
+          t_max[a] += t_delta[a];
+        }
         if (moments) {
+          const Eigen::Vector3f p_g = o_g + u * r;
           const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
-          const Eigen::Vector3i l = vox - lo_i;
-          if ((l.array() >= 0).all() && (l.array() < kLeafDim).all()) {
-            const Eigen::Vector3f d_m =
-                (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * static_cast<float>(vs);
-            writer.addMoment(leafOffset(l.x(), l.y(), l.z()), d_m, w_point);
+          const Eigen::Vector3i lv = vox - lo_i;
+          if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
+            const Eigen::Vector3f d_m = (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
+            moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
           }
         }
       }
+      writer.addMoments(moment_batch);
       slots.changed[s] = writer.changed() ? 1 : 0;
     }
   });
@@ -652,10 +752,9 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   const bool moments = cfg.track_moments;
   const int rows_per_chunk = std::max(stride, 8 / stride * stride);
   const int n_chunks = (H + rows_per_chunk - 1) / rows_per_chunk;
-  std::vector<std::vector<BinEntry>> bins(static_cast<std::size_t>(n_chunks));
+  std::vector<ChunkBins> bins(static_cast<std::size_t>(n_chunks));
   tbb::parallel_for(0, n_chunks, [&](int c) {
-    auto& out = bins[static_cast<std::size_t>(c)];
-    BlockTable seen;  // per-chunk de-duplication
+    ChunkBins& out = bins[static_cast<std::size_t>(c)];
     const int v_end = std::min(H, (c + 1) * rows_per_chunk);
     for (int v = c * rows_per_chunk; v < v_end; ++v) {
       const bool sample_row = (v % stride) == 0;
@@ -673,14 +772,14 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
           traverseCells(o_g + dir_g * z0, u_g, (z1 - z0) * len, static_cast<float>(kLeafDim),
                         [&](const Eigen::Vector3i& cell, float, float) {
                           const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
-                          if (seen.insertIsNew(key)) out.push_back({key, ~0u});
+                          out.touch(key);
                         });
         }
         if (moment_row && (u % moment_stride) == 0) {
           const Eigen::Vector3f p_g = o_g + dir_g * d;
           const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
           const std::uint64_t key = blockKey(vox.x() >> 3, vox.y() >> 3, vox.z() >> 3);
-          out.push_back({key, static_cast<std::uint32_t>(v * W + u)});
+          out.add(key, static_cast<std::uint32_t>(v * W + u));
         }
       }
     }
@@ -688,7 +787,7 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
 
   BlockTable table;
   std::vector<std::uint32_t> begin, items;
-  buildCsr(bins, table, begin, items);
+  mergeBins(bins, table, begin, items);
   bins.clear();
   LeafSlots slots = allocateLeaves(impl, table, /*create=*/!options.deintegrate);
 
@@ -716,6 +815,7 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   projector.carve = carve;
 
   tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 2), [&](const tbb::blocked_range<std::size_t>& range) {
+    std::vector<MomentSample> moment_batch;
     for (std::size_t s = range.begin(); s != range.end(); ++s) {
       DistanceLeaf* leaf = slots.leaf[s];
       if (!leaf) continue;
@@ -739,9 +839,9 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
       }
       if (moments) {
         const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+        moment_batch.clear();
         for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
           const std::uint32_t pix = items[e];
-          if (pix == ~0u) continue;
           const int u = static_cast<int>(pix % static_cast<std::uint32_t>(W));
           const int v = static_cast<int>(pix / static_cast<std::uint32_t>(W));
           const float d = D[pix];
@@ -751,8 +851,10 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
           const Eigen::Vector3i l = vox - lo_i;
           if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) continue;
           const Eigen::Vector3f d_m = (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * static_cast<float>(vs);
-          writer.addMoment(leafOffset(l.x(), l.y(), l.z()), d_m, modelWeight(options.weights, d));
+          moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(l.x(), l.y(), l.z())), d_m,
+                                  modelWeight(options.weights, d)});
         }
+        writer.addMoments(moment_batch);
       }
       slots.changed[s] = writer.changed() ? 1 : 0;
     }

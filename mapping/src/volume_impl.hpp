@@ -27,6 +27,15 @@ struct VoxelMoments {
   std::array<float, 6> sum_sq{};    // xx, xy, xz, yy, yz, zz (m^2)
 };
 
+// One ray of integratePoints in grid space: unit direction (and its reciprocal), range (voxels; 0 = unusable
+// point) and the measurement's weight.
+struct PointRay {
+  Eigen::Vector3f u;
+  Eigen::Vector3f inv_u;  // component-wise 1 / u
+  float r;
+  float w;
+};
+
 // Everything a leaf owns besides the distance. Reached via the leaf's transient data word
 // (index + 1; 0 = no side block yet).
 struct LeafSide {
@@ -44,6 +53,7 @@ struct TsdfVolume::Impl {
   std::deque<LeafSide> sides;          // stable addresses
   std::vector<std::uint32_t> free_sides;
   std::vector<float> depth_scratch;  // integrateDepth's converted image (writer-only)
+  std::vector<PointRay> ray_scratch;  // integratePoints' rays (writer-only)
 
   LeafSide& side(const DistanceLeaf& leaf) { return sides[leaf.transientData() - 1]; }
   const LeafSide& side(const DistanceLeaf& leaf) const { return sides[leaf.transientData() - 1]; }
