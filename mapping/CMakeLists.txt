@@ -8,6 +8,7 @@ add_library(adit_mapping STATIC
   src/keyframes.cpp
   src/view_bank.cpp
   src/snapshot.cpp
+  src/compare.cpp
 )
 target_include_directories(adit_mapping PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(adit_mapping

@@ -20,6 +20,7 @@ adit_add_test(mapping_tests
     unit/mapping/test_integrators.cpp
     unit/mapping/test_volume.cpp
     unit/mapping/test_snapshot.cpp
+    unit/mapping/test_compare.cpp
   LIBS adit_mapping)
 
 # Module graph: headers and sources include only what their module may use.
