@@ -1,1 +1,15 @@
+# Benchmarks. mapping_bench runs adit and its peer (Open3D) side by side in one process and
+# prints ratios; `bench/run NAME` builds and runs them (bench/README.md).
+if(NOT TARGET adit_test_support)
+  message(STATUS "bench/: needs adit_test_support (ADIT_BUILD_TESTS=ON); benches not built")
+  return()
+endif()
+if(NOT TARGET adit_open3d_peer)
+  message(STATUS "bench/: Open3D (the peer) not available; mapping_bench not built")
+  return()
+endif()
 
+add_executable(mapping_bench mapping_bench.cpp)
+target_link_libraries(mapping_bench PRIVATE adit_open3d_peer adit_test_support adit_mapping TBB::tbb)
+target_compile_definitions(mapping_bench PRIVATE ADIT_REPO_ROOT="${PROJECT_SOURCE_DIR}")
+adit_target(mapping_bench)

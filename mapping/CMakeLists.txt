@@ -4,6 +4,9 @@ add_library(adit_mapping STATIC
   src/status.cpp
   src/tsdf_volume.cpp
   src/integrators.cpp
+  src/marching_cubes.cpp
+  src/mesher.cpp
+  src/mesh_io.cpp
   src/file_util.cpp
   src/keyframes.cpp
   src/view_bank.cpp

@@ -15,13 +15,52 @@ endfunction()
 # Real recorded data lives beside the project (../shared/data), never in the repository.
 set(ADIT_SHARED_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Shared real data")
 
+# adit_test_support: fixtures shared by tests and benches (Redwood loader, tunnel scans).
+find_package(nlohmann_json 3 REQUIRED)
+add_library(adit_test_support STATIC
+  support/redwood.cpp
+  support/tunnel_scans.cpp)
+target_include_directories(adit_test_support PUBLIC ${PROJECT_SOURCE_DIR}/tests)
+target_link_libraries(adit_test_support
+  PUBLIC adit_mapping Eigen3::Eigen
+  PRIVATE opencv_imgcodecs opencv_core nlohmann_json::nlohmann_json TBB::tbb)
+adit_target(adit_test_support)
+
+# adit_open3d_peer: Open3D (the peer) behind a light header; the only target that compiles
+# Open3D's headers. Built only with ADIT_WITH_OPEN3D and Open3D installed.
+if(ADIT_WITH_OPEN3D)
+  # GLOBAL: the imported targets must be visible where bench/ links adit_open3d_peer.
+  find_package(Open3D QUIET GLOBAL)
+  if(Open3D_FOUND)
+    find_package(OpenMP REQUIRED GLOBAL)
+    add_library(adit_open3d_peer STATIC support/open3d_peer.cpp)
+    target_link_libraries(adit_open3d_peer
+      PUBLIC adit_test_support
+      PRIVATE Open3D::Open3D OpenMP::OpenMP_CXX)
+    adit_target(adit_open3d_peer)
+  else()
+    message(STATUS "Open3D not found: the Open3D comparisons are not built")
+  endif()
+endif()
+
+# assimp: an independent mesh reader for the export tests (tests only).
+find_package(assimp REQUIRED)
 adit_add_test(mapping_tests
   SOURCES
     unit/mapping/test_integrators.cpp
+    unit/mapping/test_mesher.cpp
+    unit/mapping/test_mesh_io.cpp
     unit/mapping/test_volume.cpp
     unit/mapping/test_snapshot.cpp
     unit/mapping/test_compare.cpp
-  LIBS adit_mapping)
+  LIBS adit_mapping assimp::assimp)
+
+# Cross-check against Open3D on the real Redwood frames (a separate binary: Open3D is heavy).
+if(TARGET adit_open3d_peer)
+  adit_add_test(mapping_open3d_tests
+    SOURCES unit/mapping/test_redwood_open3d.cpp
+    LIBS adit_open3d_peer adit_test_support adit_mapping)
+endif()
 
 # Module graph: headers and sources include only what their module may use.
 add_test(NAME ModuleIncludeRules

@@ -37,7 +37,8 @@ std::uint64_t fnv1a64(std::string_view bytes) {
 
 Status commitTempFile(const std::string& tmp_path, const std::string& path) {
   if (Status s = fsyncPath(tmp_path, O_RDONLY); !s) return s;
-  if (std::rename(tmp_path.c_str(), path.c_str()) != 0) return ioError(path, "cannot rename temporary file");
+  if (std::rename(tmp_path.c_str(), path.c_str()) != 0)
+    return ioError(path, "cannot rename temporary file");
   std::filesystem::path dir = std::filesystem::path(path).parent_path();
   if (dir.empty()) dir = std::filesystem::current_path();
   return fsyncPath(dir.string(), O_RDONLY | O_DIRECTORY);

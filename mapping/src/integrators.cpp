@@ -29,7 +29,8 @@ Status validatePose(const Eigen::Isometry3d& T, const char* field) {
   const Eigen::Matrix4d& m = T.matrix();
   if (!m.allFinite()) return Status::invalidArgument(field, "contains NaN or infinite values");
   const Eigen::Matrix3d R = T.linear();
-  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 || R.determinant() < 0)
+  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 ||
+      R.determinant() < 0)
     return Status::invalidArgument(field, "rotation part is not orthonormal with determinant +1");
   if (std::abs(m(3, 0)) + std::abs(m(3, 1)) + std::abs(m(3, 2)) > 0 || m(3, 3) != 1.0)
     return Status::invalidArgument(field, "last row must be [0 0 0 1]");
@@ -41,8 +42,8 @@ Status validatePose(const Eigen::Isometry3d& T, const char* field) {
 // covers [i, i + 1). Visits the cells of size `cell` crossed by start + t dir, t in [0, t_end].
 // visit(cell_index, t_enter, t_exit) -> void.
 template <class Visit>
-void traverseCells(const Eigen::Vector3f& start, const Eigen::Vector3f& dir, float t_end, float cell,
-                   Visit&& visit) {
+void traverseCells(const Eigen::Vector3f& start, const Eigen::Vector3f& dir, float t_end,
+                   float cell, Visit&& visit) {
   Eigen::Vector3i idx;
   Eigen::Vector3i step;
   Eigen::Vector3f t_max, t_delta;
@@ -105,7 +106,8 @@ inline void accumulate(VoxelMoments& m, const Eigen::Vector3f& d, float w) {
 
 class LeafWriter {
  public:
-  LeafWriter(DistanceLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight, float background)
+  LeafWriter(DistanceLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight,
+             float background)
       : leaf_(leaf),
         side_(side),
         dist_(leaf.buffer().data()),
@@ -221,10 +223,12 @@ LeafSlots allocateLeaves(TsdfVolume::Impl& impl, const BlockTable& table, bool c
   // Finding existing leaves only reads the tree: in parallel. Creating the missing ones
   // changes topology: serially.
   DistanceTree& tree = impl.distance->tree();
-  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, n, 256), [&](const tbb::blocked_range<std::size_t>& range) {
-    openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
-    for (std::size_t s = range.begin(); s != range.end(); ++s) slots.leaf[s] = acc.probeLeaf(blockOriginFromKey(table.key(s)));
-  });
+  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, n, 256),
+                    [&](const tbb::blocked_range<std::size_t>& range) {
+                      openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
+                      for (std::size_t s = range.begin(); s != range.end(); ++s)
+                        slots.leaf[s] = acc.probeLeaf(blockOriginFromKey(table.key(s)));
+                    });
   if (!create) return slots;
   openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
   for (std::size_t s = 0; s < n; ++s) {
@@ -246,7 +250,8 @@ ChangedBlocks finishLeaves(TsdfVolume::Impl& impl, const LeafSlots& slots) {
     const bool empty = leaf->isEmpty();
     if (empty) remove.push_back(leaf->origin());
     // A new leaf that stayed empty never existed for anyone: not a change.
-    if (slots.changed[s] && !(empty && slots.is_new[s])) changed.push_back(toBlockIndex(leaf->origin()));
+    if (slots.changed[s] && !(empty && slots.is_new[s]))
+      changed.push_back(toBlockIndex(leaf->origin()));
   }
   for (const auto& origin : remove) impl.removeLeaf(origin);
   std::sort(changed.begin(), changed.end());
@@ -346,7 +351,8 @@ Status WeightModel::validate() const {
   if (!(constant_weight > 0) || !std::isfinite(constant_weight))
     return Status::invalidArgument("weights.constant_weight", "must be positive and finite");
   if (kind == Kind::kStereoNoise) {
-    if (!(focal_px > 0) || !std::isfinite(focal_px)) return Status::invalidArgument("weights.focal_px", "must be positive");
+    if (!(focal_px > 0) || !std::isfinite(focal_px))
+      return Status::invalidArgument("weights.focal_px", "must be positive");
     if (!(baseline_m > 0) || !std::isfinite(baseline_m))
       return Status::invalidArgument("weights.baseline_m", "must be positive");
     if (!(sigma_disparity_px > 0) || !std::isfinite(sigma_disparity_px))
@@ -354,7 +360,8 @@ Status WeightModel::validate() const {
     if (!(sigma_ref_m > 0) || !std::isfinite(sigma_ref_m))
       return Status::invalidArgument("weights.sigma_ref_m", "must be positive");
   }
-  if (!std::isfinite(drop_off_start_m)) return Status::invalidArgument("weights.drop_off_start_m", "must be finite");
+  if (!std::isfinite(drop_off_start_m))
+    return Status::invalidArgument("weights.drop_off_start_m", "must be finite");
   return Status::ok();
 }
 
@@ -364,7 +371,8 @@ namespace {
 inline float modelWeight(const WeightModel& m, float z_m) {
   if (m.kind == WeightModel::Kind::kConstant) return m.constant_weight;
   // sigma_z = z^2 sigma_d / (f b)  (stereo depth noise; 002 Sect. III, 001 Z = f b / d)
-  const double sigma_z = static_cast<double>(z_m) * z_m * m.sigma_disparity_px / (m.focal_px * m.baseline_m);
+  const double sigma_z =
+      static_cast<double>(z_m) * z_m * m.sigma_disparity_px / (m.focal_px * m.baseline_m);
   const double r = m.sigma_ref_m / std::max(sigma_z, 1e-9);
   return static_cast<float>(m.constant_weight * r * r);
 }
@@ -379,26 +387,32 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
                                         std::span<const Eigen::Vector3f> points_S,
                                         const PointIntegrationOptions& options) {
   if (Status s = validatePose(T_W_S, "T_W_S"); !s) return s;
-  if (!origin_S.allFinite()) return Status::invalidArgument("origin_S", "contains NaN or infinite values");
+  if (!origin_S.allFinite())
+    return Status::invalidArgument("origin_S", "contains NaN or infinite values");
   if (Status s = options.weights.validate(); !s) return s;
   if (!options.sigma_m.empty() && options.sigma_m.size() != points_S.size())
     return Status::invalidArgument("sigma_m", "must be empty or have one value per point");
-  if (points_S.size() >= (1ULL << 31)) return Status::invalidArgument("points_S", "too many points in one call");
+  if (points_S.size() >= (1ULL << 31))
+    return Status::invalidArgument("points_S", "too many points in one call");
+  if (!(options.lateral_kernel_voxels >= 0.1 && options.lateral_kernel_voxels <= 4.0))
+    return Status::invalidArgument("lateral_kernel_voxels", "must be in [0.1, 4] voxels");
 
   TsdfVolume::Impl& impl = volume.impl();
   const auto& cfg = volume.config();
   const double vs = cfg.voxel_size_m;
   const float trunc_m = static_cast<float>(cfg.truncation_m);
   const float trunc_v = static_cast<float>(cfg.truncation_m / vs);
-  const float drop_start_m =
-      static_cast<float>(options.weights.drop_off_start_m >= 0 ? options.weights.drop_off_start_m : vs);
+  const float drop_start_m = static_cast<float>(
+      options.weights.drop_off_start_m >= 0 ? options.weights.drop_off_start_m : vs);
   const float leaf_size = static_cast<float>(kLeafDim);
   const bool carve = options.space_carving && !options.deintegrate;
 
   // Grid-space transform: g = (T_W_S p_S) / vs + 0.5.
   const Eigen::Matrix3f A = (T_W_S.linear() / vs).cast<float>();
-  const Eigen::Vector3f b = (T_W_S.translation() / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
-  const Eigen::Vector3f o_g = ((T_W_S * origin_S) / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
+  const Eigen::Vector3f b =
+      (T_W_S.translation() / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
+  const Eigen::Vector3f o_g =
+      ((T_W_S * origin_S) / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
   const std::size_t n = points_S.size();
   const double sigma_ref = options.weights.sigma_ref_m;
 
@@ -433,15 +447,18 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
       const float t_band = std::max(0.0f, r - trunc_v);
       const float t_start = carve ? 0.0f : t_band;
       const Eigen::Vector3f start = o_g + ray.u * t_start;
-      traverseCells(start, ray.u, r + trunc_v - t_start, leaf_size, [&](const Eigen::Vector3i& cell, float, float t_exit) {
-        const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
-        // Carving alone never allocates: leaves wholly in front of the band must exist.
-        if (carve && t_start + t_exit < t_band) {
-          const openvdb::Coord origin(cell.x() * kLeafDim, cell.y() * kLeafDim, cell.z() * kLeafDim);
-          if (!acc.probeConstLeaf(origin)) return;
-        }
-        out.add(key, static_cast<std::uint32_t>(k));
-      });
+      traverseCells(start, ray.u, r + trunc_v - t_start, leaf_size,
+                    [&](const Eigen::Vector3i& cell, float, float t_exit) {
+                      const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
+                      // Carving alone never allocates: leaves wholly in front of the band must
+                      // exist.
+                      if (carve && t_start + t_exit < t_band) {
+                        const openvdb::Coord origin(cell.x() * kLeafDim, cell.y() * kLeafDim,
+                                                    cell.z() * kLeafDim);
+                        if (!acc.probeConstLeaf(origin)) return;
+                      }
+                      out.add(key, static_cast<std::uint32_t>(k));
+                    });
     }
   });
 
@@ -456,103 +473,111 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   const float background = impl.background();
   const bool moments = cfg.track_moments;
   const float vs_f = static_cast<float>(vs);
-  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 4), [&](const tbb::blocked_range<std::size_t>& range) {
-    std::vector<MomentSample> moment_batch;
-    for (std::size_t s = range.begin(); s != range.end(); ++s) {
-      DistanceLeaf* leaf = slots.leaf[s];
-      if (!leaf) continue;
-      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate, cfg.max_weight, background);
-      const openvdb::Coord origin = leaf->origin();
-      const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
-      const Eigen::Vector3f lo = lo_i.cast<float>();
-      moment_batch.clear();
-      for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
-        const std::uint32_t k = items[e];
-        const PointRay& ray = rays[k];
-        const Eigen::Vector3f& u = ray.u;
-        const float r = ray.r;
-        float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
-        float t1 = r + trunc_v;
-        // Clip to the leaf box (slabs, with the ray's precomputed reciprocals).
-        bool hit = true;
-        for (int a = 0; a < 3; ++a) {
-          if (u[a] == 0) {
-            hit &= o_g[a] >= lo[a] && o_g[a] < lo[a] + leaf_size;
-            continue;
-          }
-          float ta = (lo[a] - o_g[a]) * ray.inv_u[a];
-          float tb = (lo[a] + leaf_size - o_g[a]) * ray.inv_u[a];
-          if (ta > tb) std::swap(ta, tb);
-          t0 = std::max(t0, ta);
-          t1 = std::min(t1, tb);
-        }
-        if (!hit || t0 > t1) continue;
-        // Voxel walk inside the leaf with the voxel centre's offset from the origin (rel),
-        // its projection on the ray (t_c) and the leaf offset kept incrementally.
-        const Eigen::Vector3f start = o_g + u * t0;
-        int l[3], step[3];
-        float t_max[3], t_delta[3];
-        Eigen::Vector3f rel;
-        for (int a = 0; a < 3; ++a) {
-          l[a] = std::clamp(static_cast<int>(start[a] - lo[a] + 1.0f) - 1, 0, kLeafDim - 1);
-          rel[a] = static_cast<float>(lo_i[a] + l[a]) + 0.5f - o_g[a];
-          if (u[a] > 0) {
-            step[a] = 1;
-            t_max[a] = (rel[a] + 0.5f) * ray.inv_u[a];
-            t_delta[a] = ray.inv_u[a];
-          } else if (u[a] < 0) {
-            step[a] = -1;
-            t_max[a] = (rel[a] - 0.5f) * ray.inv_u[a];
-            t_delta[a] = -ray.inv_u[a];
-          } else {
-            step[a] = 0;
-            t_max[a] = kInf;
-            t_delta[a] = kInf;
-          }
-        }
-        constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
-        int offset = l[0] * kStride[0] + l[1] * kStride[1] + l[2];
-        float t_c = rel.dot(u);
-        for (int guard = 0; guard < 3 * kLeafDim; ++guard) {
-          float sdf_m = (r - t_c) * vs_f;
-          if (sdf_m >= -trunc_m && (sdf_m <= trunc_m || carve)) {
-            sdf_m = std::min(sdf_m, trunc_m);
-            // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel
-            // on the ray; off the ray it errs by (lateral offset . normal) / cos(incidence).
-            // Rays are weighted down with their squared distance from the voxel centre (zero
-            // at the voxel's half diagonal), which cuts that error where rays are dense and
-            // leaves voxels grazed by one ray at its edge with little weight.
-            const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
-            const float kernel = 1.0f - lateral_sq * (1.0f / 0.75f);
-            if (kernel > 0) {
-              const float w = kernel * dropOff(ray.w, sdf_m, options.weights.drop_off, drop_start_m, trunc_m);
-              writer.update(static_cast<std::uint32_t>(offset), sdf_m, w);
+  const float inv_kernel_sq =
+      static_cast<float>(1.0 / (options.lateral_kernel_voxels * options.lateral_kernel_voxels));
+  tbb::parallel_for(
+      tbb::blocked_range<std::size_t>(0, table.size(), 4),
+      [&](const tbb::blocked_range<std::size_t>& range) {
+        std::vector<MomentSample> moment_batch;
+        for (std::size_t s = range.begin(); s != range.end(); ++s) {
+          DistanceLeaf* leaf = slots.leaf[s];
+          if (!leaf) continue;
+          LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
+                            cfg.max_weight, background);
+          const openvdb::Coord origin = leaf->origin();
+          const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+          const Eigen::Vector3f lo = lo_i.cast<float>();
+          moment_batch.clear();
+          for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
+            const std::uint32_t k = items[e];
+            const PointRay& ray = rays[k];
+            const Eigen::Vector3f& u = ray.u;
+            const float r = ray.r;
+            float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
+            float t1 = r + trunc_v;
+            // Clip to the leaf box (slabs, with the ray's precomputed reciprocals).
+            bool hit = true;
+            for (int a = 0; a < 3; ++a) {
+              if (u[a] == 0) {
+                hit &= o_g[a] >= lo[a] && o_g[a] < lo[a] + leaf_size;
+                continue;
+              }
+              float ta = (lo[a] - o_g[a]) * ray.inv_u[a];
+              float tb = (lo[a] + leaf_size - o_g[a]) * ray.inv_u[a];
+              if (ta > tb) std::swap(ta, tb);
+              t0 = std::max(t0, ta);
+              t1 = std::min(t1, tb);
+            }
+            if (!hit || t0 > t1) continue;
+            // Voxel walk inside the leaf with the voxel centre's offset from the origin (rel),
+            // its projection on the ray (t_c) and the leaf offset kept incrementally.
+            const Eigen::Vector3f start = o_g + u * t0;
+            int l[3], step[3];
+            float t_max[3], t_delta[3];
+            Eigen::Vector3f rel;
+            for (int a = 0; a < 3; ++a) {
+              l[a] = std::clamp(static_cast<int>(start[a] - lo[a] + 1.0f) - 1, 0, kLeafDim - 1);
+              rel[a] = static_cast<float>(lo_i[a] + l[a]) + 0.5f - o_g[a];
+              if (u[a] > 0) {
+                step[a] = 1;
+                t_max[a] = (rel[a] + 0.5f) * ray.inv_u[a];
+                t_delta[a] = ray.inv_u[a];
+              } else if (u[a] < 0) {
+                step[a] = -1;
+                t_max[a] = (rel[a] - 0.5f) * ray.inv_u[a];
+                t_delta[a] = -ray.inv_u[a];
+              } else {
+                step[a] = 0;
+                t_max[a] = kInf;
+                t_delta[a] = kInf;
+              }
+            }
+            constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
+            int offset = l[0] * kStride[0] + l[1] * kStride[1] + l[2];
+            float t_c = rel.dot(u);
+            for (int guard = 0; guard < 3 * kLeafDim; ++guard) {
+              float sdf_m = (r - t_c) * vs_f;
+              if (sdf_m >= -trunc_m && (sdf_m <= trunc_m || carve)) {
+                sdf_m = std::min(sdf_m, trunc_m);
+                // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel
+                // on the ray; off the ray it errs by (lateral offset . normal) / cos(incidence).
+                // Rays are weighted down with their squared distance from the voxel centre (zero
+                // at the voxel's half diagonal), which cuts that error where rays are dense and
+                // leaves voxels only grazed by rays (at a scan's edge) unobserved.
+                const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
+                const float kernel = 1.0f - lateral_sq * inv_kernel_sq;
+                if (kernel > 0) {
+                  const float w = kernel * dropOff(ray.w, sdf_m, options.weights.drop_off,
+                                                   drop_start_m, trunc_m);
+                  writer.update(static_cast<std::uint32_t>(offset), sdf_m, w);
+                }
+              }
+              int a = t_max[0] < t_max[1] ? 0 : 1;
+              if (t_max[2] < t_max[a]) a = 2;
+              if (t_max[a] > t1) break;
+              l[a] += step[a];
+              if (l[a] < 0 || l[a] >= kLeafDim) break;
+              offset += step[a] * kStride[a];
+              rel[a] += static_cast<float>(step[a]);
+              t_c += static_cast<float>(step[a]) * u[a];
+              t_max[a] += t_delta[a];
+            }
+            if (moments) {
+              const Eigen::Vector3f p_g = o_g + u * r;
+              const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+              const Eigen::Vector3i lv = vox - lo_i;
+              if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
+                const Eigen::Vector3f d_m =
+                    (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
+                moment_batch.push_back(
+                    {static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
+              }
             }
           }
-          int a = t_max[0] < t_max[1] ? 0 : 1;
-          if (t_max[2] < t_max[a]) a = 2;
-          if (t_max[a] > t1) break;
-          l[a] += step[a];
-          if (l[a] < 0 || l[a] >= kLeafDim) break;
-          offset += step[a] * kStride[a];
-          rel[a] += static_cast<float>(step[a]);
-          t_c += static_cast<float>(step[a]) * u[a];
-          t_max[a] += t_delta[a];
+          writer.addMoments(moment_batch);
+          slots.changed[s] = writer.changed() ? 1 : 0;
         }
-        if (moments) {
-          const Eigen::Vector3f p_g = o_g + u * r;
-          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
-          const Eigen::Vector3i lv = vox - lo_i;
-          if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
-            const Eigen::Vector3f d_m = (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
-            moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
-          }
-        }
-      }
-      writer.addMoments(moment_batch);
-      slots.changed[s] = writer.changed() ? 1 : 0;
-    }
-  });
+      });
 
   return finishLeaves(impl, slots);
 }
@@ -596,7 +621,8 @@ struct ColumnProjector {
     return D[static_cast<std::ptrdiff_t>(vi) * W + ui];
   }
 
-  unsigned projectScalar(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf, float* depth) const {
+  unsigned projectScalar(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf,
+                         float* depth) const {
     unsigned mask = 0;
     Eigen::Vector3f p = p0;
     for (int z = 0; z < kLeafDim; ++z, p += dz) {
@@ -604,7 +630,8 @@ struct ColumnProjector {
       const float inv_z = 1.0f / p.z();
       const float uf = fx * p.x() * inv_z + cx;
       const float vf = fy * p.y() * inv_z + cy;
-      if (!(uf > -0.5f && vf > -0.5f && uf < static_cast<float>(W) - 0.5f && vf < static_cast<float>(H) - 0.5f))
+      if (!(uf > -0.5f && vf > -0.5f && uf < static_cast<float>(W) - 0.5f &&
+            vf < static_cast<float>(H) - 0.5f))
         continue;
       const float d = lookup(uf, vf);
       if (d == 0) continue;
@@ -618,7 +645,8 @@ struct ColumnProjector {
   }
 
 #if defined(__AVX2__)
-  unsigned project(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf, float* depth) const {
+  unsigned project(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf,
+                   float* depth) const {
     const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
     const __m256 px = _mm256_fmadd_ps(lane, _mm256_set1_ps(dz.x()), _mm256_set1_ps(p0.x()));
     const __m256 py = _mm256_fmadd_ps(lane, _mm256_set1_ps(dz.y()), _mm256_set1_ps(p0.y()));
@@ -626,13 +654,17 @@ struct ColumnProjector {
     __m256 ok = _mm256_cmp_ps(pz, _mm256_set1_ps(zmin), _CMP_GE_OQ);
     if (_mm256_movemask_ps(ok) == 0) return 0;
     const __m256 inv_z = _mm256_div_ps(_mm256_set1_ps(1.0f), pz);
-    const __m256 uf = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(fx), px), inv_z, _mm256_set1_ps(cx));
-    const __m256 vf = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(fy), py), inv_z, _mm256_set1_ps(cy));
+    const __m256 uf =
+        _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(fx), px), inv_z, _mm256_set1_ps(cx));
+    const __m256 vf =
+        _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(fy), py), inv_z, _mm256_set1_ps(cy));
     const __m256 half = _mm256_set1_ps(0.5f);
     ok = _mm256_and_ps(ok, _mm256_cmp_ps(uf, _mm256_set1_ps(-0.5f), _CMP_GT_OQ));
     ok = _mm256_and_ps(ok, _mm256_cmp_ps(vf, _mm256_set1_ps(-0.5f), _CMP_GT_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(uf, _mm256_set1_ps(static_cast<float>(W) - 0.5f), _CMP_LT_OQ));
-    ok = _mm256_and_ps(ok, _mm256_cmp_ps(vf, _mm256_set1_ps(static_cast<float>(H) - 0.5f), _CMP_LT_OQ));
+    ok = _mm256_and_ps(ok,
+                       _mm256_cmp_ps(uf, _mm256_set1_ps(static_cast<float>(W) - 0.5f), _CMP_LT_OQ));
+    ok = _mm256_and_ps(ok,
+                       _mm256_cmp_ps(vf, _mm256_set1_ps(static_cast<float>(H) - 0.5f), _CMP_LT_OQ));
     if (_mm256_movemask_ps(ok) == 0) return 0;
     const __m256i Wv = _mm256_set1_epi32(W);
     __m256 d = _mm256_setzero_ps();
@@ -656,7 +688,8 @@ struct ColumnProjector {
         const __m256 hi = _mm256_max_ps(_mm256_max_ps(d00, d10), _mm256_max_ps(d01, d11));
         use_bilinear = _mm256_and_ps(inner_ok, _mm256_cmp_ps(lo, zero, _CMP_GT_OQ));
         use_bilinear = _mm256_and_ps(
-            use_bilinear, _mm256_cmp_ps(_mm256_sub_ps(hi, lo), _mm256_set1_ps(step_max), _CMP_LE_OQ));
+            use_bilinear,
+            _mm256_cmp_ps(_mm256_sub_ps(hi, lo), _mm256_set1_ps(step_max), _CMP_LE_OQ));
         const __m256 a = _mm256_sub_ps(uf, u0f), c = _mm256_sub_ps(vf, v0f);
         const __m256 top = _mm256_fmadd_ps(a, _mm256_sub_ps(d10, d00), d00);
         const __m256 bottom = _mm256_fmadd_ps(a, _mm256_sub_ps(d11, d01), d01);
@@ -684,14 +717,14 @@ struct ColumnProjector {
     return mask;
   }
 #else
-  unsigned project(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf, float* depth) const {
+  unsigned project(const Eigen::Vector3f& p0, const Eigen::Vector3f& dz, float* sdf,
+                   float* depth) const {
     return projectScalar(p0, dz, sdf, depth);
   }
 #endif
 };
 
 }  // namespace
-
 
 StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView& depth,
                                        const PinholeIntrinsics& K, const Eigen::Isometry3d& T_W_C,
@@ -702,22 +735,26 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
     return Status::invalidArgument("depth", "set exactly one of depth_m and depth_raw");
   if (depth.depth_raw && (!(depth.raw_per_m > 0) || !std::isfinite(depth.raw_per_m)))
     return Status::invalidArgument("depth.raw_per_m", "must be positive");
-  if (K.width_px <= 0 || K.height_px <= 0) return Status::invalidArgument("intrinsics.width_px", "image size must be positive");
+  if (K.width_px <= 0 || K.height_px <= 0)
+    return Status::invalidArgument("intrinsics.width_px", "image size must be positive");
   if (depth.width_px != K.width_px || depth.height_px != K.height_px)
-    return Status::invalidArgument("depth.width_px", "depth image size differs from the intrinsics' size");
+    return Status::invalidArgument("depth.width_px",
+                                   "depth image size differs from the intrinsics' size");
   for (double v : {K.fx_px, K.fy_px})
-    if (!(v > 0) || !std::isfinite(v)) return Status::invalidArgument("intrinsics.fx_px", "focal lengths must be positive");
+    if (!(v > 0) || !std::isfinite(v))
+      return Status::invalidArgument("intrinsics.fx_px", "focal lengths must be positive");
   if (!std::isfinite(K.cx_px) || !std::isfinite(K.cy_px))
     return Status::invalidArgument("intrinsics.cx_px", "principal point must be finite");
-  if (!(options.min_depth_m >= 0) || !(options.max_depth_m > options.min_depth_m) || !std::isfinite(options.max_depth_m))
+  if (!(options.min_depth_m >= 0) || !(options.max_depth_m > options.min_depth_m) ||
+      !std::isfinite(options.max_depth_m))
     return Status::invalidArgument("max_depth_m", "need 0 <= min_depth_m < max_depth_m, finite");
 
   TsdfVolume::Impl& impl = volume.impl();
   const auto& cfg = volume.config();
   const double vs = cfg.voxel_size_m;
   const float trunc_m = static_cast<float>(cfg.truncation_m);
-  const float drop_start_m =
-      static_cast<float>(options.weights.drop_off_start_m >= 0 ? options.weights.drop_off_start_m : vs);
+  const float drop_start_m = static_cast<float>(
+      options.weights.drop_off_start_m >= 0 ? options.weights.drop_off_start_m : vs);
   const int W = K.width_px, H = K.height_px;
   const float fx = static_cast<float>(K.fx_px), fy = static_cast<float>(K.fy_px);
   const float cx = static_cast<float>(K.cx_px), cy = static_cast<float>(K.cy_px);
@@ -732,7 +769,8 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   {
     const float inv_scale = depth.depth_raw ? static_cast<float>(1.0 / depth.raw_per_m) : 1.0f;
     for (std::size_t i = 0; i < depth_buf.size(); ++i) {
-      float d = depth.depth_raw ? static_cast<float>(depth.depth_raw[i]) * inv_scale : depth.depth_m[i];
+      float d =
+          depth.depth_raw ? static_cast<float>(depth.depth_raw[i]) * inv_scale : depth.depth_m[i];
       if (!(d >= zmin && d <= zmax)) d = 0;  // also rejects NaN
       depth_buf[i] = d;
       observed_max = std::max(observed_max, d);
@@ -744,10 +782,11 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   // Phase 1: candidate leaves. Pixels are sampled with a stride such that a leaf at the
   // farthest observed depth still spans at least two samples.
   const double leaf_m = vs * kLeafDim;
-  const int stride =
-      std::clamp(static_cast<int>(std::min(K.fx_px, K.fy_px) * leaf_m / (2.0 * observed_max)), 1, 8);
+  const int stride = std::clamp(
+      static_cast<int>(std::min(K.fx_px, K.fy_px) * leaf_m / (2.0 * observed_max)), 1, 8);
   const Eigen::Matrix3f R_g = (T_W_C.linear() / vs).cast<float>();  // camera metres -> grid
-  const Eigen::Vector3f o_g = (T_W_C.translation() / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
+  const Eigen::Vector3f o_g =
+      (T_W_C.translation() / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
   const int moment_stride = 2;  // surface points for moments: every second pixel and row
   const bool moments = cfg.track_moments;
   const int rows_per_chunk = std::max(stride, 8 / stride * stride);
@@ -761,9 +800,11 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
       const bool moment_row = moments && (v % moment_stride) == 0;
       if (!sample_row && !moment_row) continue;
       for (int u = 0; u < W; ++u) {
-        const float d = D[static_cast<std::size_t>(v) * static_cast<std::size_t>(W) + static_cast<std::size_t>(u)];
+        const float d = D[static_cast<std::size_t>(v) * static_cast<std::size_t>(W) +
+                          static_cast<std::size_t>(u)];
         if (d == 0) continue;
-        const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx, (static_cast<float>(v) - cy) / fy, 1.0f);
+        const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx,
+                                    (static_cast<float>(v) - cy) / fy, 1.0f);
         const Eigen::Vector3f dir_g = R_g * ray_C;  // grid units per metre of depth
         if (sample_row && (u % stride) == 0) {
           const float z0 = std::max(zmin, d - trunc_m), z1 = d + trunc_m;
@@ -814,51 +855,62 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   projector.bilinear = options.bilinear;
   projector.carve = carve;
 
-  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, table.size(), 2), [&](const tbb::blocked_range<std::size_t>& range) {
-    std::vector<MomentSample> moment_batch;
-    for (std::size_t s = range.begin(); s != range.end(); ++s) {
-      DistanceLeaf* leaf = slots.leaf[s];
-      if (!leaf) continue;
-      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate, cfg.max_weight, background);
-      const openvdb::Coord origin = leaf->origin();
-      const Eigen::Vector3f base =
-          M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()), static_cast<float>(origin.z())) + t_C;
-      std::array<float, kLeafDim> sdf, depth_m;
-      for (int x = 0; x < kLeafDim; ++x) {
-        for (int y = 0; y < kLeafDim; ++y) {
-          const Eigen::Vector3f p0 = base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
-          unsigned in_band = projector.project(p0, M.col(2), sdf.data(), depth_m.data());
-          while (in_band) {
-            const int z = std::countr_zero(in_band);
-            in_band &= in_band - 1;
-            const float w = dropOff(modelWeight(options.weights, depth_m[static_cast<std::size_t>(z)]),
-                                    sdf[static_cast<std::size_t>(z)], options.weights.drop_off, drop_start_m, trunc_m);
-            if (w > 0) writer.update(leafOffset(x, y, z), sdf[static_cast<std::size_t>(z)], w);
+  tbb::parallel_for(
+      tbb::blocked_range<std::size_t>(0, table.size(), 2),
+      [&](const tbb::blocked_range<std::size_t>& range) {
+        std::vector<MomentSample> moment_batch;
+        for (std::size_t s = range.begin(); s != range.end(); ++s) {
+          DistanceLeaf* leaf = slots.leaf[s];
+          if (!leaf) continue;
+          LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
+                            cfg.max_weight, background);
+          const openvdb::Coord origin = leaf->origin();
+          const Eigen::Vector3f base =
+              M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()),
+                                  static_cast<float>(origin.z())) +
+              t_C;
+          std::array<float, kLeafDim> sdf, depth_m;
+          for (int x = 0; x < kLeafDim; ++x) {
+            for (int y = 0; y < kLeafDim; ++y) {
+              const Eigen::Vector3f p0 =
+                  base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
+              unsigned in_band = projector.project(p0, M.col(2), sdf.data(), depth_m.data());
+              while (in_band) {
+                const int z = std::countr_zero(in_band);
+                in_band &= in_band - 1;
+                const float w =
+                    dropOff(modelWeight(options.weights, depth_m[static_cast<std::size_t>(z)]),
+                            sdf[static_cast<std::size_t>(z)], options.weights.drop_off,
+                            drop_start_m, trunc_m);
+                if (w > 0) writer.update(leafOffset(x, y, z), sdf[static_cast<std::size_t>(z)], w);
+              }
+            }
           }
+          if (moments) {
+            const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+            moment_batch.clear();
+            for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
+              const std::uint32_t pix = items[e];
+              const int u = static_cast<int>(pix % static_cast<std::uint32_t>(W));
+              const int v = static_cast<int>(pix / static_cast<std::uint32_t>(W));
+              const float d = D[pix];
+              const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx,
+                                          (static_cast<float>(v) - cy) / fy, 1.0f);
+              const Eigen::Vector3f p_g = o_g + R_g * ray_C * d;
+              const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+              const Eigen::Vector3i l = vox - lo_i;
+              if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) continue;
+              const Eigen::Vector3f d_m =
+                  (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) *
+                  static_cast<float>(vs);
+              moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(l.x(), l.y(), l.z())),
+                                      d_m, modelWeight(options.weights, d)});
+            }
+            writer.addMoments(moment_batch);
+          }
+          slots.changed[s] = writer.changed() ? 1 : 0;
         }
-      }
-      if (moments) {
-        const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
-        moment_batch.clear();
-        for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
-          const std::uint32_t pix = items[e];
-          const int u = static_cast<int>(pix % static_cast<std::uint32_t>(W));
-          const int v = static_cast<int>(pix / static_cast<std::uint32_t>(W));
-          const float d = D[pix];
-          const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx, (static_cast<float>(v) - cy) / fy, 1.0f);
-          const Eigen::Vector3f p_g = o_g + R_g * ray_C * d;
-          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
-          const Eigen::Vector3i l = vox - lo_i;
-          if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) continue;
-          const Eigen::Vector3f d_m = (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * static_cast<float>(vs);
-          moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(l.x(), l.y(), l.z())), d_m,
-                                  modelWeight(options.weights, d)});
-        }
-        writer.addMoments(moment_batch);
-      }
-      slots.changed[s] = writer.changed() ? 1 : 0;
-    }
-  });
+      });
 
   return finishLeaves(impl, slots);
 }

@@ -14,18 +14,22 @@ namespace {
 constexpr char kMagic[8] = {'A', 'D', 'I', 'T', 'K', 'F', '0', '1'};
 
 Status validatePoseField(const Eigen::Isometry3d& T, const char* field) {
-  if (!T.matrix().allFinite()) return Status::invalidArgument(field, "contains NaN or infinite values");
+  if (!T.matrix().allFinite())
+    return Status::invalidArgument(field, "contains NaN or infinite values");
   const Eigen::Matrix3d R = T.linear();
-  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 || R.determinant() < 0)
+  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 ||
+      R.determinant() < 0)
     return Status::invalidArgument(field, "rotation part is not orthonormal with determinant +1");
   return Status::ok();
 }
 
 Status validateCovariance(const Matrix6d& C) {
-  if (!C.allFinite()) return Status::invalidArgument("covariance", "contains NaN or infinite values");
+  if (!C.allFinite())
+    return Status::invalidArgument("covariance", "contains NaN or infinite values");
   if ((C - C.transpose()).cwiseAbs().maxCoeff() > 1e-9 * std::max(1.0, C.cwiseAbs().maxCoeff()))
     return Status::invalidArgument("covariance", "must be symmetric");
-  if ((C.diagonal().array() < 0).any()) return Status::invalidArgument("covariance", "diagonal must be non-negative");
+  if ((C.diagonal().array() < 0).any())
+    return Status::invalidArgument("covariance", "diagonal must be non-negative");
   return Status::ok();
 }
 
@@ -106,11 +110,13 @@ Status KeyframeStore::add(Keyframe keyframe) {
   std::lock_guard lock(mutex_);
   const ViewId id = keyframe.id;
   if (!frames_.emplace(id, std::move(keyframe)).second)
-    return {StatusCode::kAlreadyExists, "view " + std::to_string(id) + " is already in the keyframe store", "id"};
+    return {StatusCode::kAlreadyExists,
+            "view " + std::to_string(id) + " is already in the keyframe store", "id"};
   return Status::ok();
 }
 
-Status KeyframeStore::updatePose(ViewId id, const Eigen::Isometry3d& T_W_S, const Matrix6d& covariance) {
+Status KeyframeStore::updatePose(ViewId id, const Eigen::Isometry3d& T_W_S,
+                                 const Matrix6d& covariance) {
   if (Status s = validatePoseField(T_W_S, "T_W_S"); !s) return s;
   if (Status s = validateCovariance(covariance); !s) return s;
   std::lock_guard lock(mutex_);
@@ -171,7 +177,9 @@ StatusOr<KeyframeStore> KeyframeStore::read(const std::string& path) {
   std::stringstream ss;
   ss << in.rdbuf();
   const std::string bytes = ss.str();
-  auto corrupt = [&](const std::string& what) { return Status(StatusCode::kDataLoss, "keyframe file " + what, path); };
+  auto corrupt = [&](const std::string& what) {
+    return Status(StatusCode::kDataLoss, "keyframe file " + what, path);
+  };
   if (bytes.size() < sizeof(kMagic) + 16 || std::memcmp(bytes.data(), kMagic, sizeof(kMagic)) != 0)
     return corrupt("has no adit keyframe header");
   std::uint64_t stored_sum = 0;
@@ -195,14 +203,18 @@ StatusOr<KeyframeStore> KeyframeStore::read(const std::string& path) {
     ok = ok && r.get(kf.stamp_ns) && r.get(n) && r.getBytes(static_cast<std::size_t>(n), payload);
     if (!ok) return corrupt("is truncated");
     kf.T_W_S.matrix() = m;
-    if (n) kf.payload = std::make_shared<const std::vector<std::uint8_t>>(payload.begin(), payload.end());
-    if (Status s = store.add(std::move(kf)); !s) return corrupt("holds an invalid keyframe: " + s.toString());
+    if (n)
+      kf.payload =
+          std::make_shared<const std::vector<std::uint8_t>>(payload.begin(), payload.end());
+    if (Status s = store.add(std::move(kf)); !s)
+      return corrupt("holds an invalid keyframe: " + s.toString());
   }
   if (!r.done()) return corrupt("has trailing bytes");
   return store;
 }
 
-double poseDistance(const Eigen::Isometry3d& a, const Eigen::Isometry3d& b, double rotation_weight_m_per_rad) {
+double poseDistance(const Eigen::Isometry3d& a, const Eigen::Isometry3d& b,
+                    double rotation_weight_m_per_rad) {
   const double dt = (a.translation() - b.translation()).norm();
   const Eigen::AngleAxisd rel(a.linear().transpose() * b.linear());
   return dt + rotation_weight_m_per_rad * std::abs(rel.angle());

@@ -34,7 +34,9 @@ typename GridT::Ptr findGrid(const openvdb::GridPtrVecPtr& grids, const std::str
 }
 
 // Palette slot s of the leaf at `origin` is stored inside that leaf, at (0, s / 8, s % 8).
-openvdb::Coord paletteCoord(const openvdb::Coord& origin, int s) { return origin.offsetBy(0, s / 8, s % 8); }
+openvdb::Coord paletteCoord(const openvdb::Coord& origin, int s) {
+  return origin.offsetBy(0, s / 8, s % 8);
+}
 
 }  // namespace
 
@@ -44,8 +46,8 @@ std::string keyframesPathFor(const std::string& vdb_path) {
   return p.string();
 }
 
-Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes, const std::string& vdb_path,
-                     const SnapshotMetadata& metadata) {
+Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes,
+                     const std::string& vdb_path, const SnapshotMetadata& metadata) {
   const auto& impl = volume.impl();
   const auto xform = impl.distance->transformPtr();
   // The distance grid is written as it is; the side data becomes grids of the same topology.
@@ -76,7 +78,8 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes, c
       const openvdb::Coord o = leaf->origin();
       for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
         if (side.palette[static_cast<std::size_t>(s)] != kNoView)
-          pa.setValue(paletteCoord(o, s), static_cast<std::int64_t>(side.palette[static_cast<std::size_t>(s)]));
+          pa.setValue(paletteCoord(o, s),
+                      static_cast<std::int64_t>(side.palette[static_cast<std::size_t>(s)]));
       for (const VoxelMoments& m : side.moments) {
         const openvdb::Coord c = DistanceLeaf::offsetToLocalCoord(m.offset) + o;
         mwa.setValue(c, m.weight);
@@ -86,7 +89,8 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes, c
       }
     }
   }
-  openvdb::GridPtrVec grids = {distance, weight, view_mask, palette, m_weight, m_sum, m_sq_a, m_sq_b};
+  openvdb::GridPtrVec grids = {distance, weight, view_mask, palette,
+                               m_weight, m_sum,  m_sq_a,    m_sq_b};
   for (auto& g : grids) g->setSaveFloatAsHalf(false);
 
   openvdb::MetaMap meta;
@@ -112,7 +116,8 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes, c
 }
 
 StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
-  if (!std::filesystem::exists(vdb_path)) return Status(StatusCode::kNotFound, "no such snapshot file", vdb_path);
+  if (!std::filesystem::exists(vdb_path))
+    return Status(StatusCode::kNotFound, "no such snapshot file", vdb_path);
   TsdfVolume probe_init(VolumeConfig{});  // makes sure OpenVDB's grid types are registered
   (void)probe_init;
   openvdb::GridPtrVecPtr grids;
@@ -124,7 +129,8 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
     meta = file.getMetadata();
     file.close();
   } catch (const std::exception& e) {
-    return Status(StatusCode::kDataLoss, std::string("cannot read .vdb file: ") + e.what(), vdb_path);
+    return Status(StatusCode::kDataLoss, std::string("cannot read .vdb file: ") + e.what(),
+                  vdb_path);
   }
   auto bad = [&](const std::string& what, const std::string& field) {
     return Status(StatusCode::kInvalidArgument, "not an adit map snapshot: " + what, field);
@@ -153,10 +159,15 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
   auto m_sum = findGrid<Vec3SGrid>(grids, "moment_sum");
   auto m_sq_a = findGrid<Vec3SGrid>(grids, "moment_sq_a");
   auto m_sq_b = findGrid<Vec3SGrid>(grids, "moment_sq_b");
-  for (const auto& [grid, name] : std::initializer_list<std::pair<bool, const char*>>{
-           {bool(distance), "distance"}, {bool(weight), "weight"}, {bool(view_mask), "view_mask"},
-           {bool(palette), "view_palette"}, {bool(m_weight), "moment_weight"}, {bool(m_sum), "moment_sum"},
-           {bool(m_sq_a), "moment_sq_a"}, {bool(m_sq_b), "moment_sq_b"}})
+  for (const auto& [grid, name] :
+       std::initializer_list<std::pair<bool, const char*>>{{bool(distance), "distance"},
+                                                           {bool(weight), "weight"},
+                                                           {bool(view_mask), "view_mask"},
+                                                           {bool(palette), "view_palette"},
+                                                           {bool(m_weight), "moment_weight"},
+                                                           {bool(m_sum), "moment_sum"},
+                                                           {bool(m_sq_a), "moment_sq_a"},
+                                                           {bool(m_sq_b), "moment_sq_b"}})
     if (!grid) return bad(std::string("grid '") + name + "' missing or of the wrong type", name);
 
   Snapshot snap;
@@ -180,7 +191,8 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
       side.view_mask[it.pos()] = static_cast<std::uint16_t>(ma.getValue(c));
     }
     for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
-      side.palette[static_cast<std::size_t>(s)] = static_cast<ViewId>(pa.getValue(paletteCoord(o, s)));
+      side.palette[static_cast<std::size_t>(s)] =
+          static_cast<ViewId>(pa.getValue(paletteCoord(o, s)));
     if (const auto* mleaf = m_weight->tree().probeConstLeaf(o)) {
       for (auto it = mleaf->cbeginValueOn(); it; ++it) {
         const openvdb::Coord c = it.getCoord();

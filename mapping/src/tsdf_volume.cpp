@@ -26,11 +26,15 @@ bool finitePositive(double v) { return std::isfinite(v) && v > 0; }
 }  // namespace
 
 Status VolumeConfig::validate() const {
-  if (!finitePositive(voxel_size_m)) return Status::invalidArgument("voxel_size_m", "must be a positive finite number");
-  if (voxel_size_m < 1e-5) return Status::invalidArgument("voxel_size_m", "must be at least 0.01 mm");
-  if (!finitePositive(truncation_m)) return Status::invalidArgument("truncation_m", "must be a positive finite number");
+  if (!finitePositive(voxel_size_m))
+    return Status::invalidArgument("voxel_size_m", "must be a positive finite number");
+  if (voxel_size_m < 1e-5)
+    return Status::invalidArgument("voxel_size_m", "must be at least 0.01 mm");
+  if (!finitePositive(truncation_m))
+    return Status::invalidArgument("truncation_m", "must be a positive finite number");
   if (truncation_m < voxel_size_m)
-    return Status::invalidArgument("truncation_m", "must be at least voxel_size_m (the band must contain a voxel)");
+    return Status::invalidArgument("truncation_m",
+                                   "must be at least voxel_size_m (the band must contain a voxel)");
   if (truncation_m > 64 * voxel_size_m)
     return Status::invalidArgument("truncation_m", "must be at most 64 voxels");
   if (!(max_weight > 0) || std::isnan(max_weight))
@@ -63,7 +67,8 @@ void TsdfVolume::Impl::removeLeaf(const openvdb::Coord& origin) {
 
 std::uint16_t paletteFindBit(const LeafSide& side, ViewId view) {
   for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
-    if (side.palette[static_cast<std::size_t>(s)] == view) return static_cast<std::uint16_t>(1u << s);
+    if (side.palette[static_cast<std::size_t>(s)] == view)
+      return static_cast<std::uint16_t>(1u << s);
   return 0;
 }
 
@@ -79,11 +84,13 @@ std::uint16_t paletteSlotBit(LeafSide& side, ViewId view) {
   // Full: evict the least referenced slot (ties: the oldest view id). See volume_impl.hpp.
   std::array<int, TsdfVolume::kViewSlots> refs{};
   for (const std::uint16_t mask : side.view_mask)
-    for (int s = 0; s < TsdfVolume::kViewSlots; ++s) refs[static_cast<std::size_t>(s)] += (mask >> s) & 1;
+    for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
+      refs[static_cast<std::size_t>(s)] += (mask >> s) & 1;
   int victim = 0;
   for (int s = 1; s < TsdfVolume::kViewSlots; ++s) {
     const auto si = static_cast<std::size_t>(s), vi = static_cast<std::size_t>(victim);
-    if (refs[si] < refs[vi] || (refs[si] == refs[vi] && side.palette[si] < side.palette[vi])) victim = s;
+    if (refs[si] < refs[vi] || (refs[si] == refs[vi] && side.palette[si] < side.palette[vi]))
+      victim = s;
   }
   const auto bit = static_cast<std::uint16_t>(1u << victim);
   for (std::uint16_t& mask : side.view_mask) mask = static_cast<std::uint16_t>(mask & ~bit);
@@ -96,16 +103,19 @@ StatusOr<std::unique_ptr<TsdfVolume>> TsdfVolume::create(const VolumeConfig& con
   return std::make_unique<TsdfVolume>(config);
 }
 
-TsdfVolume::TsdfVolume(const VolumeConfig& config) : config_(config), impl_(std::make_unique<Impl>()) {
+TsdfVolume::TsdfVolume(const VolumeConfig& config)
+    : config_(config), impl_(std::make_unique<Impl>()) {
   if (Status s = config.validate(); !s) throw std::invalid_argument(s.toString());
   initOpenVdbOnce();
   impl_->distance = DistanceGrid::create(static_cast<float>(config.truncation_m));
-  impl_->distance->setTransform(openvdb::math::Transform::createLinearTransform(config.voxel_size_m));
+  impl_->distance->setTransform(
+      openvdb::math::Transform::createLinearTransform(config.voxel_size_m));
   impl_->distance->setGridClass(openvdb::GRID_LEVEL_SET);
   impl_->distance->setName("distance");
 }
 
-TsdfVolume::TsdfVolume(const TsdfVolume& other) : config_(other.config_), impl_(std::make_unique<Impl>()) {
+TsdfVolume::TsdfVolume(const TsdfVolume& other)
+    : config_(other.config_), impl_(std::make_unique<Impl>()) {
   impl_->distance = other.impl_->distance->deepCopy();  // leaves keep their transient index
   impl_->sides = other.impl_->sides;
   impl_->free_sides = other.impl_->free_sides;
@@ -136,7 +146,8 @@ std::optional<VoxelState> TsdfVolume::voxel(const VoxelIndex& ijk) const {
   return VoxelState{leaf->getValue(offset), impl_->side(*leaf).weight[offset]};
 }
 
-std::optional<double> TsdfVolume::sampleDistance(const Eigen::Vector3d& p_W, float min_weight) const {
+std::optional<double> TsdfVolume::sampleDistance(const Eigen::Vector3d& p_W,
+                                                 float min_weight) const {
   const Eigen::Vector3d q = p_W / config_.voxel_size_m;
   const Eigen::Vector3d f = q.array().floor();
   const Eigen::Vector3i base = f.cast<int>();
@@ -175,16 +186,17 @@ std::optional<VoxelPlane> TsdfVolume::planeAt(const VoxelIndex& ijk) const {
   if (!leaf) return std::nullopt;
   const auto offset = static_cast<std::uint16_t>(DistanceLeaf::coordToOffset(c));
   const auto& moments = impl_->side(*leaf).moments;
-  const auto it = std::lower_bound(moments.begin(), moments.end(), offset,
-                                   [](const VoxelMoments& m, std::uint16_t o) { return m.offset < o; });
+  const auto it =
+      std::lower_bound(moments.begin(), moments.end(), offset,
+                       [](const VoxelMoments& m, std::uint16_t o) { return m.offset < o; });
   if (it == moments.end() || it->offset != offset || it->weight <= 0) return std::nullopt;
   // Plane from the weighted scatter matrix of the points (002 Sect. III: the voxel's points
   // give a plane whose smallest-eigenvalue direction is the normal).
   const double w = it->weight;
   const Eigen::Vector3d mean(it->sum[0] / w, it->sum[1] / w, it->sum[2] / w);
   Eigen::Matrix3d scatter;
-  scatter << it->sum_sq[0], it->sum_sq[1], it->sum_sq[2], it->sum_sq[1], it->sum_sq[3], it->sum_sq[4],
-      it->sum_sq[2], it->sum_sq[4], it->sum_sq[5];
+  scatter << it->sum_sq[0], it->sum_sq[1], it->sum_sq[2], it->sum_sq[1], it->sum_sq[3],
+      it->sum_sq[4], it->sum_sq[2], it->sum_sq[4], it->sum_sq[5];
   const Eigen::Matrix3d cov = scatter / w - mean * mean.transpose();
   Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
   const Eigen::Vector3d ev = eig.eigenvalues().cwiseMax(0.0);  // ascending
@@ -207,7 +219,8 @@ std::size_t TsdfVolume::blockCount() const { return impl_->distance->tree().leaf
 std::vector<BlockIndex> TsdfVolume::blocks() const {
   std::vector<BlockIndex> out;
   out.reserve(blockCount());
-  for (auto it = impl_->distance->tree().cbeginLeaf(); it; ++it) out.push_back(toBlockIndex(it->origin()));
+  for (auto it = impl_->distance->tree().cbeginLeaf(); it; ++it)
+    out.push_back(toBlockIndex(it->origin()));
   std::sort(out.begin(), out.end());
   return out;
 }
@@ -219,7 +232,8 @@ MemoryUsage TsdfVolume::memoryUsage() const {
   m.weight_bytes = leaves * sizeof(LeafSide::weight);
   m.view_bank_bytes = leaves * (sizeof(LeafSide::view_mask) + sizeof(LeafSide::palette));
   for (auto it = impl_->distance->tree().cbeginLeaf(); it; ++it)
-    m.moment_bytes += impl_->side(*it).moments.capacity() * sizeof(VoxelMoments) + sizeof(std::vector<VoxelMoments>);
+    m.moment_bytes += impl_->side(*it).moments.capacity() * sizeof(VoxelMoments) +
+                      sizeof(std::vector<VoxelMoments>);
   return m;
 }
 

@@ -9,7 +9,8 @@
 namespace adit::mapping {
 
 Status VisibleViewsQuery::validate() const {
-  if (!T_W_C.matrix().allFinite()) return Status::invalidArgument("T_W_C", "contains NaN or infinite values");
+  if (!T_W_C.matrix().allFinite())
+    return Status::invalidArgument("T_W_C", "contains NaN or infinite values");
   const Eigen::Matrix3d R = T_W_C.linear();
   if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5)
     return Status::invalidArgument("T_W_C", "rotation part is not orthonormal");
@@ -20,12 +21,14 @@ Status VisibleViewsQuery::validate() const {
     return Status::invalidArgument("intrinsics.fx_px", "focal lengths must be positive");
   if (!(min_range_m >= 0) || !(max_range_m > min_range_m) || !std::isfinite(max_range_m))
     return Status::invalidArgument("max_range_m", "need 0 <= min_range_m < max_range_m, finite");
-  if (!(surface_band_voxels > 0)) return Status::invalidArgument("surface_band_voxels", "must be positive");
+  if (!(surface_band_voxels > 0))
+    return Status::invalidArgument("surface_band_voxels", "must be positive");
   if (occlusion_cell_px < 1) return Status::invalidArgument("occlusion_cell_px", "must be >= 1");
   return Status::ok();
 }
 
-StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume, const VisibleViewsQuery& q) {
+StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume,
+                                              const VisibleViewsQuery& q) {
   if (Status s = q.validate(); !s) return s;
   const auto& impl = volume.impl();
   const double vs = volume.voxelSize();
@@ -49,14 +52,17 @@ StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume, const Vi
   for (auto leaf = impl.distance->tree().cbeginLeaf(); leaf; ++leaf) {
     // Cull whole leaves by their bounding sphere against range and image.
     const openvdb::Coord o = leaf->origin();
-    const Eigen::Vector3d centre_W = (Eigen::Vector3d(o.x(), o.y(), o.z()) + Eigen::Vector3d::Constant(3.5)) * vs;
+    const Eigen::Vector3d centre_W =
+        (Eigen::Vector3d(o.x(), o.y(), o.z()) + Eigen::Vector3d::Constant(3.5)) * vs;
     const Eigen::Vector3d c_C = T_C_W * centre_W;
     if (c_C.z() + leaf_radius < q.min_range_m || c_C.z() - leaf_radius > q.max_range_m) continue;
     if (c_C.z() > leaf_radius) {
       const double slack_u = K.fx_px * leaf_radius / (c_C.z() - leaf_radius);
       const double slack_v = K.fy_px * leaf_radius / (c_C.z() - leaf_radius);
-      const double u = K.fx_px * c_C.x() / c_C.z() + K.cx_px, v = K.fy_px * c_C.y() / c_C.z() + K.cy_px;
-      if (u < -slack_u || v < -slack_v || u > K.width_px + slack_u || v > K.height_px + slack_v) continue;
+      const double u = K.fx_px * c_C.x() / c_C.z() + K.cx_px,
+                   v = K.fy_px * c_C.y() / c_C.z() + K.cy_px;
+      if (u < -slack_u || v < -slack_v || u > K.width_px + slack_u || v > K.height_px + slack_v)
+        continue;
     }
     const LeafSide& side = impl.side(*leaf);
     for (auto it = leaf->cbeginValueOn(); it; ++it) {
@@ -65,7 +71,8 @@ StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume, const Vi
       const openvdb::Coord c = it.getCoord();
       const Eigen::Vector3d p_C = T_C_W * (Eigen::Vector3d(c.x(), c.y(), c.z()) * vs);
       if (p_C.z() < q.min_range_m || p_C.z() > q.max_range_m) continue;
-      const double u = K.fx_px * p_C.x() / p_C.z() + K.cx_px, v = K.fy_px * p_C.y() / p_C.z() + K.cy_px;
+      const double u = K.fx_px * p_C.x() / p_C.z() + K.cx_px,
+                   v = K.fy_px * p_C.y() / p_C.z() + K.cy_px;
       if (u < -0.5 || v < -0.5 || u >= K.width_px - 0.5 || v >= K.height_px - 0.5) continue;
       const int ui = static_cast<int>(std::lround(u)), vi = static_cast<int>(std::lround(v));
       const int cell = (vi / q.occlusion_cell_px) * cw + ui / q.occlusion_cell_px;
@@ -93,7 +100,8 @@ StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume, const Vi
 }
 
 std::optional<ViewId> closestView(const KeyframeStore& store, std::span<const ViewId> candidates,
-                                  const Eigen::Isometry3d& T_W_query, double rotation_weight_m_per_rad) {
+                                  const Eigen::Isometry3d& T_W_query,
+                                  double rotation_weight_m_per_rad) {
   std::optional<ViewId> best;
   double best_d = std::numeric_limits<double>::infinity();
   for (const ViewId id : candidates) {

@@ -23,12 +23,12 @@ static_assert(DistanceLeaf::SIZE == TsdfVolume::kLeafVoxels);
 struct VoxelMoments {
   std::uint16_t offset = 0;  // voxel offset inside the leaf
   float weight = 0;
-  std::array<float, 3> sum{};       // metres
-  std::array<float, 6> sum_sq{};    // xx, xy, xz, yy, yz, zz (m^2)
+  std::array<float, 3> sum{};     // metres
+  std::array<float, 6> sum_sq{};  // xx, xy, xz, yy, yz, zz (m^2)
 };
 
-// One ray of integratePoints in grid space: unit direction (and its reciprocal), range (voxels; 0 = unusable
-// point) and the measurement's weight.
+// One ray of integratePoints in grid space: unit direction (and its reciprocal), range (voxels; 0 =
+// unusable point) and the measurement's weight.
 struct PointRay {
   Eigen::Vector3f u;
   Eigen::Vector3f inv_u;  // component-wise 1 / u
@@ -50,9 +50,9 @@ struct LeafSide {
 
 struct TsdfVolume::Impl {
   DistanceGrid::Ptr distance;
-  std::deque<LeafSide> sides;          // stable addresses
+  std::deque<LeafSide> sides;  // stable addresses
   std::vector<std::uint32_t> free_sides;
-  std::vector<float> depth_scratch;  // integrateDepth's converted image (writer-only)
+  std::vector<float> depth_scratch;   // integrateDepth's converted image (writer-only)
   std::vector<PointRay> ray_scratch;  // integratePoints' rays (writer-only)
 
   LeafSide& side(const DistanceLeaf& leaf) { return sides[leaf.transientData() - 1]; }
@@ -67,8 +67,8 @@ struct TsdfVolume::Impl {
 // Packs a block origin into one 64-bit key (21 bits per axis of origin / 8, offset binary).
 inline std::uint64_t blockKey(int bx, int by, int bz) {
   constexpr std::int64_t kBias = 1 << 20;
-  return (static_cast<std::uint64_t>(bx + kBias) << 42) | (static_cast<std::uint64_t>(by + kBias) << 21) |
-         static_cast<std::uint64_t>(bz + kBias);
+  return (static_cast<std::uint64_t>(bx + kBias) << 42) |
+         (static_cast<std::uint64_t>(by + kBias) << 21) | static_cast<std::uint64_t>(bz + kBias);
 }
 // Inverse of blockKey, returning the leaf origin in voxel indices.
 inline openvdb::Coord blockOriginFromKey(std::uint64_t key) {
@@ -80,7 +80,9 @@ inline openvdb::Coord blockOriginFromKey(std::uint64_t key) {
   return {bx * TsdfVolume::kLeafDim, by * TsdfVolume::kLeafDim, bz * TsdfVolume::kLeafDim};
 }
 
-inline BlockIndex toBlockIndex(const openvdb::Coord& origin) { return {origin.x(), origin.y(), origin.z()}; }
+inline BlockIndex toBlockIndex(const openvdb::Coord& origin) {
+  return {origin.x(), origin.y(), origin.z()};
+}
 inline openvdb::Coord toCoord(const BlockIndex& b) { return {b.x, b.y, b.z}; }
 
 // Finds (or allocates) the slot of `view` in a leaf palette, evicting when full.

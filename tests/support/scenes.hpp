@@ -19,7 +19,8 @@ class Shape {
   // Signed distance (m), positive outside.
   virtual double sdf(const Eigen::Vector3d& p_W) const = 0;
   // Smallest t > 0 with origin + t dir on the surface (dir unit), if any.
-  virtual std::optional<double> intersect(const Eigen::Vector3d& origin_W, const Eigen::Vector3d& dir_W) const = 0;
+  virtual std::optional<double> intersect(const Eigen::Vector3d& origin_W,
+                                          const Eigen::Vector3d& dir_W) const = 0;
 };
 
 // Plane n . x = offset, positive side along n.
@@ -27,7 +28,8 @@ class PlaneShape : public Shape {
  public:
   PlaneShape(const Eigen::Vector3d& n, double offset) : n_(n.normalized()), offset_(offset) {}
   double sdf(const Eigen::Vector3d& p) const override { return n_.dot(p) - offset_; }
-  std::optional<double> intersect(const Eigen::Vector3d& o, const Eigen::Vector3d& d) const override {
+  std::optional<double> intersect(const Eigen::Vector3d& o,
+                                  const Eigen::Vector3d& d) const override {
     const double denom = n_.dot(d);
     if (std::abs(denom) < 1e-12) return std::nullopt;
     const double t = (offset_ - n_.dot(o)) / denom;
@@ -44,7 +46,8 @@ class SphereShape : public Shape {
  public:
   SphereShape(const Eigen::Vector3d& c, double r) : c_(c), r_(r) {}
   double sdf(const Eigen::Vector3d& p) const override { return (p - c_).norm() - r_; }
-  std::optional<double> intersect(const Eigen::Vector3d& o, const Eigen::Vector3d& d) const override {
+  std::optional<double> intersect(const Eigen::Vector3d& o,
+                                  const Eigen::Vector3d& d) const override {
     const Eigen::Vector3d oc = o - c_;
     const double b = oc.dot(d), c = oc.squaredNorm() - r_ * r_;
     const double disc = b * b - c;
@@ -65,7 +68,8 @@ class SphereShape : public Shape {
 // standing on the ground plane z = 0; the scene is their union.
 class CylinderOnGroundShape : public Shape {
  public:
-  CylinderOnGroundShape(double cx, double cy, double r, double h) : cx_(cx), cy_(cy), r_(r), h_(h) {}
+  CylinderOnGroundShape(double cx, double cy, double r, double h)
+      : cx_(cx), cy_(cy), r_(r), h_(h) {}
   double sdf(const Eigen::Vector3d& p) const override {
     const double ground = p.z();
     const double radial = std::hypot(p.x() - cx_, p.y() - cy_) - r_;
@@ -74,7 +78,8 @@ class CylinderOnGroundShape : public Shape {
     const double cyl = (radial > 0 && cap > 0) ? std::hypot(radial, cap) : std::max(radial, cap);
     return std::min(ground, cyl);
   }
-  std::optional<double> intersect(const Eigen::Vector3d& o, const Eigen::Vector3d& d) const override {
+  std::optional<double> intersect(const Eigen::Vector3d& o,
+                                  const Eigen::Vector3d& d) const override {
     std::optional<double> best;
     auto take = [&](double t) {
       if (t > 1e-9 && (!best || t < *best)) best = t;
@@ -119,7 +124,8 @@ inline std::vector<float> renderDepth(const Shape& shape, const mapping::Pinhole
       const Eigen::Vector3d dir = (T_W_C.linear() * ray_C).normalized();
       if (auto t = shape.intersect(o, dir)) {
         const double z = *t * dir.dot(T_W_C.linear().col(2));
-        if (z < max_depth_m) depth[static_cast<std::size_t>(v * K.width_px + u)] = static_cast<float>(z);
+        if (z < max_depth_m)
+          depth[static_cast<std::size_t>(v * K.width_px + u)] = static_cast<float>(z);
       }
     }
   }
@@ -129,8 +135,8 @@ inline std::vector<float> renderDepth(const Shape& shape, const mapping::Pinhole
 // Scans `shape` from origin_W with `n` ray directions drawn uniformly in a cone around
 // `axis_W` of half-angle `half_angle_rad`; returns the hit points in the world frame.
 inline std::vector<Eigen::Vector3f> scanPoints(const Shape& shape, const Eigen::Vector3d& origin_W,
-                                               const Eigen::Vector3d& axis_W, double half_angle_rad, int n,
-                                               unsigned seed, double max_range_m = 20) {
+                                               const Eigen::Vector3d& axis_W, double half_angle_rad,
+                                               int n, unsigned seed, double max_range_m = 20) {
   std::mt19937 rng(seed);
   std::uniform_real_distribution<double> uni(0.0, 1.0);
   const Eigen::Vector3d a = axis_W.normalized();

@@ -68,11 +68,13 @@ struct SceneCase {
 
 class AnalyticScenes : public ::testing::TestWithParam<SceneCase> {};
 
-std::vector<Eigen::Isometry3d> viewsAround(const Eigen::Vector3d& target, double radius, double height, int n) {
+std::vector<Eigen::Isometry3d> viewsAround(const Eigen::Vector3d& target, double radius,
+                                           double height, int n) {
   std::vector<Eigen::Isometry3d> poses;
   for (int i = 0; i < n; ++i) {
     const double a = 2 * M_PI * i / n;
-    const Eigen::Vector3d eye = target + Eigen::Vector3d(radius * std::cos(a), radius * std::sin(a), height);
+    const Eigen::Vector3d eye =
+        target + Eigen::Vector3d(radius * std::cos(a), radius * std::sin(a), height);
     poses.push_back(test::lookAt(eye, target));
   }
   return poses;
@@ -82,18 +84,13 @@ std::vector<Eigen::Isometry3d> viewsAround(const Eigen::Vector3d& target, double
 // measurement counts 1; a point ray counts less the farther it passes from the voxel centre).
 constexpr float kMinWeight = 2.0f;
 
-// The criterion: RMS <= 0.1 voxel and maximum <= 0.5 voxel. Point scans meet the RMS
-// but not yet the maximum (0.56-0.66 voxel at the edges of a scan's footprint, where the rays
-// reaching a voxel all pass on one side of it); `bench/run mapping_accuracy` prints every
-// figure for both integrators and all cases, including the ones not asserted here.
-void expectAccurate(const TsdfVolume& v, const Shape& shape, const char* what, bool check_max = true) {
+// The criterion: RMS <= 0.1 voxel and maximum <= 0.5 voxel at the zero crossings.
+void expectAccurate(const TsdfVolume& v, const Shape& shape, const char* what) {
   const Crossings c = scoreZeroCrossings(v, shape, kMinWeight);
   SCOPED_TRACE(what);
   ASSERT_GT(c.count, 100u);
   EXPECT_LE(c.rms_vox, 0.1) << "count " << c.count << " max " << c.max_vox;
-  if (check_max) {
-    EXPECT_LE(c.max_vox, 0.5) << "count " << c.count << " rms " << c.rms_vox;
-  }
+  EXPECT_LE(c.max_vox, 0.5) << "count " << c.count << " rms " << c.rms_vox;
 }
 
 TEST_P(AnalyticScenes, DepthImagesAreAccurate) {
@@ -112,7 +109,8 @@ TEST_P(AnalyticScenes, DepthImagesAreAccurate) {
   for (const auto& [name, shape] : shapes) {
     TsdfVolume volume(cfg);
     ViewId view = 1;
-    for (const auto& T_W_C : viewsAround(Eigen::Vector3d(0, 0, 0.3 * scale), 2.5 * scale, 1.5 * scale, 6)) {
+    for (const auto& T_W_C :
+         viewsAround(Eigen::Vector3d(0, 0, 0.3 * scale), 2.5 * scale, 1.5 * scale, 6)) {
       const std::vector<float> depth = test::renderDepth(*shape, K, T_W_C);
       DepthImageView img;
       img.depth_m = depth.data();
@@ -147,19 +145,22 @@ TEST_P(AnalyticScenes, PointScansAreAccurate) {
     const Eigen::Vector3d target(0, 0, 0.3 * scale);
     for (const auto& T : viewsAround(target, 2.5 * scale, 1.5 * scale, 6)) {
       const Eigen::Vector3d origin = T.translation();
-      const auto points = test::scanPoints(*shape, origin, target - origin, 0.6, 300000, seed++, 6 * scale);
+      const auto points =
+          test::scanPoints(*shape, origin, target - origin, 0.6, 300000, seed++, 6 * scale);
       PointIntegrationOptions opt;
       opt.view_id = view++;
       auto changed = integratePoints(volume, Eigen::Isometry3d::Identity(), origin, points, opt);
       ASSERT_TRUE(changed.isOk()) << changed.status().toString();
     }
-    expectAccurate(volume, *shape, name, /*check_max=*/false);
+    expectAccurate(volume, *shape, name);
   }
 }
 
 INSTANTIATE_TEST_SUITE_P(VoxelSizes, AnalyticScenes,
-                         ::testing::Values(SceneCase{"1cm_t3", 0.01, 3}, SceneCase{"5cm_t3", 0.05, 3},
-                                           SceneCase{"10cm_t3", 0.10, 3}, SceneCase{"5cm_t4", 0.05, 4}),
+                         ::testing::Values(SceneCase{"1cm_t3", 0.01, 3},
+                                           SceneCase{"5cm_t3", 0.05, 3},
+                                           SceneCase{"10cm_t3", 0.10, 3},
+                                           SceneCase{"5cm_t4", 0.05, 4}),
                          [](const auto& info) { return std::string(info.param.name); });
 
 }  // namespace

@@ -16,7 +16,8 @@ namespace {
 namespace fs = std::filesystem;
 
 fs::path tempDir(const char* name) {
-  const fs::path dir = fs::temp_directory_path() / (std::string("adit_test_") + name + "_" + std::to_string(::getpid()));
+  const fs::path dir = fs::temp_directory_path() /
+                       (std::string("adit_test_") + name + "_" + std::to_string(::getpid()));
   fs::create_directories(dir);
   return dir;
 }
@@ -43,10 +44,12 @@ Keyframe keyframe(ViewId id) {
   kf.id = id;
   kf.run = "r1";
   kf.sensor = "rig_left";
-  kf.T_W_S = Eigen::Translation3d(id * 0.5, 0, 0) * Eigen::AngleAxisd(0.1 * id, Eigen::Vector3d::UnitZ());
+  kf.T_W_S =
+      Eigen::Translation3d(id * 0.5, 0, 0) * Eigen::AngleAxisd(0.1 * id, Eigen::Vector3d::UnitZ());
   kf.covariance = Matrix6d::Identity() * 1e-4 * id;
   kf.stamp_ns = 1000000000LL * id;
-  kf.payload = std::make_shared<const std::vector<std::uint8_t>>(std::vector<std::uint8_t>{1, 2, 3, static_cast<std::uint8_t>(id)});
+  kf.payload = std::make_shared<const std::vector<std::uint8_t>>(
+      std::vector<std::uint8_t>{1, 2, 3, static_cast<std::uint8_t>(id)});
   return kf;
 }
 
@@ -105,7 +108,8 @@ TEST(Snapshot, RoundTripIsBitExact) {
 }
 
 TEST(Snapshot, VdbPrintListsTheGrids) {
-  if (std::system("command -v vdb_print > /dev/null 2>&1") != 0) GTEST_SKIP() << "vdb_print not installed";
+  if (std::system("command -v vdb_print > /dev/null 2>&1") != 0)
+    GTEST_SKIP() << "vdb_print not installed";
   const TsdfVolume volume = fusedSphere();
   const fs::path dir = tempDir("vdbprint");
   const std::string path = (dir / "map.vdb").string();
@@ -114,7 +118,8 @@ TEST(Snapshot, VdbPrintListsTheGrids) {
   ASSERT_EQ(std::system(("vdb_print -l '" + path + "' > '" + out + "' 2>&1").c_str()), 0);
   std::ifstream in(out);
   const std::string listing((std::istreambuf_iterator<char>(in)), {});
-  for (const char* grid : {"distance", "weight", "view_mask", "view_palette", "moment_weight", "moment_sum"})
+  for (const char* grid :
+       {"distance", "weight", "view_mask", "view_palette", "moment_weight", "moment_sum"})
     EXPECT_NE(listing.find(grid), std::string::npos) << grid << " missing in:\n" << listing;
   fs::remove_all(dir);
 }
@@ -154,7 +159,8 @@ TEST(KeyframeStore, ValidatesAndRejectsDuplicates) {
   bad = keyframe(0);
   EXPECT_EQ(store.add(bad).field(), "id");
   EXPECT_EQ(store.size(), 1u);
-  EXPECT_EQ(store.updatePose(9, Eigen::Isometry3d::Identity(), Matrix6d::Zero()).code(), StatusCode::kNotFound);
+  EXPECT_EQ(store.updatePose(9, Eigen::Isometry3d::Identity(), Matrix6d::Zero()).code(),
+            StatusCode::kNotFound);
 }
 
 TEST(ViewQueries, VisibleViewsAndClosestPose) {

@@ -27,7 +27,9 @@ std::vector<Eigen::Vector3f> sphereScan(const Eigen::Vector3d& origin, int n, un
 
 std::map<std::tuple<int, int, int>, VoxelState> dump(const TsdfVolume& v) {
   std::map<std::tuple<int, int, int>, VoxelState> out;
-  v.forEachObservedVoxel([&](const VoxelIndex& i, const VoxelState& s) { out[{i.x(), i.y(), i.z()}] = s; });
+  v.forEachObservedVoxel([&](const VoxelIndex& i, const VoxelState& s) {
+    out[{i.x(), i.y(), i.z()}] = s;
+  });
   return out;
 }
 
@@ -36,7 +38,9 @@ TEST(Deintegration, RestoresVoxelsItChanged) {
   const Eigen::Vector3d o1(3, 0, 0.5), o2(0.5, 3, 0.2);
   PointIntegrationOptions a;
   a.view_id = 1;
-  ASSERT_TRUE(integratePoints(volume, Eigen::Isometry3d::Identity(), o1, sphereScan(o1, 20000, 1), a).isOk());
+  ASSERT_TRUE(
+      integratePoints(volume, Eigen::Isometry3d::Identity(), o1, sphereScan(o1, 20000, 1), a)
+          .isOk());
   const auto before = dump(volume);
   const std::size_t blocks_before = volume.blockCount();
 
@@ -66,7 +70,8 @@ TEST(Deintegration, RestoresVoxelsItChanged) {
   }
   EXPECT_EQ(volume.blockCount(), blocks_before) << "blocks only view 2 created are gone again";
   for (const auto& [key, s] : before) {
-    const auto views = volume.viewsAt(VoxelIndex(std::get<0>(key), std::get<1>(key), std::get<2>(key)));
+    const auto views =
+        volume.viewsAt(VoxelIndex(std::get<0>(key), std::get<1>(key), std::get<2>(key)));
     for (ViewId v : views) EXPECT_EQ(v, 1u);
   }
 }
@@ -113,8 +118,9 @@ TEST(ViewBank, MatchesBruteForceReference) {
     ASSERT_TRUE(integratePoints(fused, Eigen::Isometry3d::Identity(), origin, scan, opt).isOk());
     TsdfVolume alone(cfg);
     ASSERT_TRUE(integratePoints(alone, Eigen::Isometry3d::Identity(), origin, scan, opt).isOk());
-    alone.forEachObservedVoxel(
-        [&](const VoxelIndex& i, const VoxelState&) { expected[{i.x(), i.y(), i.z()}].insert(view); });
+    alone.forEachObservedVoxel([&](const VoxelIndex& i, const VoxelState&) {
+      expected[{i.x(), i.y(), i.z()}].insert(view);
+    });
   }
   std::size_t checked = 0;
   fused.forEachObservedVoxel([&](const VoxelIndex& i, const VoxelState&) {
@@ -204,16 +210,21 @@ TEST(Validation, BadInputNamesTheField) {
   EXPECT_EQ(r.status().field(), "T_W_S");
   Eigen::Isometry3d nan = Eigen::Isometry3d::Identity();
   nan.translation().x() = std::nan("");
-  EXPECT_EQ(integratePoints(volume, nan, Eigen::Vector3d::Zero(), pts, {}).status().field(), "T_W_S");
+  EXPECT_EQ(integratePoints(volume, nan, Eigen::Vector3d::Zero(), pts, {}).status().field(),
+            "T_W_S");
   std::vector<float> sig = {0.1f, 0.2f};
   PointIntegrationOptions opt;
   opt.sigma_m = sig;
-  EXPECT_EQ(integratePoints(volume, Eigen::Isometry3d::Identity(), Eigen::Vector3d::Zero(), pts, opt).status().field(),
-            "sigma_m");
+  EXPECT_EQ(
+      integratePoints(volume, Eigen::Isometry3d::Identity(), Eigen::Vector3d::Zero(), pts, opt)
+          .status()
+          .field(),
+      "sigma_m");
   PinholeIntrinsics K{4, 4, 2, 2, 1.5, 1.5};
   std::vector<float> d(9, 1.0f);
   DepthImageView img{d.data(), nullptr, 1000, 3, 3};
-  EXPECT_EQ(integrateDepth(volume, img, K, Eigen::Isometry3d::Identity(), {}).status().field(), "depth.width_px");
+  EXPECT_EQ(integrateDepth(volume, img, K, Eigen::Isometry3d::Identity(), {}).status().field(),
+            "depth.width_px");
   VolumeConfig cfg;
   cfg.truncation_m = 0.01;
   EXPECT_EQ(TsdfVolume::create(cfg).status().field(), "truncation_m");

@@ -54,6 +54,14 @@ struct PointIntegrationOptions {
   // Carving never allocates blocks, so free space costs no memory.
   bool space_carving = false;
   bool deintegrate = false;  // apply the measurement with negative weight
+  // Lateral kernel radius (voxels). The distance a ray gives a voxel is measured along the
+  // ray; for a voxel off the ray it is off by (lateral offset . surface normal) / cos of the
+  // incidence angle. A ray's update of a voxel is weighted by 1 - (d / radius)^2, d its
+  // distance from the voxel centre, and skipped beyond the radius. The default, half a
+  // voxel, keeps zero crossings within 0.5 voxel of the surface on dense scans; sparse
+  // scanners that need every voxel a ray crosses observed can raise it to 0.87 (the half
+  // diagonal) at some cost in accuracy.
+  double lateral_kernel_voxels = 0.5;
 };
 
 // Ray-casts each point from the sensor origin over [range - truncation, range + truncation].

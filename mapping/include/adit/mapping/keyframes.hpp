@@ -62,6 +62,7 @@ class KeyframeStore {
 // reference view by closest pose): ||t_a - t_b|| + rotation_weight_m_per_rad * angle(R_a^T R_b).
 // With the default 0.5 m/rad, turning by 90 degrees counts like moving 0.79 m, which matches
 // how quickly the overlap of a tunnel rig's view falls with rotation versus translation.
-double poseDistance(const Eigen::Isometry3d& a, const Eigen::Isometry3d& b, double rotation_weight_m_per_rad = 0.5);
+double poseDistance(const Eigen::Isometry3d& a, const Eigen::Isometry3d& b,
+                    double rotation_weight_m_per_rad = 0.5);
 
 }  // namespace adit::mapping

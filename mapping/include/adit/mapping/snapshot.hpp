@@ -27,8 +27,8 @@ namespace adit::mapping {
 using SnapshotMetadata = std::map<std::string, std::string>;
 
 // Writes `vdb_path` and, when keyframes is given, `keyframesPathFor(vdb_path)`.
-Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes, const std::string& vdb_path,
-                     const SnapshotMetadata& metadata = {});
+Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes,
+                     const std::string& vdb_path, const SnapshotMetadata& metadata = {});
 
 struct Snapshot {
   std::unique_ptr<TsdfVolume> volume;

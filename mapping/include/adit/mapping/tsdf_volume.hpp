@@ -68,14 +68,16 @@ struct MemoryUsage {
   std::size_t weight_bytes = 0;     // weights of allocated leaves
   std::size_t view_bank_bytes = 0;  // masks and palettes
   std::size_t moment_bytes = 0;     // sparse per-voxel moments
-  std::size_t totalBytes() const { return tree_bytes + weight_bytes + view_bank_bytes + moment_bytes; }
+  std::size_t totalBytes() const {
+    return tree_bytes + weight_bytes + view_bank_bytes + moment_bytes;
+  }
 };
 
 class TsdfVolume {
  public:
-  static constexpr int kLeafDim = 8;         // voxels per leaf edge
-  static constexpr int kLeafVoxels = 512;    // kLeafDim^3
-  static constexpr int kViewSlots = 16;      // view ids per leaf palette (bits per voxel mask)
+  static constexpr int kLeafDim = 8;       // voxels per leaf edge
+  static constexpr int kLeafVoxels = 512;  // kLeafDim^3
+  static constexpr int kViewSlots = 16;    // view ids per leaf palette (bits per voxel mask)
 
   // Validates the config; the only way to make a volume from untrusted input.
   static StatusOr<std::unique_ptr<TsdfVolume>> create(const VolumeConfig& config);
@@ -99,7 +101,9 @@ class TsdfVolume {
   std::optional<double> sampleDistance(const Eigen::Vector3d& p_W, float min_weight = 0) const;
   // The views recorded in a voxel (view bank), ascending ids; empty if unobserved.
   std::vector<ViewId> viewsAt(const VoxelIndex& ijk) const;
-  std::vector<ViewId> viewsAtPoint(const Eigen::Vector3d& p_W) const { return viewsAt(voxelIndexOf(p_W)); }
+  std::vector<ViewId> viewsAtPoint(const Eigen::Vector3d& p_W) const {
+    return viewsAt(voxelIndexOf(p_W));
+  }
   // The plane of the surface points in a voxel, if it has at least three (weighted) points.
   std::optional<VoxelPlane> planeAt(const VoxelIndex& ijk) const;
 

@@ -30,9 +30,10 @@ struct BlockIndex {
 struct BlockIndexHash {
   std::size_t operator()(const BlockIndex& b) const noexcept {
     // Large odd multipliers spread neighbouring blocks over the table.
-    const std::uint64_t h = static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.x)) * 73856093ULL ^
-                            static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.y)) * 19349669ULL ^
-                            static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.z)) * 83492791ULL;
+    const std::uint64_t h =
+        static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.x)) * 73856093ULL ^
+        static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.y)) * 19349669ULL ^
+        static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.z)) * 83492791ULL;
     return static_cast<std::size_t>(h);
   }
 };
@@ -52,9 +53,9 @@ struct PinholeIntrinsics {
 // e.g. 1000 for millimetres). Zero, negative or non-finite depths are "no measurement".
 // Row-major, `width_px * height_px` values, no padding. The image is borrowed, not copied.
 struct DepthImageView {
-  const float* depth_m = nullptr;        // set exactly one of these two
+  const float* depth_m = nullptr;  // set exactly one of these two
   const std::uint16_t* depth_raw = nullptr;
-  double raw_per_m = 1000.0;             // used with depth_raw only
+  double raw_per_m = 1000.0;  // used with depth_raw only
   int width_px = 0;
   int height_px = 0;
 };

@@ -36,11 +36,13 @@ struct ViewVotes {
 };
 
 // Views recorded in the visible surface voxels, most voxels first (ties: smaller id).
-StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume, const VisibleViewsQuery& query);
+StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume,
+                                              const VisibleViewsQuery& query);
 
 // Among `candidates`, the keyframe whose pose is closest to T_W_query (poseDistance).
 // nullopt when no candidate is in the store.
 std::optional<ViewId> closestView(const KeyframeStore& store, std::span<const ViewId> candidates,
-                                  const Eigen::Isometry3d& T_W_query, double rotation_weight_m_per_rad = 0.5);
+                                  const Eigen::Isometry3d& T_W_query,
+                                  double rotation_weight_m_per_rad = 0.5);
 
 }  // namespace adit::mapping

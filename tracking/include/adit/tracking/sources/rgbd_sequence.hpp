@@ -41,7 +41,8 @@ struct RgbdLoadOptions {
 
 // Loads every frame listed in rgbd.match with its pose. Errors (kNotFound, kDataLoss,
 // kInvalidArgument) name the file and, where it applies, the line.
-StatusOr<RgbdSequence> loadRgbdSequence(const std::filesystem::path& dir, const RgbdLoadOptions& options = {});
+StatusOr<RgbdSequence> loadRgbdSequence(const std::filesystem::path& dir,
+                                        const RgbdLoadOptions& options = {});
 
 // Reads all 4x4 matrices of a Redwood .log file, rotations re-orthonormalised (the files
 // carry 6 significant digits).
