@@ -21,7 +21,10 @@ if(CCACHE_PROGRAM)
 endif()
 
 if(ADIT_TSAN)
+  # ADIT_TSAN also makes the integrators run on std::threads instead of (uninstrumented) TBB,
+  # see mapping/src/parallel.hpp.
   add_compile_options(-fsanitize=thread -g -O1)
+  add_compile_definitions(ADIT_TSAN=1)
   add_link_options(-fsanitize=thread)
 endif()
 

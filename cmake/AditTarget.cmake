@@ -7,7 +7,12 @@ if(EXISTS /proc/cpuinfo)
     set(_adit_has_avx2 ON)
   endif()
 endif()
-option(ADIT_X86_64_V3 "Compile adit's own code for x86-64-v3 (AVX2, FMA)" ${_adit_has_avx2})
+option(ADIT_X86_64_V3 "Compile for x86-64-v3 (AVX2, FMA)" ${_adit_has_avx2})
+# For every target of the project, not just ours: the flag changes Eigen's alignment of
+# fixed-size types (e.g. Isometry3d), so all code sharing them must be built the same way.
+if(ADIT_X86_64_V3 AND CMAKE_SYSTEM_PROCESSOR MATCHES "x86_64|AMD64")
+  add_compile_options(-march=x86-64-v3)
+endif()
 
 # One place that gives every target of our own the language level and warnings.
 # Third-party headers are included as SYSTEM so -Werror applies to our code only.
@@ -15,7 +20,4 @@ function(adit_target target)
   target_compile_features(${target} PUBLIC cxx_std_20)
   set_target_properties(${target} PROPERTIES CXX_EXTENSIONS OFF POSITION_INDEPENDENT_CODE ON)
   target_compile_options(${target} PRIVATE -Wall -Wextra -Wconversion -Werror)
-  if(ADIT_X86_64_V3 AND CMAKE_SYSTEM_PROCESSOR MATCHES "x86_64|AMD64")
-    target_compile_options(${target} PRIVATE -march=x86-64-v3)
-  endif()
 endfunction()

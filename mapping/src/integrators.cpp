@@ -1,8 +1,5 @@
 #include "adit/mapping/integrators.hpp"
 
-#include <tbb/blocked_range.h>
-#include <tbb/parallel_for.h>
-
 #include <algorithm>
 #include <bit>
 #include <cmath>
@@ -13,6 +10,7 @@
 #endif
 
 #include "block_table.hpp"
+#include "parallel.hpp"
 #include "volume_impl.hpp"
 
 namespace adit::mapping {
@@ -111,11 +109,10 @@ class LeafWriter {
       : leaf_(leaf),
         side_(side),
         dist_(leaf.buffer().data()),
+        view_(view),
         deint_(deintegrate),
         max_weight_(max_weight),
-        background_(background) {
-    bit_ = deintegrate ? paletteFindBit(side, view) : paletteSlotBit(side, view);
-  }
+        background_(background) {}
 
   // Observations lighter than this change nothing measurable and are skipped (in both
   // directions, so de-integration stays symmetric).
@@ -127,6 +124,11 @@ class LeafWriter {
   // One weighted observation `sdf_m` of voxel `offset` (w > 0; de-integration negates it).
   void update(std::uint32_t offset, float sdf_m, float w) {
     if (w < kMinUpdateWeight) return;
+    if (!bit_resolved_) {
+      // The view takes a palette slot (possibly evicting one) only once it updates a voxel.
+      bit_ = deint_ ? paletteFindBit(side_, view_) : paletteSlotBit(side_, view_);
+      bit_resolved_ = true;
+    }
     float& W = side_.weight[offset];
     float& D = dist_[offset];
     if (!deint_) {
@@ -153,8 +155,7 @@ class LeafWriter {
   }
 
   // Adds (or removes) surface points to their voxels' moments; d_m is point - voxel centre.
-  // The batch is sorted by offset (stable, so sums keep the input order) and merged into the
-  // leaf's sorted moment list in one pass.
+  // The batch is sorted by offset (ties in input order, so sums are deterministic).
   void addMoments(std::vector<MomentSample>& batch) {
     if (batch.empty()) return;
     // Sorted by (offset, input position): deterministic sums without stable_sort's buffer.
@@ -162,25 +163,41 @@ class LeafWriter {
     std::sort(batch.begin(), batch.end(), [](const MomentSample& a, const MomentSample& b) {
       return a.offset != b.offset ? a.offset < b.offset : a.seq < b.seq;
     });
+    // Existing voxels are updated in place (binary search); new ones are merged in from the
+    // back, so a scan that adds none copies nothing.
     auto& ms = side_.moments;
-    std::vector<VoxelMoments> merged;
-    merged.reserve(ms.size() + batch.size());
-    std::size_t i = 0;
+    std::vector<VoxelMoments> inserts;
+    bool removed = false;
     for (std::size_t j = 0; j < batch.size();) {
       const std::uint16_t off = batch[j].offset;
-      while (i < ms.size() && ms[i].offset < off) merged.push_back(ms[i++]);
-      VoxelMoments m;
-      m.offset = off;
-      const bool existed = i < ms.size() && ms[i].offset == off;
-      if (existed) m = ms[i++];
+      auto it =
+          std::lower_bound(ms.begin(), ms.end(), off,
+                           [](const VoxelMoments& m, std::uint16_t o) { return m.offset < o; });
+      const bool existed = it != ms.end() && it->offset == off;
+      VoxelMoments fresh;
+      fresh.offset = off;
+      VoxelMoments& m = existed ? *it : fresh;
       for (; j < batch.size() && batch[j].offset == off; ++j) {
         if (deint_ && !existed) continue;
         accumulate(m, batch[j].d_m, deint_ ? -batch[j].w : batch[j].w);
       }
-      if (m.weight > 1e-6f) merged.push_back(m);
+      if (existed) {
+        removed |= !(m.weight > 1e-6f);
+      } else if (m.weight > 1e-6f) {
+        inserts.push_back(m);  // batch is sorted, so inserts are too
+      }
     }
-    while (i < ms.size()) merged.push_back(ms[i++]);
-    ms.swap(merged);
+    if (removed) std::erase_if(ms, [](const VoxelMoments& m) { return !(m.weight > 1e-6f); });
+    if (!inserts.empty()) {
+      std::size_t i = ms.size(), k = inserts.size();
+      ms.resize(ms.size() + inserts.size());
+      for (std::size_t out = ms.size(); k > 0;) {
+        if (i > 0 && ms[i - 1].offset > inserts[k - 1].offset)
+          ms[--out] = ms[--i];
+        else
+          ms[--out] = inserts[--k];
+      }
+    }
     changed_ = true;
   }
 
@@ -190,7 +207,9 @@ class LeafWriter {
   DistanceLeaf& leaf_;
   LeafSide& side_;
   float* dist_;
+  ViewId view_;
   std::uint16_t bit_ = 0;
+  bool bit_resolved_ = false;
   bool deint_;
   float max_weight_;
   float background_;
@@ -223,12 +242,11 @@ LeafSlots allocateLeaves(TsdfVolume::Impl& impl, const BlockTable& table, bool c
   // Finding existing leaves only reads the tree: in parallel. Creating the missing ones
   // changes topology: serially.
   DistanceTree& tree = impl.distance->tree();
-  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, n, 256),
-                    [&](const tbb::blocked_range<std::size_t>& range) {
-                      openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
-                      for (std::size_t s = range.begin(); s != range.end(); ++s)
-                        slots.leaf[s] = acc.probeLeaf(blockOriginFromKey(table.key(s)));
-                    });
+  parallelFor(n, 256, [&](std::size_t range_begin, std::size_t range_end) {
+    openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
+    for (std::size_t s = range_begin; s != range_end; ++s)
+      slots.leaf[s] = acc.probeLeaf(blockOriginFromKey(table.key(s)));
+  });
   if (!create) return slots;
   openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
   for (std::size_t s = 0; s < n; ++s) {
@@ -313,7 +331,7 @@ class ChunkBins {
 // Merges the chunks (in chunk order) into one leaf table with CSR item lists.
 void mergeBins(std::vector<ChunkBins>& chunks, BlockTable& table, std::vector<std::uint32_t>& begin,
                std::vector<std::uint32_t>& items) {
-  tbb::parallel_for(std::size_t{0}, chunks.size(), [&](std::size_t c) { chunks[c].finish(); });
+  parallelForEach(chunks.size(), [&](std::size_t c) { chunks[c].finish(); });
   std::vector<std::vector<std::uint32_t>> global_of(chunks.size());
   std::vector<std::uint32_t> counts;
   for (std::size_t c = 0; c < chunks.size(); ++c) {
@@ -339,7 +357,7 @@ void mergeBins(std::vector<ChunkBins>& chunks, BlockTable& table, std::vector<st
     }
   }
   items.resize(begin.back());
-  tbb::parallel_for(std::size_t{0}, chunks.size(), [&](std::size_t c) {
+  parallelForEach(chunks.size(), [&](std::size_t c) {
     for (std::size_t j = 0; j < pos[c].size(); ++j)
       std::copy_n(chunks[c].items(j), chunks[c].count(j), items.begin() + pos[c][j]);
   });
@@ -423,7 +441,7 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   const std::size_t n_chunks = (n + kChunk - 1) / kChunk;
   std::vector<ChunkBins> bins(n_chunks);
   const DistanceTree& tree = impl.distance->tree();
-  tbb::parallel_for(std::size_t{0}, n_chunks, [&](std::size_t c) {
+  parallelForEach(n_chunks, [&](std::size_t c) {
     ChunkBins& out = bins[c];
     openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
     const std::size_t end = std::min(n, (c + 1) * kChunk);
@@ -475,109 +493,107 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   const float vs_f = static_cast<float>(vs);
   const float inv_kernel_sq =
       static_cast<float>(1.0 / (options.lateral_kernel_voxels * options.lateral_kernel_voxels));
-  tbb::parallel_for(
-      tbb::blocked_range<std::size_t>(0, table.size(), 4),
-      [&](const tbb::blocked_range<std::size_t>& range) {
-        std::vector<MomentSample> moment_batch;
-        for (std::size_t s = range.begin(); s != range.end(); ++s) {
-          DistanceLeaf* leaf = slots.leaf[s];
-          if (!leaf) continue;
-          LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
-                            cfg.max_weight, background);
-          const openvdb::Coord origin = leaf->origin();
-          const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
-          const Eigen::Vector3f lo = lo_i.cast<float>();
-          moment_batch.clear();
-          for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
-            const std::uint32_t k = items[e];
-            const PointRay& ray = rays[k];
-            const Eigen::Vector3f& u = ray.u;
-            const float r = ray.r;
-            float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
-            float t1 = r + trunc_v;
-            // Clip to the leaf box (slabs, with the ray's precomputed reciprocals).
-            bool hit = true;
-            for (int a = 0; a < 3; ++a) {
-              if (u[a] == 0) {
-                hit &= o_g[a] >= lo[a] && o_g[a] < lo[a] + leaf_size;
-                continue;
-              }
-              float ta = (lo[a] - o_g[a]) * ray.inv_u[a];
-              float tb = (lo[a] + leaf_size - o_g[a]) * ray.inv_u[a];
-              if (ta > tb) std::swap(ta, tb);
-              t0 = std::max(t0, ta);
-              t1 = std::min(t1, tb);
-            }
-            if (!hit || t0 > t1) continue;
-            // Voxel walk inside the leaf with the voxel centre's offset from the origin (rel),
-            // its projection on the ray (t_c) and the leaf offset kept incrementally.
-            const Eigen::Vector3f start = o_g + u * t0;
-            int l[3], step[3];
-            float t_max[3], t_delta[3];
-            Eigen::Vector3f rel;
-            for (int a = 0; a < 3; ++a) {
-              l[a] = std::clamp(static_cast<int>(start[a] - lo[a] + 1.0f) - 1, 0, kLeafDim - 1);
-              rel[a] = static_cast<float>(lo_i[a] + l[a]) + 0.5f - o_g[a];
-              if (u[a] > 0) {
-                step[a] = 1;
-                t_max[a] = (rel[a] + 0.5f) * ray.inv_u[a];
-                t_delta[a] = ray.inv_u[a];
-              } else if (u[a] < 0) {
-                step[a] = -1;
-                t_max[a] = (rel[a] - 0.5f) * ray.inv_u[a];
-                t_delta[a] = -ray.inv_u[a];
-              } else {
-                step[a] = 0;
-                t_max[a] = kInf;
-                t_delta[a] = kInf;
-              }
-            }
-            constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
-            int offset = l[0] * kStride[0] + l[1] * kStride[1] + l[2];
-            float t_c = rel.dot(u);
-            for (int guard = 0; guard < 3 * kLeafDim; ++guard) {
-              float sdf_m = (r - t_c) * vs_f;
-              if (sdf_m >= -trunc_m && (sdf_m <= trunc_m || carve)) {
-                sdf_m = std::min(sdf_m, trunc_m);
-                // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel
-                // on the ray; off the ray it errs by (lateral offset . normal) / cos(incidence).
-                // Rays are weighted down with their squared distance from the voxel centre (zero
-                // at the voxel's half diagonal), which cuts that error where rays are dense and
-                // leaves voxels only grazed by rays (at a scan's edge) unobserved.
-                const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
-                const float kernel = 1.0f - lateral_sq * inv_kernel_sq;
-                if (kernel > 0) {
-                  const float w = kernel * dropOff(ray.w, sdf_m, options.weights.drop_off,
-                                                   drop_start_m, trunc_m);
-                  writer.update(static_cast<std::uint32_t>(offset), sdf_m, w);
-                }
-              }
-              int a = t_max[0] < t_max[1] ? 0 : 1;
-              if (t_max[2] < t_max[a]) a = 2;
-              if (t_max[a] > t1) break;
-              l[a] += step[a];
-              if (l[a] < 0 || l[a] >= kLeafDim) break;
-              offset += step[a] * kStride[a];
-              rel[a] += static_cast<float>(step[a]);
-              t_c += static_cast<float>(step[a]) * u[a];
-              t_max[a] += t_delta[a];
-            }
-            if (moments) {
-              const Eigen::Vector3f p_g = o_g + u * r;
-              const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
-              const Eigen::Vector3i lv = vox - lo_i;
-              if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
-                const Eigen::Vector3f d_m =
-                    (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
-                moment_batch.push_back(
-                    {static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
-              }
+  parallelFor(table.size(), 4, [&](std::size_t range_begin, std::size_t range_end) {
+    std::vector<MomentSample> moment_batch;
+    for (std::size_t s = range_begin; s != range_end; ++s) {
+      DistanceLeaf* leaf = slots.leaf[s];
+      if (!leaf) continue;
+      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
+                        cfg.max_weight, background);
+      const openvdb::Coord origin = leaf->origin();
+      const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+      const Eigen::Vector3f lo = lo_i.cast<float>();
+      moment_batch.clear();
+      for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
+        const std::uint32_t k = items[e];
+        const PointRay& ray = rays[k];
+        const Eigen::Vector3f& u = ray.u;
+        const float r = ray.r;
+        float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
+        float t1 = r + trunc_v;
+        // Clip to the leaf box (slabs, with the ray's precomputed reciprocals).
+        bool hit = true;
+        for (int a = 0; a < 3; ++a) {
+          if (u[a] == 0) {
+            hit &= o_g[a] >= lo[a] && o_g[a] < lo[a] + leaf_size;
+            continue;
+          }
+          float ta = (lo[a] - o_g[a]) * ray.inv_u[a];
+          float tb = (lo[a] + leaf_size - o_g[a]) * ray.inv_u[a];
+          if (ta > tb) std::swap(ta, tb);
+          t0 = std::max(t0, ta);
+          t1 = std::min(t1, tb);
+        }
+        if (!hit || t0 > t1) continue;
+        // Voxel walk inside the leaf with the voxel centre's offset from the origin (rel),
+        // its projection on the ray (t_c) and the leaf offset kept incrementally.
+        const Eigen::Vector3f start = o_g + u * t0;
+        int l[3], step[3];
+        float t_max[3], t_delta[3];
+        Eigen::Vector3f rel;
+        for (int a = 0; a < 3; ++a) {
+          l[a] = std::clamp(static_cast<int>(start[a] - lo[a] + 1.0f) - 1, 0, kLeafDim - 1);
+          rel[a] = static_cast<float>(lo_i[a] + l[a]) + 0.5f - o_g[a];
+          if (u[a] > 0) {
+            step[a] = 1;
+            t_max[a] = (rel[a] + 0.5f) * ray.inv_u[a];
+            t_delta[a] = ray.inv_u[a];
+          } else if (u[a] < 0) {
+            step[a] = -1;
+            t_max[a] = (rel[a] - 0.5f) * ray.inv_u[a];
+            t_delta[a] = -ray.inv_u[a];
+          } else {
+            step[a] = 0;
+            t_max[a] = kInf;
+            t_delta[a] = kInf;
+          }
+        }
+        constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
+        int offset = l[0] * kStride[0] + l[1] * kStride[1] + l[2];
+        float t_c = rel.dot(u);
+        for (int guard = 0; guard < 3 * kLeafDim; ++guard) {
+          float sdf_m = (r - t_c) * vs_f;
+          if (sdf_m >= -trunc_m && (sdf_m <= trunc_m || carve)) {
+            sdf_m = std::min(sdf_m, trunc_m);
+            // Lateral kernel: the along-ray distance is the voxel's distance only for a voxel
+            // on the ray; off the ray it errs by (lateral offset . normal) / cos(incidence).
+            // Rays are weighted down with their squared distance from the voxel centre (zero
+            // at the voxel's half diagonal), which cuts that error where rays are dense and
+            // leaves voxels only grazed by rays (at a scan's edge) unobserved.
+            const float lateral_sq = std::max(0.0f, rel.squaredNorm() - t_c * t_c);
+            const float kernel = 1.0f - lateral_sq * inv_kernel_sq;
+            if (kernel > 0) {
+              const float w =
+                  kernel * dropOff(ray.w, sdf_m, options.weights.drop_off, drop_start_m, trunc_m);
+              writer.update(static_cast<std::uint32_t>(offset), sdf_m, w);
             }
           }
-          writer.addMoments(moment_batch);
-          slots.changed[s] = writer.changed() ? 1 : 0;
+          int a = t_max[0] < t_max[1] ? 0 : 1;
+          if (t_max[2] < t_max[a]) a = 2;
+          if (t_max[a] > t1) break;
+          l[a] += step[a];
+          if (l[a] < 0 || l[a] >= kLeafDim) break;
+          offset += step[a] * kStride[a];
+          rel[a] += static_cast<float>(step[a]);
+          t_c += static_cast<float>(step[a]) * u[a];
+          t_max[a] += t_delta[a];
         }
-      });
+        if (moments) {
+          const Eigen::Vector3f p_g = o_g + u * r;
+          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+          const Eigen::Vector3i lv = vox - lo_i;
+          if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
+            const Eigen::Vector3f d_m =
+                (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
+            moment_batch.push_back(
+                {static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
+          }
+        }
+      }
+      writer.addMoments(moment_batch);
+      slots.changed[s] = writer.changed() ? 1 : 0;
+    }
+  });
 
   return finishLeaves(impl, slots);
 }
@@ -792,7 +808,8 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   const int rows_per_chunk = std::max(stride, 8 / stride * stride);
   const int n_chunks = (H + rows_per_chunk - 1) / rows_per_chunk;
   std::vector<ChunkBins> bins(static_cast<std::size_t>(n_chunks));
-  tbb::parallel_for(0, n_chunks, [&](int c) {
+  parallelForEach(static_cast<std::size_t>(n_chunks), [&](std::size_t chunk) {
+    const int c = static_cast<int>(chunk);
     ChunkBins& out = bins[static_cast<std::size_t>(c)];
     const int v_end = std::min(H, (c + 1) * rows_per_chunk);
     for (int v = c * rows_per_chunk; v < v_end; ++v) {
@@ -855,62 +872,58 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   projector.bilinear = options.bilinear;
   projector.carve = carve;
 
-  tbb::parallel_for(
-      tbb::blocked_range<std::size_t>(0, table.size(), 2),
-      [&](const tbb::blocked_range<std::size_t>& range) {
-        std::vector<MomentSample> moment_batch;
-        for (std::size_t s = range.begin(); s != range.end(); ++s) {
-          DistanceLeaf* leaf = slots.leaf[s];
-          if (!leaf) continue;
-          LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
-                            cfg.max_weight, background);
-          const openvdb::Coord origin = leaf->origin();
-          const Eigen::Vector3f base =
-              M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()),
-                                  static_cast<float>(origin.z())) +
-              t_C;
-          std::array<float, kLeafDim> sdf, depth_m;
-          for (int x = 0; x < kLeafDim; ++x) {
-            for (int y = 0; y < kLeafDim; ++y) {
-              const Eigen::Vector3f p0 =
-                  base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
-              unsigned in_band = projector.project(p0, M.col(2), sdf.data(), depth_m.data());
-              while (in_band) {
-                const int z = std::countr_zero(in_band);
-                in_band &= in_band - 1;
-                const float w =
-                    dropOff(modelWeight(options.weights, depth_m[static_cast<std::size_t>(z)]),
-                            sdf[static_cast<std::size_t>(z)], options.weights.drop_off,
-                            drop_start_m, trunc_m);
-                if (w > 0) writer.update(leafOffset(x, y, z), sdf[static_cast<std::size_t>(z)], w);
-              }
-            }
+  parallelFor(table.size(), 2, [&](std::size_t range_begin, std::size_t range_end) {
+    std::vector<MomentSample> moment_batch;
+    for (std::size_t s = range_begin; s != range_end; ++s) {
+      DistanceLeaf* leaf = slots.leaf[s];
+      if (!leaf) continue;
+      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
+                        cfg.max_weight, background);
+      const openvdb::Coord origin = leaf->origin();
+      const Eigen::Vector3f base =
+          M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()),
+                              static_cast<float>(origin.z())) +
+          t_C;
+      std::array<float, kLeafDim> sdf, depth_m;
+      for (int x = 0; x < kLeafDim; ++x) {
+        for (int y = 0; y < kLeafDim; ++y) {
+          const Eigen::Vector3f p0 =
+              base + M.col(0) * static_cast<float>(x) + M.col(1) * static_cast<float>(y);
+          unsigned in_band = projector.project(p0, M.col(2), sdf.data(), depth_m.data());
+          while (in_band) {
+            const int z = std::countr_zero(in_band);
+            in_band &= in_band - 1;
+            const float w = dropOff(
+                modelWeight(options.weights, depth_m[static_cast<std::size_t>(z)]),
+                sdf[static_cast<std::size_t>(z)], options.weights.drop_off, drop_start_m, trunc_m);
+            if (w > 0) writer.update(leafOffset(x, y, z), sdf[static_cast<std::size_t>(z)], w);
           }
-          if (moments) {
-            const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
-            moment_batch.clear();
-            for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
-              const std::uint32_t pix = items[e];
-              const int u = static_cast<int>(pix % static_cast<std::uint32_t>(W));
-              const int v = static_cast<int>(pix / static_cast<std::uint32_t>(W));
-              const float d = D[pix];
-              const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx,
-                                          (static_cast<float>(v) - cy) / fy, 1.0f);
-              const Eigen::Vector3f p_g = o_g + R_g * ray_C * d;
-              const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
-              const Eigen::Vector3i l = vox - lo_i;
-              if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) continue;
-              const Eigen::Vector3f d_m =
-                  (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) *
-                  static_cast<float>(vs);
-              moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(l.x(), l.y(), l.z())),
-                                      d_m, modelWeight(options.weights, d)});
-            }
-            writer.addMoments(moment_batch);
-          }
-          slots.changed[s] = writer.changed() ? 1 : 0;
         }
-      });
+      }
+      if (moments) {
+        const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
+        moment_batch.clear();
+        for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
+          const std::uint32_t pix = items[e];
+          const int u = static_cast<int>(pix % static_cast<std::uint32_t>(W));
+          const int v = static_cast<int>(pix / static_cast<std::uint32_t>(W));
+          const float d = D[pix];
+          const Eigen::Vector3f ray_C((static_cast<float>(u) - cx) / fx,
+                                      (static_cast<float>(v) - cy) / fy, 1.0f);
+          const Eigen::Vector3f p_g = o_g + R_g * ray_C * d;
+          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+          const Eigen::Vector3i l = vox - lo_i;
+          if ((l.array() < 0).any() || (l.array() >= kLeafDim).any()) continue;
+          const Eigen::Vector3f d_m =
+              (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * static_cast<float>(vs);
+          moment_batch.push_back({static_cast<std::uint16_t>(leafOffset(l.x(), l.y(), l.z())), d_m,
+                                  modelWeight(options.weights, d)});
+        }
+        writer.addMoments(moment_batch);
+      }
+      slots.changed[s] = writer.changed() ? 1 : 0;
+    }
+  });
 
   return finishLeaves(impl, slots);
 }

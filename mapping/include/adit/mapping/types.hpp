@@ -29,11 +29,11 @@ struct BlockIndex {
 
 struct BlockIndexHash {
   std::size_t operator()(const BlockIndex& b) const noexcept {
-    // Large odd multipliers spread neighbouring blocks over the table.
-    const std::uint64_t h =
-        static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.x)) * 73856093ULL ^
-        static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.y)) * 19349669ULL ^
-        static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.z)) * 83492791ULL;
+    // Origins are multiples of 8: hash the block coordinates, not the voxel indices, or every
+    // hash is a multiple of 8 and power-of-two tables use an eighth of their buckets.
+    const auto h = static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.x >> 3)) * 73856093ULL ^
+                   static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.y >> 3)) * 19349669ULL ^
+                   static_cast<std::uint64_t>(static_cast<std::uint32_t>(b.z >> 3)) * 83492791ULL;
     return static_cast<std::size_t>(h);
   }
 };
