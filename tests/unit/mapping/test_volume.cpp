@@ -5,6 +5,8 @@
 #include <map>
 #include <set>
 
+#include <tbb/global_control.h>
+
 #include "adit/mapping/integrators.hpp"
 #include "support/scenes.hpp"
 
@@ -173,6 +175,12 @@ TEST(Moments, PlaneFromSurfacePoints) {
 // Run under ThreadSanitizer by .ci/tsan: a large scan and a depth image so that TBB spreads
 // the per-leaf phase over both cores; results must equal a single-threaded run bit for bit.
 TEST(Threading, ParallelIntegrationIsDeterministicAndRaceFree) {
+#if defined(ADIT_TSAN)
+  // Under ThreadSanitizer the integrators run on std::threads (mapping/src/parallel.hpp); TBB
+  // itself, which OpenVDB uses to build and free trees, is held to one thread because Debian's
+  // libtbb is not instrumented and its hand-over of work would be reported as races.
+  tbb::global_control one_tbb_thread(tbb::global_control::max_allowed_parallelism, 1);
+#endif
   const VolumeConfig cfg = config5cm();
   const Eigen::Vector3d o(2.5, 0.5, 0.3);
   const auto scan = sphereScan(o, 60000, 11);
