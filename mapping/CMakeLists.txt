@@ -2,6 +2,7 @@
 # Depends on OpenVDB, TBB and Eigen only (DESIGN.md module graph).
 add_library(adit_mapping STATIC
   src/status.cpp
+  src/validation.cpp
   src/tsdf_volume.cpp
   src/integrators.cpp
   src/marching_cubes.cpp

@@ -1,4 +1,5 @@
 #include "adit/mapping/integrators.hpp"
+#include "adit/mapping/validation.hpp"
 
 #include <algorithm>
 #include <bit>
@@ -22,18 +23,6 @@ constexpr float kInf = std::numeric_limits<float>::infinity();
 
 // ---------------------------------------------------------------------------------------------
 // Validation helpers.
-
-Status validatePose(const Eigen::Isometry3d& T, const char* field) {
-  const Eigen::Matrix4d& m = T.matrix();
-  if (!m.allFinite()) return Status::invalidArgument(field, "contains NaN or infinite values");
-  const Eigen::Matrix3d R = T.linear();
-  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 ||
-      R.determinant() < 0)
-    return Status::invalidArgument(field, "rotation part is not orthonormal with determinant +1");
-  if (std::abs(m(3, 0)) + std::abs(m(3, 1)) + std::abs(m(3, 2)) > 0 || m(3, 3) != 1.0)
-    return Status::invalidArgument(field, "last row must be [0 0 0 1]");
-  return Status::ok();
-}
 
 // ---------------------------------------------------------------------------------------------
 // Grid traversal (Amanatides & Woo) in "grid space" g = p / voxel_size + 0.5, where voxel i
@@ -404,7 +393,7 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
                                         const Eigen::Vector3d& origin_S,
                                         std::span<const Eigen::Vector3f> points_S,
                                         const PointIntegrationOptions& options) {
-  if (Status s = validatePose(T_W_S, "T_W_S"); !s) return s;
+  if (Status s = validateRigidTransform(T_W_S, "T_W_S"); !s) return s;
   if (!origin_S.allFinite())
     return Status::invalidArgument("origin_S", "contains NaN or infinite values");
   if (Status s = options.weights.validate(); !s) return s;
@@ -745,7 +734,7 @@ struct ColumnProjector {
 StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView& depth,
                                        const PinholeIntrinsics& K, const Eigen::Isometry3d& T_W_C,
                                        const DepthIntegrationOptions& options) {
-  if (Status s = validatePose(T_W_C, "T_W_C"); !s) return s;
+  if (Status s = validateRigidTransform(T_W_C, "T_W_C"); !s) return s;
   if (Status s = options.weights.validate(); !s) return s;
   if ((depth.depth_m == nullptr) == (depth.depth_raw == nullptr))
     return Status::invalidArgument("depth", "set exactly one of depth_m and depth_raw");

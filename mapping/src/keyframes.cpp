@@ -1,4 +1,5 @@
 #include "adit/mapping/keyframes.hpp"
+#include "adit/mapping/validation.hpp"
 
 #include <cmath>
 #include <cstring>
@@ -12,16 +13,6 @@ namespace adit::mapping {
 namespace {
 
 constexpr char kMagic[8] = {'A', 'D', 'I', 'T', 'K', 'F', '0', '1'};
-
-Status validatePoseField(const Eigen::Isometry3d& T, const char* field) {
-  if (!T.matrix().allFinite())
-    return Status::invalidArgument(field, "contains NaN or infinite values");
-  const Eigen::Matrix3d R = T.linear();
-  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5 ||
-      R.determinant() < 0)
-    return Status::invalidArgument(field, "rotation part is not orthonormal with determinant +1");
-  return Status::ok();
-}
 
 Status validateCovariance(const Matrix6d& C) {
   if (!C.allFinite())
@@ -84,7 +75,7 @@ class Reader {
 
 Status Keyframe::validate() const {
   if (id == kNoView) return Status::invalidArgument("id", "view id 0 is reserved for 'no view'");
-  if (Status s = validatePoseField(T_W_S, "T_W_S"); !s) return s;
+  if (Status s = validateRigidTransform(T_W_S, "T_W_S"); !s) return s;
   return validateCovariance(covariance);
 }
 
@@ -117,7 +108,7 @@ Status KeyframeStore::add(Keyframe keyframe) {
 
 Status KeyframeStore::updatePose(ViewId id, const Eigen::Isometry3d& T_W_S,
                                  const Matrix6d& covariance) {
-  if (Status s = validatePoseField(T_W_S, "T_W_S"); !s) return s;
+  if (Status s = validateRigidTransform(T_W_S, "T_W_S"); !s) return s;
   if (Status s = validateCovariance(covariance); !s) return s;
   std::lock_guard lock(mutex_);
   auto it = frames_.find(id);

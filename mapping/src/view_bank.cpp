@@ -1,4 +1,5 @@
 #include "adit/mapping/view_bank.hpp"
+#include "adit/mapping/validation.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -9,11 +10,7 @@
 namespace adit::mapping {
 
 Status VisibleViewsQuery::validate() const {
-  if (!T_W_C.matrix().allFinite())
-    return Status::invalidArgument("T_W_C", "contains NaN or infinite values");
-  const Eigen::Matrix3d R = T_W_C.linear();
-  if ((R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff() > 1e-5)
-    return Status::invalidArgument("T_W_C", "rotation part is not orthonormal");
+  if (Status s = validateRigidTransform(T_W_C, "T_W_C"); !s) return s;
   if (intrinsics.width_px <= 0 || intrinsics.height_px <= 0)
     return Status::invalidArgument("intrinsics.width_px", "image size must be positive");
   if (!(intrinsics.fx_px > 0) || !(intrinsics.fy_px > 0) || !std::isfinite(intrinsics.fx_px) ||

@@ -68,6 +68,20 @@ struct SceneCase {
 
 class AnalyticScenes : public ::testing::TestWithParam<SceneCase> {};
 
+// The three scenes, sized with `scale` so that voxel counts stay similar across voxel sizes.
+struct AnalyticShapes {
+  explicit AnalyticShapes(double scale)
+      : plane(Eigen::Vector3d(0.2, 0.1, 1.0), 0.03 * scale),
+        sphere(Eigen::Vector3d(0.01, -0.02, 0.03) * scale, 0.8 * scale),
+        cylinder(0.02 * scale, 0.01 * scale, 0.5 * scale, 1.2 * scale) {}
+  std::vector<std::pair<const char*, const Shape*>> all() const {
+    return {{"plane", &plane}, {"sphere", &sphere}, {"cylinder", &cylinder}};
+  }
+  PlaneShape plane;
+  SphereShape sphere;
+  CylinderOnGroundShape cylinder;
+};
+
 std::vector<Eigen::Isometry3d> viewsAround(const Eigen::Vector3d& target, double radius,
                                            double height, int n) {
   std::vector<Eigen::Isometry3d> poses;
@@ -101,12 +115,8 @@ TEST_P(AnalyticScenes, DepthImagesAreAccurate) {
   const PinholeIntrinsics K = smallCamera();
   const double scale = p.voxel_m / 0.05;  // scene size grows with the voxel so counts stay similar
 
-  const PlaneShape plane(Eigen::Vector3d(0.2, 0.1, 1.0), 0.03 * scale);
-  const SphereShape sphere(Eigen::Vector3d(0.01, -0.02, 0.03) * scale, 0.8 * scale);
-  const CylinderOnGroundShape cylinder(0.02 * scale, 0.01 * scale, 0.5 * scale, 1.2 * scale);
-  const std::vector<std::pair<const char*, const Shape*>> shapes = {
-      {"plane", &plane}, {"sphere", &sphere}, {"cylinder", &cylinder}};
-  for (const auto& [name, shape] : shapes) {
+  const AnalyticShapes scene(scale);
+  for (const auto& [name, shape] : scene.all()) {
     TsdfVolume volume(cfg);
     ViewId view = 1;
     for (const auto& T_W_C :
@@ -133,12 +143,8 @@ TEST_P(AnalyticScenes, PointScansAreAccurate) {
   cfg.voxel_size_m = p.voxel_m;
   cfg.truncation_m = p.voxel_m * p.trunc_voxels;
   const double scale = p.voxel_m / 0.05;
-  const PlaneShape plane(Eigen::Vector3d(0.2, 0.1, 1.0), 0.03 * scale);
-  const SphereShape sphere(Eigen::Vector3d(0.01, -0.02, 0.03) * scale, 0.8 * scale);
-  const CylinderOnGroundShape cylinder(0.02 * scale, 0.01 * scale, 0.5 * scale, 1.2 * scale);
-  const std::vector<std::pair<const char*, const Shape*>> shapes = {
-      {"plane", &plane}, {"sphere", &sphere}, {"cylinder", &cylinder}};
-  for (const auto& [name, shape] : shapes) {
+  const AnalyticShapes scene(scale);
+  for (const auto& [name, shape] : scene.all()) {
     TsdfVolume volume(cfg);
     ViewId view = 1;
     unsigned seed = 7;
