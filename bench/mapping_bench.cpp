@@ -25,8 +25,8 @@
 #include "adit/mapping/integrators.hpp"
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/tsdf_volume.hpp"
+#include "adit/tracking/sources/rgbd_sequence.hpp"
 #include "support/open3d_peer.hpp"
-#include "support/redwood.hpp"
 #include "support/tunnel_scans.hpp"
 
 namespace adit::bench {
@@ -207,7 +207,7 @@ struct DepthTimes {
 };
 
 // Frames 0..4 looped to `integrations` integrations; each integration is a new view.
-DepthTimes benchDepth(const test::RedwoodSequence& seq,
+DepthTimes benchDepth(const tracking::RgbdSequence& seq,
                       const std::vector<std::unique_ptr<test::Open3dDepthFrame>>& o3d_frames,
                       double voxel_m, const Options& opt, DepthMaps* keep) {
   const int n = opt.depth_integrations;
@@ -317,7 +317,7 @@ void benchFullMesh(DepthMaps& maps, const Options& opt, Report& report) {
 // with its origin at -voxel/2, where its voxel centres are adit's; against the published grid
 // (origin 0, offset by half a voxel) the one-voxel band at grazing angles aliases differently
 // in the two grids, which the mean picks up (see tests/unit/mapping/test_redwood_open3d.cpp).
-void benchMeshDistance(const test::RedwoodSequence& seq, const Options& opt, Report& report) {
+void benchMeshDistance(const tracking::RgbdSequence& seq, const Options& opt, Report& report) {
   const std::filesystem::path dir = opt.data_dir / "rgbd_redwood";
   const test::Open3dUniformResult published =
       orDie(test::runOpen3dUniformRealData(dir), "Open3D RealData");
@@ -487,8 +487,8 @@ int run(int argc, char** argv) {
   note("load average at start: %.2f on %d cores", load_start, kThreads);
 
   if (opt.depth || opt.mesh) {
-    const test::RedwoodSequence seq =
-        orDie(test::loadRedwood(opt.data_dir / "rgbd_redwood"), "loading rgbd_redwood");
+    const tracking::RgbdSequence seq =
+        orDie(tracking::loadRgbdSequence(opt.data_dir / "rgbd_redwood"), "loading rgbd_redwood");
     std::vector<std::unique_ptr<test::Open3dDepthFrame>> o3d_frames;
     for (std::size_t k = 0; k < seq.frames.size(); ++k)
       o3d_frames.push_back(

@@ -15,15 +15,14 @@ endfunction()
 # Real recorded data lives beside the project (../shared/data), never in the repository.
 set(ADIT_SHARED_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Shared real data")
 
-# adit_test_support: fixtures shared by tests and benches (Redwood loader, tunnel scans).
-find_package(nlohmann_json 3 REQUIRED)
+# adit_test_support: fixtures shared by tests and benches (tunnel scans; the Redwood frames are
+# read with adit_tracking's RGB-D sequence reader).
 add_library(adit_test_support STATIC
-  support/redwood.cpp
   support/tunnel_scans.cpp)
 target_include_directories(adit_test_support PUBLIC ${PROJECT_SOURCE_DIR}/tests)
 target_link_libraries(adit_test_support
-  PUBLIC adit_mapping Eigen3::Eigen
-  PRIVATE opencv_imgcodecs opencv_core nlohmann_json::nlohmann_json TBB::tbb)
+  PUBLIC adit_tracking adit_mapping Eigen3::Eigen
+  PRIVATE TBB::tbb)
 adit_target(adit_test_support)
 
 # adit_open3d_peer: Open3D (the peer) behind a light header; the only target that compiles
@@ -54,6 +53,10 @@ adit_add_test(mapping_tests
     unit/mapping/test_snapshot.cpp
     unit/mapping/test_compare.cpp
   LIBS adit_mapping assimp::assimp)
+
+adit_add_test(tracking_tests
+  SOURCES unit/tracking/test_rgbd_sequence.cpp
+  LIBS adit_tracking)
 
 # Cross-check against Open3D on the real Redwood frames (a separate binary: Open3D is heavy).
 if(TARGET adit_open3d_peer)

@@ -15,7 +15,7 @@
 #include <iomanip>
 #include <sstream>
 
-#include "support/redwood.hpp"
+#include "adit/tracking/sources/rgbd_sequence.hpp"
 
 namespace adit::test {
 
@@ -140,7 +140,7 @@ mapping::TriangleMesh Open3dUniformResult::cropToVolume(const mapping::TriangleM
 StatusOr<Open3dUniformResult> runOpen3dUniformRealData(const std::filesystem::path& dir,
                                                        const Open3dUniformSettings& settings) {
   quietOpen3d();
-  auto log = readRedwoodLog(dir / settings.pose_log);
+  auto log = tracking::readRedwoodLogMatrices(dir / settings.pose_log);
   if (!log) return log.status();
   const open3d::camera::PinholeCameraIntrinsic intrinsic(
       open3d::camera::PinholeCameraIntrinsicParameters::PrimeSenseDefault);
@@ -170,7 +170,7 @@ StatusOr<Open3dUniformResult> runOpen3dUniformRealData(const std::filesystem::pa
     const auto rgbd = open3d::geometry::RGBDImage::CreateFromColorAndDepth(
         color, depth, settings.depth_scale, settings.depth_trunc_m,
         /*convert_rgb_to_intensity=*/false);
-    const Eigen::Matrix4d extrinsic = (*log)[i].T_W_C.inverse();
+    const Eigen::Matrix4d extrinsic = (*log)[i].inverse();
     volume.Integrate(*rgbd, intrinsic, extrinsic);
   }
   result.mesh = fromOpen3d(*volume.ExtractTriangleMesh());

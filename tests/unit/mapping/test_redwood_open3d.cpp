@@ -30,8 +30,8 @@
 #include "adit/mapping/integrators.hpp"
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/tsdf_volume.hpp"
+#include "adit/tracking/sources/rgbd_sequence.hpp"
 #include "support/open3d_peer.hpp"
-#include "support/redwood.hpp"
 
 namespace adit::mapping {
 namespace {
@@ -62,9 +62,9 @@ class RedwoodOpen3dTest : public ::testing::Test {
     auto run = test::runOpen3dUniformRealData(redwoodDir(), aligned);
     ASSERT_TRUE(run.isOk()) << run.status().toString();
     open3d_aligned_ = new test::Open3dUniformResult(std::move(*run));
-    auto seq = test::loadRedwood(redwoodDir());
+    auto seq = tracking::loadRgbdSequence(redwoodDir());
     ASSERT_TRUE(seq.isOk()) << seq.status().toString();
-    sequence_ = new test::RedwoodSequence(std::move(*seq));
+    sequence_ = new tracking::RgbdSequence(std::move(*seq));
   }
   static void TearDownTestSuite() {
     delete open3d_;
@@ -81,12 +81,12 @@ class RedwoodOpen3dTest : public ::testing::Test {
 
   static test::Open3dUniformResult* open3d_;          // origin 0, as published
   static test::Open3dUniformResult* open3d_aligned_;  // origin -voxel/2: adit's voxel centres
-  static test::RedwoodSequence* sequence_;
+  static tracking::RgbdSequence* sequence_;
 };
 
 test::Open3dUniformResult* RedwoodOpen3dTest::open3d_ = nullptr;
 test::Open3dUniformResult* RedwoodOpen3dTest::open3d_aligned_ = nullptr;
-test::RedwoodSequence* RedwoodOpen3dTest::sequence_ = nullptr;
+tracking::RgbdSequence* RedwoodOpen3dTest::sequence_ = nullptr;
 
 TEST_F(RedwoodOpen3dTest, LoaderReadsWhatOpen3dReads) {
   const auto& seq = *sequence_;
@@ -116,7 +116,7 @@ TEST_F(RedwoodOpen3dTest, Open3dReproducesItsPublishedMesh) {
 }
 
 // adit's mesh of the five frames with Open3D's parameters.
-TriangleMesh aditRedwoodMesh(const test::RedwoodSequence& seq) {
+TriangleMesh aditRedwoodMesh(const tracking::RgbdSequence& seq) {
   VolumeConfig config;
   config.voxel_size_m = kVoxelM;
   config.truncation_m = kTruncationM;

@@ -24,10 +24,10 @@ mapping::DepthImageView RgbdSequence::depthView(std::size_t k) const {
   return v;
 }
 
-StatusOr<std::vector<Eigen::Isometry3d>> readRedwoodLog(const std::filesystem::path& path) {
+StatusOr<std::vector<Eigen::Matrix4d>> readRedwoodLogMatrices(const std::filesystem::path& path) {
   std::ifstream in(path);
   if (!in) return fileError(StatusCode::kNotFound, path, "cannot open pose log");
-  std::vector<Eigen::Isometry3d> poses;
+  std::vector<Eigen::Matrix4d> matrices;
   std::string line;
   int line_no = 0;
   while (std::getline(in, line)) {
@@ -49,13 +49,24 @@ StatusOr<std::vector<Eigen::Isometry3d>> readRedwoodLog(const std::filesystem::p
     if (!m.allFinite() || (m.row(3) - Eigen::RowVector4d(0, 0, 0, 1)).cwiseAbs().maxCoeff() > 1e-6)
       return fileError(StatusCode::kDataLoss, path,
                        "line " + std::to_string(line_no) + ": not a rigid transform");
+    matrices.push_back(m);
+  }
+  return matrices;
+}
+
+StatusOr<std::vector<Eigen::Isometry3d>> readRedwoodLog(const std::filesystem::path& path) {
+  auto matrices = readRedwoodLogMatrices(path);
+  if (!matrices) return matrices.status();
+  std::vector<Eigen::Isometry3d> poses;
+  for (std::size_t k = 0; k < matrices->size(); ++k) {
+    const Eigen::Matrix4d& m = (*matrices)[k];
     Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
     const Eigen::JacobiSVD<Eigen::Matrix3d> svd(m.topLeftCorner<3, 3>(),
                                                 Eigen::ComputeFullU | Eigen::ComputeFullV);
     T.linear() = svd.matrixU() * svd.matrixV().transpose();
     if ((T.linear() - m.topLeftCorner<3, 3>()).cwiseAbs().maxCoeff() > 1e-3)
       return fileError(StatusCode::kDataLoss, path,
-                       "line " + std::to_string(line_no) + ": rotation is not orthonormal");
+                       "matrix " + std::to_string(k) + ": rotation is not orthonormal");
     T.translation() = m.topRightCorner<3, 1>();
     poses.push_back(T);
   }

@@ -44,8 +44,10 @@ struct RgbdLoadOptions {
 StatusOr<RgbdSequence> loadRgbdSequence(const std::filesystem::path& dir,
                                         const RgbdLoadOptions& options = {});
 
-// Reads all 4x4 matrices of a Redwood .log file, rotations re-orthonormalised (the files
-// carry 6 significant digits).
+// Reads all 4x4 matrices of a Redwood .log file as written.
+StatusOr<std::vector<Eigen::Matrix4d>> readRedwoodLogMatrices(const std::filesystem::path& path);
+// The same as rigid transforms, rotations re-orthonormalised (the files carry 6 significant
+// digits, which pose validation to 1e-5 may reject).
 StatusOr<std::vector<Eigen::Isometry3d>> readRedwoodLog(const std::filesystem::path& path);
 
 }  // namespace adit::tracking
