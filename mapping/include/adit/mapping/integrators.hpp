@@ -8,9 +8,10 @@
 // cleared on de-integration.
 //
 // Threading rule: an integrator is a writer of the volume (one at a time, see
-// tsdf_volume.hpp). Internally it runs on TBB in three phases: (1) parallel binning of rays
-// into the leaf blocks they cross, (2) serial allocation of the leaves that do not exist yet
-// (the only phase that changes tree topology), (3) parallel update where each task owns one
+// tsdf_volume.hpp). Internally it runs on TBB (std::threads under ThreadSanitizer, see
+// src/parallel.hpp) in three phases: (1) parallel binning of rays into the leaf blocks they
+// cross, (2) a parallel read-only search for those leaves, then serial allocation of the
+// missing ones (the only tree topology change), (3) parallel update where each task owns one
 // leaf, its side block and its moments exclusively. No voxel is written by two tasks, no locks
 // are taken, and results are deterministic (rays are applied to a leaf in input order).
 #pragma once
