@@ -113,6 +113,17 @@ class CylinderOnGroundShape : public Shape {
   double cx_, cy_, r_, h_;
 };
 
+// A pinhole camera with its principal point at the image centre.
+inline mapping::PinholeIntrinsics centredCamera(int width_px, int height_px, double focal_px) {
+  mapping::PinholeIntrinsics K;
+  K.width_px = width_px;
+  K.height_px = height_px;
+  K.fx_px = K.fy_px = focal_px;
+  K.cx_px = 0.5 * (width_px - 1);
+  K.cy_px = 0.5 * (height_px - 1);
+  return K;
+}
+
 // Renders a z-depth image (metres, 0 = no surface) of `shape` from a camera at T_W_C.
 inline std::vector<float> renderDepth(const Shape& shape, const mapping::PinholeIntrinsics& K,
                                       const Eigen::Isometry3d& T_W_C, double max_depth_m = 20) {

@@ -18,15 +18,7 @@ using test::PlaneShape;
 using test::Shape;
 using test::SphereShape;
 
-PinholeIntrinsics smallCamera() {
-  PinholeIntrinsics K;
-  K.width_px = 320;
-  K.height_px = 240;
-  K.fx_px = K.fy_px = 260;
-  K.cx_px = 159.5;
-  K.cy_px = 119.5;
-  return K;
-}
+PinholeIntrinsics smallCamera() { return test::centredCamera(320, 240, 260); }
 
 struct Crossings {
   double rms_vox = 0, max_vox = 0;

@@ -388,15 +388,7 @@ ChangedBlocks integrate(TsdfVolume& volume, const Scan& scan, bool deintegrate =
   return changed.isOk() ? *changed : ChangedBlocks{};
 }
 
-PinholeIntrinsics smallCamera() {
-  PinholeIntrinsics K;
-  K.width_px = 160;
-  K.height_px = 120;
-  K.fx_px = K.fy_px = 130;
-  K.cx_px = 79.5;
-  K.cy_px = 59.5;
-  return K;
-}
+PinholeIntrinsics smallCamera() { return test::centredCamera(160, 120, 130); }
 
 struct Frame {
   Eigen::Isometry3d T_W_C;
