@@ -917,55 +917,6 @@ namespace {
 // Smallest gradient norm the Newton step trusts; a well-formed TSDF has |g| >= ~1.
 constexpr double kMinGradientNorm = 0.5;
 
-struct FieldSample {
-  double distance_m = 0;
-  Eigen::Vector3d gradient = Eigen::Vector3d::Zero();  // per metre
-};
-
-// Trilinear distance and its gradient from the eight voxels around p_W, with the semantics of
-// TsdfVolume::sampleDistance (all eight observed, weight >= min_weight), but through one
-// accessor per task instead of a root-to-leaf walk per corner.
-bool sampleField(const openvdb::tree::ValueAccessor<const DistanceTree>& acc,
-                 const TsdfVolume::Impl& impl, double voxel_size, float min_weight,
-                 const Eigen::Vector3d& p_W, FieldSample& out) {
-  const Eigen::Vector3d q = p_W / voxel_size;
-  const Eigen::Vector3d f = q.array().floor();
-  const Eigen::Vector3d t = q - f;
-  // Outside the index range of the tree the point cannot be observed.
-  if (!(f.cwiseAbs().maxCoeff() < 1e9)) return false;
-  const Eigen::Vector3i base = f.cast<int>();
-  std::array<double, 8> d{};
-  for (int corner = 0; corner < 8; ++corner) {
-    const openvdb::Coord c(base.x() + ((corner >> 2) & 1), base.y() + ((corner >> 1) & 1),
-                           base.z() + (corner & 1));
-    const DistanceLeaf* leaf = acc.probeConstLeaf(c);
-    if (!leaf) return false;
-    const openvdb::Index offset = DistanceLeaf::coordToOffset(c);
-    if (!leaf->isValueOn(offset)) return false;
-    const float w = impl.side(*leaf).weight[offset];
-    if (!(w > 0) || w < min_weight) return false;
-    d[static_cast<std::size_t>(corner)] = leaf->getValue(offset);
-  }
-  auto at = [&](int x, int y, int z) {
-    return d[static_cast<std::size_t>((x << 2) | (y << 1) | z)];
-  };
-  // Interpolate along z, then y, then x; derivatives of the same polynomial.
-  const double c00 = at(0, 0, 0) + t.z() * (at(0, 0, 1) - at(0, 0, 0));
-  const double c01 = at(0, 1, 0) + t.z() * (at(0, 1, 1) - at(0, 1, 0));
-  const double c10 = at(1, 0, 0) + t.z() * (at(1, 0, 1) - at(1, 0, 0));
-  const double c11 = at(1, 1, 0) + t.z() * (at(1, 1, 1) - at(1, 1, 0));
-  const double c0 = c00 + t.y() * (c01 - c00);
-  const double c1 = c10 + t.y() * (c11 - c10);
-  out.distance_m = c0 + t.x() * (c1 - c0);
-  const double gx = c1 - c0;
-  const double gy = (1 - t.x()) * (c01 - c00) + t.x() * (c11 - c10);
-  auto dz = [&](int x, int y) { return at(x, y, 1) - at(x, y, 0); };
-  const double gz = (1 - t.x()) * ((1 - t.y()) * dz(0, 0) + t.y() * dz(0, 1)) +
-                    t.x() * ((1 - t.y()) * dz(1, 0) + t.y() * dz(1, 1));
-  out.gradient = Eigen::Vector3d(gx, gy, gz) / voxel_size;
-  return true;
-}
-
 template <class Point>
 StatusOr<TsdfDistanceResult> queryTsdf(const TsdfVolume& volume, std::span<const Point> points_W,
                                        const TsdfDistanceOptions& options) {

@@ -148,21 +148,51 @@ std::optional<VoxelState> TsdfVolume::voxel(const VoxelIndex& ijk) const {
 
 std::optional<double> TsdfVolume::sampleDistance(const Eigen::Vector3d& p_W,
                                                  float min_weight) const {
-  const Eigen::Vector3d q = p_W / config_.voxel_size_m;
+  const openvdb::tree::ValueAccessor<const DistanceTree> acc(impl_->distance->tree());
+  FieldSample sample;
+  if (!sampleField(acc, *impl_, config_.voxel_size_m, min_weight, p_W, sample)) return std::nullopt;
+  return sample.distance_m;
+}
+
+bool sampleField(const openvdb::tree::ValueAccessor<const DistanceTree>& acc,
+                 const TsdfVolume::Impl& impl, double voxel_size, float min_weight,
+                 const Eigen::Vector3d& p_W, FieldSample& out) {
+  const Eigen::Vector3d q = p_W / voxel_size;
   const Eigen::Vector3d f = q.array().floor();
-  const Eigen::Vector3i base = f.cast<int>();
   const Eigen::Vector3d t = q - f;
-  double d = 0;
+  // Outside the index range of the tree the point cannot be observed.
+  if (!(f.cwiseAbs().maxCoeff() < 1e9)) return false;
+  const Eigen::Vector3i base = f.cast<int>();
+  std::array<double, 8> d{};
   for (int corner = 0; corner < 8; ++corner) {
-    const Eigen::Vector3i o((corner >> 2) & 1, (corner >> 1) & 1, corner & 1);
-    const auto s = voxel(base + o);
-    if (!s || s->weight < min_weight || s->weight <= 0) return std::nullopt;
-    const double wx = o.x() ? t.x() : 1 - t.x();
-    const double wy = o.y() ? t.y() : 1 - t.y();
-    const double wz = o.z() ? t.z() : 1 - t.z();
-    d += wx * wy * wz * s->distance_m;
+    const openvdb::Coord c(base.x() + ((corner >> 2) & 1), base.y() + ((corner >> 1) & 1),
+                           base.z() + (corner & 1));
+    const DistanceLeaf* leaf = acc.probeConstLeaf(c);
+    if (!leaf) return false;
+    const openvdb::Index offset = DistanceLeaf::coordToOffset(c);
+    if (!leaf->isValueOn(offset)) return false;
+    const float w = impl.side(*leaf).weight[offset];
+    if (!(w > 0) || w < min_weight) return false;
+    d[static_cast<std::size_t>(corner)] = leaf->getValue(offset);
   }
-  return d;
+  auto at = [&](int x, int y, int z) {
+    return d[static_cast<std::size_t>((x << 2) | (y << 1) | z)];
+  };
+  // Interpolate along z, then y, then x; derivatives of the same polynomial.
+  const double c00 = at(0, 0, 0) + t.z() * (at(0, 0, 1) - at(0, 0, 0));
+  const double c01 = at(0, 1, 0) + t.z() * (at(0, 1, 1) - at(0, 1, 0));
+  const double c10 = at(1, 0, 0) + t.z() * (at(1, 0, 1) - at(1, 0, 0));
+  const double c11 = at(1, 1, 0) + t.z() * (at(1, 1, 1) - at(1, 1, 0));
+  const double c0 = c00 + t.y() * (c01 - c00);
+  const double c1 = c10 + t.y() * (c11 - c10);
+  out.distance_m = c0 + t.x() * (c1 - c0);
+  const double gx = c1 - c0;
+  const double gy = (1 - t.x()) * (c01 - c00) + t.x() * (c11 - c10);
+  auto dz = [&](int x, int y) { return at(x, y, 1) - at(x, y, 0); };
+  const double gz = (1 - t.x()) * ((1 - t.y()) * dz(0, 0) + t.y() * dz(0, 1)) +
+                    t.x() * ((1 - t.y()) * dz(1, 0) + t.y() * dz(1, 1));
+  out.gradient = Eigen::Vector3d(gx, gy, gz) / voxel_size;
+  return true;
 }
 
 std::vector<ViewId> TsdfVolume::viewsAt(const VoxelIndex& ijk) const {

@@ -64,6 +64,18 @@ struct TsdfVolume::Impl {
   float background() const { return distance->background(); }
 };
 
+struct FieldSample {
+  double distance_m = 0;
+  Eigen::Vector3d gradient = Eigen::Vector3d::Zero();  // per metre
+};
+
+// Trilinear distance and its gradient from the eight voxels around p_W, when all eight are
+// observed with weight >= min_weight (TsdfVolume::sampleDistance and the comparison
+// primitive). The caller's accessor makes repeated queries cheap.
+bool sampleField(const openvdb::tree::ValueAccessor<const DistanceTree>& acc,
+                 const TsdfVolume::Impl& impl, double voxel_size, float min_weight,
+                 const Eigen::Vector3d& p_W, FieldSample& out);
+
 // Packs a block origin into one 64-bit key (21 bits per axis of origin / 8, offset binary).
 inline std::uint64_t blockKey(int bx, int by, int bz) {
   constexpr std::int64_t kBias = 1 << 20;
