@@ -28,12 +28,6 @@ class BlockTable {
       i = (i + 1) & mask_;
     }
   }
-  // True when `key` was not in the table before this call.
-  bool insertIsNew(std::uint64_t key) {
-    const std::size_t before = keys_.size();
-    insert(key);
-    return keys_.size() != before;
-  }
   std::size_t size() const { return keys_.size(); }
   std::uint64_t key(std::size_t slot) const { return keys_[slot]; }
 
