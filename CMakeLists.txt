@@ -33,12 +33,23 @@ find_package(TBB CONFIG REQUIRED)  # before OpenVDB, see DESIGN.md
 list(APPEND CMAKE_MODULE_PATH /usr/lib/x86_64-linux-gnu/cmake/OpenVDB)
 find_package(OpenVDB REQUIRED)
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
-find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs calib3d)
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs calib3d features2d video)
+find_package(embree 3 CONFIG REQUIRED)        # target `embree` (simulator only)
+find_package(assimp CONFIG REQUIRED)          # mesh import for the simulator and tests
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(ARAVIS REQUIRED IMPORTED_TARGET aravis-0.8)     # live cameras
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)   # see DESIGN.md: only this way
+find_package(Protobuf REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
+find_package(nlohmann_json CONFIG REQUIRED)
+find_package(spdlog CONFIG REQUIRED)
 
 enable_testing()
 
 add_subdirectory(mapping)
 add_subdirectory(tracking)
+add_subdirectory(api)
+add_subdirectory(proto)
 add_subdirectory(server)
 if(ADIT_BUILD_TESTS)
   add_subdirectory(tests)

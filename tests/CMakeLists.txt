@@ -42,8 +42,6 @@ if(ADIT_WITH_OPEN3D)
   endif()
 endif()
 
-# assimp: an independent mesh reader for the export tests (tests only).
-find_package(assimp REQUIRED)
 adit_add_test(mapping_tests
   SOURCES
     unit/mapping/test_integrators.cpp

@@ -1,9 +1,28 @@
-# adit_tracking: the tracking core and its sources (see README.md). So far: RGB-D sequences.
-add_library(adit_tracking STATIC
+# adit_tracking: the tracking core and its sources (see README.md). One library; the source
+# lists below are grouped by area so each area's files are listed in one place.
+set(ADIT_TRACKING_CORE_SOURCES
+  src/camera.cpp
+)
+# sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
+set(ADIT_TRACKING_DATASET_SOURCES
   src/sources/rgbd_sequence.cpp
+)
+# sources/sim: the Embree simulator.
+set(ADIT_TRACKING_SIM_SOURCES
+)
+# sources/live: Aravis cameras.
+set(ADIT_TRACKING_LIVE_SOURCES
+)
+
+add_library(adit_tracking STATIC
+  ${ADIT_TRACKING_CORE_SOURCES}
+  ${ADIT_TRACKING_DATASET_SOURCES}
+  ${ADIT_TRACKING_SIM_SOURCES}
+  ${ADIT_TRACKING_LIVE_SOURCES}
 )
 target_include_directories(adit_tracking PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(adit_tracking
-  PUBLIC adit_mapping Eigen3::Eigen
-  PRIVATE opencv_core opencv_imgcodecs)
+  PUBLIC adit_mapping Eigen3::Eigen opencv_core
+  PRIVATE opencv_imgproc opencv_imgcodecs opencv_calib3d opencv_features2d opencv_video
+          embree assimp::assimp PkgConfig::ARAVIS TBB::tbb)
 adit_target(adit_tracking)

@@ -6,7 +6,7 @@
 cmake_minimum_required(VERSION 3.25)
 
 set(allowed_mapping   mapping openvdb tbb Eigen)
-set(allowed_tracking  tracking mapping openvdb tbb Eigen opencv2 embree3 arv pcl)
+set(allowed_tracking  tracking mapping openvdb tbb Eigen opencv2 embree3 arv pcl assimp)
 set(allowed_api       api tracking mapping Eigen)
 set(allowed_proto     proto google grpcpp)
 # server: until the api facade exists, the `adit` tool calls mapping and tracking directly;
