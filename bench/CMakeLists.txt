@@ -1,5 +1,10 @@
 # Benchmarks. mapping_bench runs adit and its peer (Open3D) side by side in one process and
 # prints ratios; `bench/run NAME` builds and runs them (bench/README.md).
+# simulator_bench needs only adit_tracking (bench/run simulator).
+add_executable(simulator_bench simulator_bench.cpp)
+target_link_libraries(simulator_bench PRIVATE adit_tracking opencv_core)
+adit_target(simulator_bench)
+
 if(NOT TARGET adit_test_support)
   message(STATUS "bench/: needs adit_test_support (ADIT_BUILD_TESTS=ON); benches not built")
   return()

@@ -1,15 +1,16 @@
 find_package(GTest REQUIRED)
 include(GoogleTest)
 
-# adit_add_test(NAME SOURCES... LIBS ...): one GoogleTest binary, cases discovered by CTest.
+# adit_add_test(NAME SOURCES... LIBS ... [PROPERTIES prop value ...]): one GoogleTest binary,
+# cases discovered by CTest; PROPERTIES are added to every discovered case (e.g. RUN_SERIAL TRUE).
 function(adit_add_test name)
-  cmake_parse_arguments(T "" "" "SOURCES;LIBS" ${ARGN})
+  cmake_parse_arguments(T "" "" "SOURCES;LIBS;PROPERTIES" ${ARGN})
   add_executable(${name} ${T_SOURCES})
   target_link_libraries(${name} PRIVATE ${T_LIBS} GTest::gtest GTest::gtest_main)
   target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests)
   target_compile_definitions(${name} PRIVATE ADIT_SHARED_DATA_DIR="${ADIT_SHARED_DATA_DIR}")
   adit_target(${name})
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600 ${T_PROPERTIES})
 endfunction()
 
 # Real recorded data lives beside the project (../shared/data), never in the repository.
@@ -54,7 +55,23 @@ adit_add_test(mapping_tests
 
 adit_add_test(tracking_tests
   SOURCES unit/tracking/test_rgbd_sequence.cpp
-  LIBS adit_tracking)
+          unit/tracking/test_dataset.cpp
+          unit/tracking/test_calibration.cpp
+  LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
+
+# The Embree simulator (sources/sim).
+adit_add_test(sim_tests
+  SOURCES unit/tracking/test_simulator.cpp
+  LIBS adit_tracking opencv_imgproc opencv_calib3d opencv_imgcodecs)
+
+# Live Aravis cameras against arv-fake-gv-camera-0.8 processes on 127.0.0.1. Serial: only one
+# fake GigE Vision camera can serve UDP 127.0.0.1:3956 at a time.
+adit_add_test(live_camera_tests
+  SOURCES integration/test_live_camera.cpp
+  LIBS adit_tracking opencv_core
+  PROPERTIES RUN_SERIAL TRUE)
+target_compile_definitions(live_camera_tests PRIVATE ADIT_CLI_PATH="$<TARGET_FILE:adit>")
+add_dependencies(live_camera_tests adit)
 
 # Cross-check against Open3D on the real Redwood frames (a separate binary: Open3D is heavy).
 if(TARGET adit_open3d_peer)
@@ -70,3 +87,4 @@ add_test(NAME ModuleIncludeRulesCatchViolations
          COMMAND ${CMAKE_COMMAND} -DROOT=${CMAKE_CURRENT_SOURCE_DIR}/structure/violation_fixture
                  -P ${CMAKE_CURRENT_SOURCE_DIR}/structure/check_module_includes.cmake)
 set_tests_properties(ModuleIncludeRulesCatchViolations PROPERTIES WILL_FAIL TRUE)
+

@@ -6,12 +6,25 @@ set(ADIT_TRACKING_CORE_SOURCES
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES
   src/sources/rgbd_sequence.cpp
+  src/sources/dataset.cpp
+  src/sources/replay.cpp
+  src/sources/stereo_pairing.cpp
+  src/calibration.cpp
 )
 # sources/sim: the Embree simulator.
 set(ADIT_TRACKING_SIM_SOURCES
+  src/sources/sim/artefacts.cpp
+  src/sources/sim/renderer.cpp
+  src/sources/sim/route.cpp
+  src/sources/sim/scene.cpp
+  src/sources/sim/simulator.cpp
+  src/sources/sim/vehicle.cpp
 )
 # sources/live: Aravis cameras.
 set(ADIT_TRACKING_LIVE_SOURCES
+  src/sources/live/aravis_camera.cpp
+  src/sources/live/aravis_stereo.cpp
+  src/sources/live/live_recorder.cpp
 )
 
 add_library(adit_tracking STATIC

@@ -10,6 +10,10 @@
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/snapshot.hpp"
 #include "adit/tracking/sources/rgbd_sequence.hpp"
+#include "cmd_record.hpp"
+#include "cmd_replay.hpp"
+#include "cmd_calibrate.hpp"
+#include "cmd_simulate.hpp"
 
 namespace {
 
@@ -115,7 +119,12 @@ int main(int argc, char** argv) {
   cmd->add_option("--min-weight", fuse.min_weight, "Mesh only cubes whose voxels have this weight")
       ->capture_default_str();
   cmd->add_option("--snapshot", fuse.snapshot, "Also write the volume as a .vdb snapshot here");
+  int exit_code = 0;
+  adit::cli::addRecordCommand(app, exit_code);
+  adit::cli::addReplayCommand(app, exit_code);
+  adit::cli::addCalibrateCommand(app, exit_code);
+  adit::cli::addSimulateCommand(app, exit_code);
   CLI11_PARSE(app, argc, argv);
   if (cmd->parsed()) return fuseRgbd(fuse);
-  return 0;
+  return exit_code;
 }

@@ -1,0 +1,663 @@
+// The Embree simulator: exact depth on analytic artefacts, real mine meshes in metres, texture,
+// determinism, a chessboard calibration round trip and the vehicle rig / motion.
+#include <gtest/gtest.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <random>
+
+#include "adit/tracking/sources/dataset.hpp"
+#include "adit/tracking/sources/sim/artefacts.hpp"
+#include "adit/tracking/sources/sim/renderer.hpp"
+#include "adit/tracking/sources/sim/route.hpp"
+#include "adit/tracking/sources/sim/scene.hpp"
+#include "adit/tracking/sources/sim/simulator.hpp"
+#include "adit/tracking/sources/sim/vehicle.hpp"
+
+namespace adit::tracking::sim {
+namespace {
+
+const std::filesystem::path kData = ADIT_SHARED_DATA_DIR;
+
+CameraModel smallCamera(double k1 = 0.0) {
+  CameraModel m;
+  m.name = "cam";
+  m.width_px = 320;
+  m.height_px = 256;
+  m.fx_px = m.fy_px = 300;
+  m.cx_px = 159.5;
+  m.cy_px = 127.5;
+  m.distortion.k1 = k1;
+  m.distortion.k2 = 0.02 * (k1 != 0);
+  m.distortion.p1 = 0.001 * (k1 != 0);
+  return m;
+}
+
+// T_W_C of a camera at `eye` looking at `target` with image "up" near world +z.
+Eigen::Isometry3d lookAt(const Eigen::Vector3d& eye, const Eigen::Vector3d& target,
+                         const Eigen::Vector3d& up = Eigen::Vector3d::UnitZ()) {
+  const Eigen::Vector3d z = (target - eye).normalized();
+  Eigen::Vector3d x = z.cross(up);
+  if (x.norm() < 1e-6) x = z.cross(Eigen::Vector3d::UnitY());
+  x.normalize();
+  const Eigen::Vector3d y = z.cross(x);
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear().col(0) = x;
+  T.linear().col(1) = y;
+  T.linear().col(2) = z;
+  T.translation() = eye;
+  return T;
+}
+
+MeshLoadOptions upAxis(UpAxis up) {
+  MeshLoadOptions o;
+  o.up_axis = up;
+  return o;
+}
+
+MeshLoadOptions metresPerUnit(double mpu) {
+  MeshLoadOptions o;
+  o.metres_per_unit = mpu;
+  return o;
+}
+
+// Writes an image for a person to look at when ADIT_SIM_DUMP_DIR is set.
+void dump(const std::string& name, const cv::Mat& image) {
+  if (const char* dir = std::getenv("ADIT_SIM_DUMP_DIR")) {
+    cv::imwrite((std::filesystem::path(dir) / (name + ".png")).string(), image);
+  }
+}
+
+RenderConfig noiselessConfig() {
+  RenderConfig c;
+  c.read_noise_dn = 0;
+  c.want_points = true;
+  return c;
+}
+
+std::shared_ptr<const Scene> build(SceneDescription d) {
+  auto s = Scene::create(std::move(d));
+  EXPECT_TRUE(s.isOk()) << s.status().toString();
+  return s.isOk() ? *s : nullptr;
+}
+
+TEST(SimScene, AnalyticPlaneDepthIsExact) {
+  const Eigen::Vector3d p0(0.3, -0.2, 0.0), n = Eigen::Vector3d(0.2, -0.1, 1.0).normalized();
+  auto scene = build(makePlaneScene(p0, n));
+  ASSERT_TRUE(scene);
+  const CameraModel cam = smallCamera(-0.15);  // distorted: rays from backproject
+  const Eigen::Isometry3d T_W_C = lookAt({1.0, 0.5, 2.2}, {0.2, 0.1, 0.0});
+  Renderer r(scene, noiselessConfig());
+  auto out = r.render(cam, T_W_C, 1);
+  ASSERT_TRUE(out.isOk()) << out.status().toString();
+  double max_err = 0;
+  int checked = 0;
+  for (int v = 0; v < cam.height_px; ++v) {
+    for (int u = 0; u < cam.width_px; ++u) {
+      const Eigen::Vector3d ray_C = cam.backproject({double(u), double(v)});
+      const Eigen::Vector3d d_W = T_W_C.linear() * ray_C;
+      const double t = n.dot(p0 - T_W_C.translation()) / n.dot(d_W);  // z, as ray_C.z = 1
+      ASSERT_GT(t, 0);
+      const float z = out->depth_m.at<float>(v, u);
+      max_err = std::max(max_err, std::abs(z - t));
+      const cv::Vec3f p = out->points_W.at<cv::Vec3f>(v, u);
+      const Eigen::Vector3d p_true = T_W_C.translation() + t * d_W;
+      max_err = std::max(max_err, (Eigen::Vector3d(p[0], p[1], p[2]) - p_true).norm());
+      ++checked;
+    }
+  }
+  EXPECT_EQ(checked, cam.width_px * cam.height_px);
+  EXPECT_LT(max_err, 1e-4);
+}
+
+TEST(SimScene, AnalyticSphereDepthIsExact) {
+  const Eigen::Vector3d c(0.1, -0.05, 0.0);
+  const double radius = 0.4;
+  auto scene = build(makeSphereScene(c, radius));
+  ASSERT_TRUE(scene);
+  const CameraModel cam = smallCamera(-0.1);
+  const Eigen::Isometry3d T_W_C = lookAt({0.3, -1.6, 0.4}, c);
+  Renderer r(scene, noiselessConfig());
+  auto out = r.render(cam, T_W_C, 1);
+  ASSERT_TRUE(out.isOk());
+  double max_err = 0;
+  int hits = 0, misses = 0, mismatched = 0;
+  for (int v = 0; v < cam.height_px; ++v) {
+    for (int u = 0; u < cam.width_px; ++u) {
+      const Eigen::Vector3d d = T_W_C.linear() * cam.backproject({double(u), double(v)});
+      const Eigen::Vector3d o = T_W_C.translation() - c;
+      // |o + t d| = r, smallest root; z = t because the ray has unit z in C.
+      const double a = d.squaredNorm(), b = o.dot(d), cc = o.squaredNorm() - radius * radius;
+      const double disc = b * b - a * cc;
+      const float z = out->depth_m.at<float>(v, u);
+      if (std::abs(disc) < 1e-6 * a) continue;  // grazing rays: float rounding may go either way
+      if (disc < 0) {
+        ++misses;
+        if (z != 0.f) ++mismatched;
+        continue;
+      }
+      ++hits;
+      const double t = (-b - std::sqrt(disc)) / a;
+      max_err = std::max(max_err, std::abs(z - t));
+    }
+  }
+  EXPECT_GT(hits, 5000);
+  EXPECT_GT(misses, 5000);
+  EXPECT_EQ(mismatched, 0);
+  EXPECT_LT(max_err, 1e-4);
+}
+
+TEST(SimScene, PrimitiveIntersectionsMatchTheirDefinitions) {
+  AnalyticPrimitive cyl;
+  cyl.kind = AnalyticPrimitive::Kind::kCylinderPatch;
+  cyl.radius = 8.0;
+  cyl.half_angle_rad = 0.4;
+  cyl.half_y = 0.8;
+  double t;
+  Eigen::Vector3d n;
+  // Straight down onto the lowest line: hits z = 0 with normal +z.
+  ASSERT_TRUE(intersectPrimitive(cyl, {0, 0.3, 5}, {0, 0, -1}, 0, 1e9, &t, &n));
+  EXPECT_NEAR(t, 5.0, 1e-12);
+  EXPECT_NEAR(n.z(), 1.0, 1e-12);
+  // Off-centre: on the circle x^2 + (z - R)^2 = R^2.
+  ASSERT_TRUE(intersectPrimitive(cyl, {2.0, 0, 5}, {0, 0, -1}, 0, 1e9, &t, &n));
+  const double z = 5 - t;
+  EXPECT_NEAR(4.0 + (z - 8) * (z - 8), 64.0, 1e-9);
+  // Beyond the patch's angle and beyond its width: no hit.
+  EXPECT_FALSE(intersectPrimitive(cyl, {3.5, 0, 5}, {0, 0, -1}, 0, 1e9, &t, &n));
+  EXPECT_FALSE(intersectPrimitive(cyl, {0, 0.9, 5}, {0, 0, -1}, 0, 1e9, &t, &n));
+}
+
+TEST(SimArtefacts, BallBarCarriesThePaperDimensions) {
+  const SceneDescription d = makeBallBarScene();
+  ASSERT_EQ(d.truth.spheres.size(), 2u);
+  EXPECT_DOUBLE_EQ(d.truth.spheres[0].radius_m, 0.020030);
+  EXPECT_DOUBLE_EQ(d.truth.spheres[1].radius_m, 0.020057);
+  EXPECT_NEAR((d.truth.spheres[0].centre_W - d.truth.spheres[1].centre_W).norm(), 0.198513, 1e-12);
+  EXPECT_EQ(d.truth.marker_centres_W.size(), 69u);
+  for (const auto& s : d.truth.spheres) EXPECT_NEAR(s.centre_W.z(), s.radius_m, 1e-12);
+  // Rendered from above, the sphere tops are where the truth says (depth to the apex).
+  auto scene = build(d);
+  ASSERT_TRUE(scene);
+  CameraModel cam = smallCamera();
+  cam.fx_px = cam.fy_px = 900;
+  const Eigen::Vector3d apex = d.truth.spheres[1].centre_W + Eigen::Vector3d(0, 0, 0.020057);
+  Eigen::Isometry3d T_W_C =
+      lookAt(apex + Eigen::Vector3d(0, 0, 0.5), apex, Eigen::Vector3d::UnitY());
+  Renderer r(scene, noiselessConfig());
+  auto out = r.render(cam, T_W_C, 1);
+  ASSERT_TRUE(out.isOk());
+  const Eigen::Vector2d px = cam.project(T_W_C.inverse() * apex);
+  const int u = static_cast<int>(std::lround(px.x())), v = static_cast<int>(std::lround(px.y()));
+  const Eigen::Vector3d ray = T_W_C.linear() * cam.backproject({double(u), double(v)});
+  double t;
+  ASSERT_TRUE(intersectPrimitive(d.primitives[2], T_W_C.translation(), ray, 0, 1e9, &t, nullptr));
+  EXPECT_NEAR(out->depth_m.at<float>(v, u), t, 1e-5);
+  EXPECT_NEAR(t, 0.5, 1e-4);
+}
+
+TEST(SimScene, MineMeshesLoadInMetres) {
+  {
+    auto mine = loadMeshFile(kData / "mines/edgar_mine.dae", upAxis(UpAxis::kY));
+    ASSERT_TRUE(mine.isOk()) << mine.status().toString();
+    EXPECT_DOUBLE_EQ(mine->file_metres_per_unit, 1.0);
+    const Eigen::Vector3d size = mine->scene.bounds().sizes();
+    // README: about 287 x 506 m in plan; a single level a few metres high.
+    EXPECT_NEAR(size.x(), 287.7, 1.0);
+    EXPECT_NEAR(size.y(), 507.1, 1.0);
+    EXPECT_LT(size.z(), 10.0);
+    EXPECT_GT(size.z(), 3.0);
+    EXPECT_NEAR(static_cast<double>(mine->scene.triangleCount()), 22557.0, 20.0);
+  }
+  {
+    auto section = loadMeshFile(kData / "mines/edgar_section_03.dae");
+    ASSERT_TRUE(section.isOk()) << section.status().toString();
+    EXPECT_DOUBLE_EQ(section->file_metres_per_unit, 0.01);  // centimetres
+    EXPECT_EQ(section->file_up_axis, UpAxis::kY);
+    const Eigen::Vector3d size = section->scene.bounds().sizes();
+    EXPECT_NEAR(size.x(), 40.3, 0.2);
+    EXPECT_NEAR(size.y(), 54.1, 0.2);
+    EXPECT_NEAR(size.z(), 5.8, 0.2);  // floor to roof, z up after the Y_UP rotation
+    // An explicit unit override replaces the file's centimetres.
+    auto as_metres = loadMeshFile(kData / "mines/edgar_section_03.dae", metresPerUnit(1.0));
+    ASSERT_TRUE(as_metres.isOk());
+    EXPECT_NEAR(as_metres->scene.bounds().sizes().x(), 100 * size.x(), 1.0);
+  }
+  {
+    auto bunny = loadMeshFile(kData / "meshes/stanford-bunny.obj");
+    ASSERT_TRUE(bunny.isOk()) << bunny.status().toString();
+    EXPECT_GT(bunny->scene.triangleCount(), 60000u);
+  }
+  EXPECT_EQ(loadMeshFile(kData / "mines/nope.dae").status().code(), StatusCode::kNotFound);
+  EXPECT_EQ(loadMeshFile(kData / "mines/edgar_mine.model.config").status().code(),
+            StatusCode::kDataLoss);
+}
+
+}  // namespace
+}  // namespace adit::tracking::sim
+
+namespace adit::tracking::sim {
+namespace {
+
+TEST(SimRender, SameSeedSameImageDifferentSeedDifferentImage) {
+  auto scene = build(makeTunnelScene());
+  ASSERT_TRUE(scene);
+  const CameraModel cam = smallCamera(-0.1);
+  const Eigen::Isometry3d T_W_C = lookAt({3, 0, 1.6}, {10, 0.5, 1.0});
+  RenderConfig cfg;
+  cfg.read_noise_dn = 2.0;
+  Renderer r(scene, cfg);
+  auto a = r.render(cam, T_W_C, 7), b = r.render(cam, T_W_C, 7), c = r.render(cam, T_W_C, 8);
+  ASSERT_TRUE(a.isOk() && b.isOk() && c.isOk());
+  EXPECT_EQ(cv::norm(a->image, b->image, cv::NORM_INF), 0.0);
+  EXPECT_EQ(cv::norm(a->depth_m, b->depth_m, cv::NORM_INF), 0.0);
+  const double diff = cv::norm(a->image, c->image, cv::NORM_L1) / double(a->image.total());
+  EXPECT_GT(diff, 0.5);  // read noise of 2 DN: mean |difference| about 2.3 DN
+  EXPECT_LT(diff, 4.0);  // but the same scene
+  EXPECT_EQ(cv::norm(a->depth_m, c->depth_m, cv::NORM_INF), 0.0);  // noise is in the image only
+  // A second renderer (fresh ray tables, other threads) gives the same bits.
+  Renderer r2(scene, cfg);
+  auto d = r2.render(cam, T_W_C, 7);
+  ASSERT_TRUE(d.isOk());
+  EXPECT_EQ(cv::norm(a->image, d->image, cv::NORM_INF), 0.0);
+}
+
+TEST(SimRender, TunnelViewHasValidDepthAndTexture) {
+  TunnelConfig tc;
+  auto scene = build(makeTunnelScene(tc));
+  ASSERT_TRUE(scene);
+  const CameraModel cam = smallCamera(-0.1);
+  const Eigen::Isometry3d T_W_C = lookAt({3, 0.3, 1.8}, {12, 0.0, 1.2});
+  Renderer r(scene, RenderConfig{});
+  auto out = r.render(cam, T_W_C, 3);
+  ASSERT_TRUE(out.isOk());
+  dump("tunnel", out->image);
+  // Closed tunnel: every ray hits, within the tunnel's extent.
+  int valid = 0;
+  for (int v = 0; v < cam.height_px; ++v) {
+    for (int u = 0; u < cam.width_px; ++u) {
+      const float z = out->depth_m.at<float>(v, u);
+      if (z > 0.1f && z < 120.f) ++valid;
+    }
+  }
+  EXPECT_EQ(valid, cam.width_px * cam.height_px);
+  // Texture for stereo matching and KLT: many Shi-Tomasi corners, spread over the image.
+  std::vector<cv::Point2f> corners;
+  cv::goodFeaturesToTrack(out->image, corners, 1000, 0.01, 5);
+  EXPECT_GT(corners.size(), 200u);
+  int quadrants[4] = {0, 0, 0, 0};
+  for (const auto& p : corners) {
+    ++quadrants[(p.x > 0.5f * float(cam.width_px) ? 1 : 0) +
+                (p.y > 0.5f * float(cam.height_px) ? 2 : 0)];
+  }
+  for (int q : quadrants) EXPECT_GT(q, 20);
+  // Gradient energy of the texture itself (no read noise) where the light reaches.
+  RenderConfig clean;
+  clean.read_noise_dn = 0;
+  r.setConfig(clean);
+  auto noiseless = r.render(cam, T_W_C, 3);
+  ASSERT_TRUE(noiseless.isOk());
+  cv::Mat gx, gy, lit;
+  cv::Sobel(noiseless->image, gx, CV_32F, 1, 0);
+  cv::Sobel(noiseless->image, gy, CV_32F, 0, 1);
+  cv::compare(noiseless->image, 40, lit, cv::CMP_GT);
+  EXPECT_GT(cv::countNonZero(lit), 0.3 * cam.width_px * cam.height_px);
+  const double energy = cv::mean(cv::abs(gx) + cv::abs(gy), lit)[0];
+  EXPECT_GT(energy, 15.0);
+  // The true wall distance: the left wall is at y = +2.5, seen straight left.
+  const SceneHit hit = scene->intersect({5, 0, 1.5}, {0, 1, 0});
+  EXPECT_NEAR(hit.t, 2.5, 0.02);
+}
+
+TEST(SimRender, MineSectionRenderFromInsideHasValidDepth) {
+  auto section = loadMeshFile(kData / "mines/edgar_section_03.dae");
+  ASSERT_TRUE(section.isOk());
+  auto scene = build(section->scene);
+  ASSERT_TRUE(scene);
+  // Inside the tunnel: the floor cell farthest from the walls (found by casting rays).
+  const Eigen::AlignedBox3d box = section->scene.bounds();
+  const FloorMap floor =
+      mapFloor(*scene, Eigen::AlignedBox2d(box.min().head<2>(), box.max().head<2>()),
+               FloorMapConfig{.cell_m = 0.5});
+  ASSERT_GT(floor.floorCellCount(), 500u);  // a few hundred m^2 of drivable floor
+  const auto best = std::max_element(floor.clearance_m.begin(), floor.clearance_m.end()) -
+                    floor.clearance_m.begin();
+  const int bi = static_cast<int>(best % floor.nx), bj = static_cast<int>(best / floor.nx);
+  EXPECT_GT(floor.clearance_m[static_cast<std::size_t>(best)], 1.5);
+  const Eigen::Vector2d xy = floor.cellCentre(bi, bj);
+  const Eigen::Vector3d eye(xy.x(), xy.y(), floor.floor_z[static_cast<std::size_t>(best)] + 1.5);
+  const CameraModel cam = smallCamera(-0.1);
+  Renderer r(scene, RenderConfig{});
+  int good_views = 0;
+  for (int k = 0; k < 4; ++k) {
+    const double a = k * M_PI / 2;
+    auto out =
+        r.render(cam, lookAt(eye, eye + Eigen::Vector3d(std::cos(a), std::sin(a), -0.15)), 1);
+    ASSERT_TRUE(out.isOk());
+    dump("section" + std::to_string(k), out->image);
+    int valid = 0;
+    for (int v = 0; v < cam.height_px; ++v) {
+      for (int u = 0; u < cam.width_px; ++u) {
+        const float z = out->depth_m.at<float>(v, u);
+        valid += z > 0.05f && z < 60.f;
+      }
+    }
+    if (valid == cam.width_px * cam.height_px) ++good_views;  // a closed tube: every ray hits
+  }
+  EXPECT_EQ(good_views, 4);
+}
+
+TEST(SimRoute, RouteThroughTheProceduralTunnelKeepsToTheMiddle) {
+  const TunnelConfig tc;
+  const SceneDescription desc = makeTunnelScene(tc);
+  auto scene = build(desc);
+  ASSERT_TRUE(scene);
+  const Eigen::AlignedBox3d box = desc.bounds();
+  const FloorMap floor =
+      mapFloor(*scene, Eigen::AlignedBox2d(box.min().head<2>(), box.max().head<2>()));
+  const auto& main_line = desc.truth.centrelines_W[0];
+  const auto& bay = desc.truth.centrelines_W[2];
+  auto route =
+      findRoute(floor, {Eigen::Vector2d(3, 0), main_line.back().head<2>(), bay.back().head<2>()});
+  ASSERT_TRUE(route.isOk()) << route.status().toString();
+  ASSERT_GT(route->size(), 100u);
+  // Away from the junction and the bay, the route is on the main drive's centreline.
+  auto distToLine = [](const std::vector<Eigen::Vector3d>& line, const Eigen::Vector3d& p) {
+    double best = 1e9;
+    for (std::size_t i = 0; i + 1 < line.size(); ++i) {
+      const Eigen::Vector3d a = line[i], ab = line[i + 1] - line[i];
+      const double s = std::clamp((p - a).dot(ab) / ab.squaredNorm(), 0.0, 1.0);
+      best = std::min(best, (a + s * ab - p).norm());
+    }
+    return best;
+  };
+  int checked = 0;
+  for (const auto& p : *route) {
+    EXPECT_NEAR(p.z(), 0.0, 1e-3);
+    if (p.x() > 5 && p.x() < tc.straight1_m + 5) {
+      EXPECT_LT(distToLine(main_line, p), 0.3);
+      ++checked;
+    }
+  }
+  EXPECT_GT(checked, 30);
+  EXPECT_EQ(findRoute(floor, {Eigen::Vector2d(3, 0), Eigen::Vector2d(3, 40)}).status().code(),
+            StatusCode::kNotFound);
+}
+
+// Views of the chessboard, calibrated with OpenCV, give back the simulator's intrinsics.
+TEST(SimRender, ChessboardCalibrationRecoversIntrinsics) {
+  const ChessboardConfig board;
+  const SceneDescription desc = makeChessboardScene(board);
+  const std::vector<Eigen::Vector3d> corners_W = desc.truth.chessboard_corners_W;
+  auto scene = build(desc);
+  ASSERT_TRUE(scene);
+  CameraModel cam;
+  cam.name = "calib";
+  cam.width_px = 640;
+  cam.height_px = 480;
+  cam.fx_px = 620;
+  cam.fy_px = 618;
+  cam.cx_px = 322.3;
+  cam.cy_px = 236.8;
+  cam.distortion = {-0.12, 0.05, 0.0008, -0.0005, 0.0};
+  RenderConfig cfg;
+  cfg.supersampling = 3;  // antialiased edges, as a real lens and sensor give
+  cfg.read_noise_dn = 1.0;
+  cfg.light_dn_at_1m = 60;  // white squares at 120-200 DN: no clipping (it would bias the corners)
+  cfg.ambient_dn = 10;
+  Renderer r(scene, cfg);
+  std::vector<std::vector<cv::Point3f>> object_points;
+  std::vector<std::vector<cv::Point2f>> image_points;
+  // Views: tilted about both board axes, and with the board pushed towards the image corners
+  // so the distortion is seen across the field.
+  struct View {
+    double tilt_x_deg, tilt_y_deg, dist_m, shift_x_m, shift_y_m;
+  };
+  std::vector<View> views;
+  for (double tx : {-25.0, 0.0, 25.0}) {
+    for (double ty : {-30.0, 0.0, 30.0}) views.push_back({tx, ty, 0.5, 0, 0});
+  }
+  for (double sx : {-1.0, 1.0}) {
+    for (double sy : {-1.0, 1.0}) {
+      views.push_back({15 * sy, -15 * sx, 0.55, 0.09 * sx, 0.07 * sy});
+      views.push_back({-10 * sy, 10 * sx, 0.65, 0.13 * sx, 0.1 * sy});
+    }
+  }
+  int k = 0;
+  for (const View& view : views) {
+    ++k;
+    const Eigen::Vector3d dir =
+        Eigen::AngleAxisd(view.tilt_x_deg * M_PI / 180, Eigen::Vector3d::UnitX()) *
+        Eigen::AngleAxisd(view.tilt_y_deg * M_PI / 180, Eigen::Vector3d::UnitY()) *
+        Eigen::Vector3d::UnitZ();
+    // The camera looks at a point beside the board centre, so the board sits off-centre.
+    const Eigen::Vector3d target(view.shift_x_m, view.shift_y_m, 0);
+    const Eigen::Isometry3d T_W_C =
+        lookAt(view.dist_m * dir, target, Eigen::Vector3d(0.3 * (k % 2), -1, 0));
+    auto out = r.render(cam, T_W_C, static_cast<std::uint64_t>(k));
+    ASSERT_TRUE(out.isOk());
+    dump("chessboard" + std::to_string(k), out->image);
+    std::vector<cv::Point2f> found;
+    if (!cv::findChessboardCorners(out->image, {board.inner_corners_x, board.inner_corners_y},
+                                   found)) {
+      continue;
+    }
+    cv::cornerSubPix(out->image, found, {5, 5}, {-1, -1},
+                     {cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 50, 1e-4});
+    // Match each detection to the nearest true projection (OpenCV's order is ambiguous for a
+    // 180-degree turn).
+    std::vector<cv::Point3f> obj;
+    std::vector<cv::Point2f> img;
+    for (const auto& f : found) {
+      double best = 1e9;
+      Eigen::Vector3d best_p = Eigen::Vector3d::Zero();
+      for (const auto& p : corners_W) {
+        const double e = (cam.project(T_W_C.inverse() * p) - Eigen::Vector2d(f.x, f.y)).norm();
+        if (e < best) {
+          best = e;
+          best_p = p;
+        }
+      }
+      ASSERT_LT(best, 1.5);
+      obj.emplace_back(float(best_p.x()), float(best_p.y()), float(best_p.z()));
+      img.push_back(f);
+    }
+    // The rendered corners are where CameraModel::project puts them (antialiasing and noise
+    // leave about 0.1 px).
+    double sum = 0;
+    for (std::size_t q = 0; q < obj.size(); ++q) {
+      const Eigen::Vector3d p(obj[q].x, obj[q].y, obj[q].z);
+      sum += (cam.project(T_W_C.inverse() * p) - Eigen::Vector2d(img[q].x, img[q].y)).norm();
+    }
+    EXPECT_LT(sum / double(obj.size()), 0.2) << "view " << k;
+    object_points.push_back(obj);
+    image_points.push_back(img);
+  }
+  ASSERT_GE(object_points.size(), 14u);
+  cv::Mat K, D;
+  std::vector<cv::Mat> rvecs, tvecs;
+  const double rms = cv::calibrateCamera(object_points, image_points, {cam.width_px, cam.height_px},
+                                         K, D, rvecs, tvecs);
+  std::printf(
+      "calibrated from %zu views: rms %.3f px, fx %.3f (true %.3f), fy %.3f (%.3f), "
+      "cx %.3f (%.3f), cy %.3f (%.3f), k1 %.4f (%.4f)\n",
+      object_points.size(), rms, K.at<double>(0, 0), cam.fx_px, K.at<double>(1, 1), cam.fy_px,
+      K.at<double>(0, 2), cam.cx_px, K.at<double>(1, 2), cam.cy_px, D.at<double>(0),
+      cam.distortion.k1);
+  EXPECT_LT(rms, 0.2);
+  EXPECT_NEAR(K.at<double>(0, 0) / cam.fx_px, 1.0, 0.002);
+  EXPECT_NEAR(K.at<double>(1, 1) / cam.fy_px, 1.0, 0.002);
+  EXPECT_NEAR(K.at<double>(0, 2), cam.cx_px, 0.5);
+  EXPECT_NEAR(K.at<double>(1, 2), cam.cy_px, 0.5);
+  EXPECT_NEAR(D.at<double>(0), cam.distortion.k1, 0.01);
+}
+
+TEST(SimRender, CalibrationErrorsAreSeededAndSmall) {
+  VehicleRig v = makeVehicleRig();
+  std::mt19937_64 a(5), b(5), c(6);
+  const StereoRig ra = perturbRig(v.rigs[0], {}, a), rb = perturbRig(v.rigs[0], {}, b),
+                  rc = perturbRig(v.rigs[0], {}, c);
+  EXPECT_EQ(ra.left.fx_px, rb.left.fx_px);
+  EXPECT_EQ(ra.T_L_R.matrix(), rb.T_L_R.matrix());
+  EXPECT_NE(ra.left.fx_px, rc.left.fx_px);
+  EXPECT_NE(ra.left.fx_px, v.rigs[0].left.fx_px);
+  EXPECT_NEAR(ra.left.fx_px / v.rigs[0].left.fx_px, 1.0, 5 * 5e-4);
+  EXPECT_NEAR(ra.left.cx_px, v.rigs[0].left.cx_px, 5 * 0.3);
+  EXPECT_NEAR((ra.T_L_R.translation() - v.rigs[0].T_L_R.translation()).norm(), 0, 5 * 3.5e-4);
+  EXPECT_TRUE(ra.validate().isOk());
+}
+
+TEST(SimVehicle, RigAndOutAndBackMotion) {
+  const VehicleRig v = makeVehicleRig();
+  ASSERT_EQ(v.rigs.size(), 2u);
+  for (const auto& rig : v.rigs) {
+    EXPECT_TRUE(rig.validate().isOk());
+    EXPECT_NEAR(rig.baselineM(), 0.3, 1e-12);
+  }
+  // Combined horizontal field of view: the outer image edges of the two left cameras.
+  auto edgeYawDeg = [&](int r, double u) {
+    const Eigen::Vector3d d_V = v.T_V_L[static_cast<std::size_t>(r)].linear() *
+                                v.rigs[static_cast<std::size_t>(r)].left.backproject(
+                                    {u, 0.5 * (v.rigs[0].left.height_px - 1)});
+    return std::atan2(d_V.y(), d_V.x()) * 180 / M_PI;
+  };
+  const double combined = edgeYawDeg(0, 0) - edgeYawDeg(1, v.rigs[1].left.width_px - 1);
+  EXPECT_NEAR(combined, 70.0, 3.0);
+  MotionConfig mc;
+  mc.speed_m_per_s = 0.5;
+  auto traj = makeOutAndBack({{0, 0, 0}, {10, 0, 0}, {10, 5, 0}}, mc);
+  ASSERT_TRUE(traj.isOk());
+  EXPECT_NEAR(traj->path_length_m, 15.0, 1e-12);
+  const std::size_t n = traj->T_W_V.size();
+  EXPECT_EQ(n, 2 * static_cast<std::size_t>(15.0 / (0.5 / 7.0)) + 1);
+  EXPECT_NEAR((traj->T_W_V.front().translation() - traj->T_W_V.back().translation()).norm(), 0,
+              1e-9);
+  EXPECT_NEAR(static_cast<double>(traj->stamp_ns[1] - traj->stamp_ns[0]), 1e9 / 7, 1);
+  for (std::size_t k = 1; k < n; ++k) {
+    const double step = (traj->T_W_V[k].translation() - traj->T_W_V[k - 1].translation()).norm();
+    EXPECT_NEAR(step, 0.5 / 7, 1e-9);
+    // Reversing back: the heading on the way back matches the way out at the same place.
+  }
+  EXPECT_NEAR((traj->T_W_V[n / 2 + 10].linear() - traj->T_W_V[n / 2 - 10].linear()).norm(), 0,
+              1e-9);
+  EXPECT_FALSE(makeOutAndBack({{0, 0, 0}}, mc).isOk());
+  mc.speed_m_per_s = 0;
+  EXPECT_EQ(makeOutAndBack({{0, 0, 0}, {1, 0, 0}}, mc).status().field(), "speed_m_per_s");
+}
+
+}  // namespace
+}  // namespace adit::tracking::sim
+
+namespace adit::tracking::sim {
+namespace {
+
+std::filesystem::path uniqueTempDir(const std::string& tag) {
+  const auto base = std::filesystem::temp_directory_path() /
+                    ("adit_sim_" + tag + "_" + std::to_string(::getpid()) + "_" +
+                     std::to_string(std::random_device{}()));
+  std::filesystem::create_directories(base);
+  return base;
+}
+
+std::string fileBytes(const std::filesystem::path& p) {
+  std::ifstream in(p, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+TEST(SimRun, WritesADeterministicDatasetWithGroundTruth) {
+  const auto dir = uniqueTempDir("run");
+  SimulationConfig c;
+  c.scene = "tunnel";
+  c.data_dir = kData;
+  c.max_frames = 3;
+  c.seed = 11;
+  c.vehicle.width_px = 320;  // small renders keep the test fast
+  c.vehicle.height_px = 256;
+  c.out_dir = dir / "a";
+  std::size_t calls = 0;
+  ASSERT_TRUE(runSimulation(c, [&](const SimulationProgress& p) {
+                calls = p.step;
+                EXPECT_EQ(p.steps, 3u);
+              }).isOk());
+  EXPECT_EQ(calls, 3u);
+  c.out_dir = dir / "b";
+  ASSERT_TRUE(runSimulation(c).isOk());
+  c.out_dir = dir / "c";
+  c.seed = 12;
+  ASSERT_TRUE(runSimulation(c).isOk());
+
+  auto reader = DatasetReader::open(dir / "a");
+  ASSERT_TRUE(reader.isOk()) << reader.status().toString();
+  const DatasetManifest& m = reader->manifest();
+  ASSERT_EQ(m.cameras.size(), 4u);
+  ASSERT_EQ(m.rigs.size(), 2u);
+  ASSERT_EQ(m.ground_truth.true_cameras.size(), 4u);
+  // The manifest carries perturbed calibration, the ground truth the true one.
+  EXPECT_NE(m.cameras[0].model.fx_px, m.ground_truth.true_cameras[0].model.fx_px);
+  EXPECT_NEAR(m.cameras[0].model.fx_px / m.ground_truth.true_cameras[0].model.fx_px, 1, 3e-3);
+  ASSERT_TRUE(m.ground_truth.scene_mesh.has_value());
+  EXPECT_TRUE(std::filesystem::exists(dir / "a" / m.ground_truth.scene_mesh->path));
+  EXPECT_EQ(reader->totalFrameCount(), 12u);
+  const auto poses = reader->groundTruthPoses("stereo_l");
+  ASSERT_EQ(poses.size(), 3u);
+  // 0.4 m/s at 7 frames/s along the tunnel.
+  EXPECT_NEAR((poses[1].T_W_S.translation() - poses[0].T_W_S.translation()).norm(), 0.4 / 7, 1e-9);
+  auto frame = reader->readFrame("stereo_r_right", 2);
+  ASSERT_TRUE(frame.isOk());
+  EXPECT_EQ(frame->image.cols, 320);
+  EXPECT_GT(cv::mean(frame->image)[0], 10.0);  // lit, not black
+
+  // Same seed, same bytes; another seed, other images (read noise) but the same poses.
+  const std::string f = "frames/stereo_l_left/00000002.png";
+  EXPECT_EQ(fileBytes(dir / "a" / f), fileBytes(dir / "b" / f));
+  EXPECT_NE(fileBytes(dir / "a" / f), fileBytes(dir / "c" / f));
+  EXPECT_EQ(fileBytes(dir / "a/ground_truth/poses.csv"),
+            fileBytes(dir / "c/ground_truth/poses.csv"));
+
+  // Errors name what is wrong.
+  c.out_dir = dir / "d";
+  c.rig = "handheld";
+  EXPECT_EQ(runSimulation(c).field(), "rig");
+  c.rig = "vehicle";
+  c.scene = "no-such-scene";
+  EXPECT_EQ(runSimulation(c).code(), StatusCode::kNotFound);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(SimRun, EdgarRouteRunsThroughTheMine) {
+  auto named = makeNamedScene("edgar", kData);
+  ASSERT_TRUE(named.isOk()) << named.status().toString();
+  ASSERT_GT(named->route_W.size(), 100u);
+  double length = 0;
+  for (std::size_t i = 1; i < named->route_W.size(); ++i) {
+    length += (named->route_W[i] - named->route_W[i - 1]).norm();
+  }
+  EXPECT_GT(length, 60.0);
+  EXPECT_LT(length, 120.0);
+  // Along the route, the floor is under the vehicle and walls are on both sides within a few m.
+  auto scene = build(named->description);
+  ASSERT_TRUE(scene);
+  for (std::size_t i = 0; i < named->route_W.size(); i += 20) {
+    const Eigen::Vector3d p = named->route_W[i] + Eigen::Vector3d(0, 0, 1.5);
+    const SceneHit down = scene->intersect(p, {0, 0, -1});
+    ASSERT_GE(down.geometry, 0);
+    EXPECT_NEAR(down.t, 1.5, 0.3);
+    int walls = 0;
+    for (int k = 0; k < 8; ++k) {
+      const double a = k * M_PI / 4;
+      walls += scene->intersect(p, {std::cos(a), std::sin(a), 0}, 25.0).geometry >= 0;
+    }
+    EXPECT_GE(walls, 6) << "route point " << i;
+  }
+}
+
+}  // namespace
+}  // namespace adit::tracking::sim
