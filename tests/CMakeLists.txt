@@ -59,6 +59,14 @@ adit_add_test(tracking_tests
           unit/tracking/test_calibration.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
 
+# The api facade (maps, runs, WAL, recovery); test_wal.cpp also tests api/src internals.
+adit_add_test(api_tests
+  SOURCES unit/api/test_requests.cpp
+          unit/api/test_wal.cpp
+          unit/api/test_map_service.cpp
+  LIBS adit_api)
+target_include_directories(api_tests PRIVATE ${PROJECT_SOURCE_DIR}/api/src)
+
 # The Embree simulator (sources/sim).
 adit_add_test(sim_tests
   SOURCES unit/tracking/test_simulator.cpp

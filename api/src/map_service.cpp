@@ -1,0 +1,1405 @@
+#include "adit/api/map_service.hpp"
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <cstdlib>
+#include <deque>
+#include <filesystem>
+#include <future>
+#include <map>
+#include <mutex>
+#include <shared_mutex>
+#include <thread>
+#include <unordered_map>
+#include <unordered_set>
+#include <variant>
+
+#include "adit/mapping/compare.hpp"
+#include "adit/mapping/integrators.hpp"
+#include "adit/mapping/keyframes.hpp"
+#include "adit/mapping/mesher.hpp"
+#include "adit/mapping/snapshot.hpp"
+#include "adit/mapping/tsdf_volume.hpp"
+#include "codec.hpp"
+#include "durable_file.hpp"
+#include "internal.hpp"
+#include "wal.hpp"
+
+namespace adit::api {
+
+namespace fs = std::filesystem;
+using mapping::IncrementalMesher;
+
+std::string defaultStorageDir() {
+  const char* xdg = std::getenv("XDG_DATA_HOME");
+  if (xdg != nullptr && xdg[0] != '\0') return (fs::path(xdg) / "adit").string();
+  return "./adit-data";
+}
+
+Status ServiceConfig::validate() const {
+  if (max_queue_batches == 0) return Status::invalidArgument("max_queue_batches", "must be >= 1");
+  if (keep_snapshots == 0) return Status::invalidArgument("keep_snapshots", "must be >= 1");
+  if (wal_segment_bytes < 4096)
+    return Status::invalidArgument("wal_segment_bytes", "must be at least 4096");
+  if (limits.max_measurements_per_batch == 0)
+    return Status::invalidArgument("limits.max_measurements_per_batch", "must be >= 1");
+  return Status::ok();
+}
+
+namespace {
+
+constexpr std::uint32_t kMapMetaMagic = 0x4D544D41u;    // "AMTM"
+constexpr std::uint32_t kSnapStateMagic = 0x54534E41u;  // "ANST"
+constexpr const char* kMapMetaFile = "map.meta";
+constexpr const char* kStateFile = "state.bin";
+constexpr const char* kVdbFile = "map.vdb";
+
+std::int64_t nowNs() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+std::string seqName(std::uint64_t seq) {
+  char name[32];
+  std::snprintf(name, sizeof name, "%020llu", static_cast<unsigned long long>(seq));
+  return name;
+}
+
+Status notFoundMap(const std::string& map) {
+  return Status(StatusCode::kNotFound, "no map named '" + map + "'", "map");
+}
+Status notFoundRun(const std::string& map, const std::string& run) {
+  return Status(StatusCode::kNotFound, "map '" + map + "' has no run named '" + run + "'", "run");
+}
+
+// The mesh as published to readers: immutable once shared.
+struct PublishedMesh {
+  std::uint64_t mesher_version = 0;
+  std::map<BlockIndex, std::shared_ptr<const IncrementalMesher::BlockMesh>> blocks;
+  std::map<BlockIndex, std::uint64_t> removed;  // block -> mesher version of its removal
+};
+
+struct RunState {
+  RunInfo info;  // static part (name, source, rig, created_ns) and counters
+  std::vector<TrajectoryPose> trajectory;
+};
+
+struct BatchTask {
+  std::shared_ptr<const internal::Batch> batch;
+  std::uint64_t wal_bytes = 0;
+};
+struct SnapshotTask {
+  std::shared_ptr<std::promise<StatusOr<SnapshotInfo>>> done;
+};
+struct StopTask {};
+using Task = std::variant<BatchTask, SnapshotTask, StopTask>;
+
+struct EdgeKeyHash {
+  std::size_t operator()(const mapping::EdgeKey& k) const noexcept {
+    const auto h = static_cast<std::uint64_t>(static_cast<std::uint32_t>(k.x)) * 73856093ULL ^
+                   static_cast<std::uint64_t>(static_cast<std::uint32_t>(k.y)) * 19349669ULL ^
+                   static_cast<std::uint64_t>(static_cast<std::uint32_t>(k.z)) * 83492791ULL ^
+                   static_cast<std::uint64_t>(k.axis) * 2654435761ULL;
+    return static_cast<std::size_t>(h);
+  }
+};
+
+// Welds per-block meshes by their edge keys (each vertex once; normals of seam copies summed
+// and renormalised, as IncrementalMesher::mesh does).
+mapping::TriangleMesh weldBlocks(
+    const std::vector<std::shared_ptr<const IncrementalMesher::BlockMesh>>& blocks) {
+  mapping::TriangleMesh out;
+  std::unordered_map<mapping::EdgeKey, std::uint32_t, EdgeKeyHash> index;
+  bool normals = !blocks.empty();
+  for (const auto& b : blocks)
+    normals = normals && b->mesh.normals_W.size() == b->mesh.vertices_W.size();
+  std::vector<std::uint32_t> remap;
+  for (const auto& b : blocks) {
+    const auto& m = b->mesh;
+    remap.resize(m.vertices_W.size());
+    for (std::size_t v = 0; v < m.vertices_W.size(); ++v) {
+      const auto [it, inserted] =
+          index.try_emplace(b->edge_keys[v], static_cast<std::uint32_t>(out.vertices_W.size()));
+      if (inserted) {
+        out.vertices_W.push_back(m.vertices_W[v]);
+        if (normals) out.normals_W.push_back(m.normals_W[v]);
+      } else if (normals) {
+        out.normals_W[it->second] += m.normals_W[v];
+      }
+      remap[v] = it->second;
+    }
+    for (const auto& t : m.triangles)
+      out.triangles.push_back({remap[t[0]], remap[t[1]], remap[t[2]]});
+  }
+  for (auto& n : out.normals_W) {
+    const float len = n.norm();
+    if (len > 0) n /= len;
+  }
+  return out;
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------
+// One map: its files, its writer (executor thread) and its published state.
+struct MapState {
+  std::string name;
+  std::string dir;
+  MapConfig config;
+  std::int64_t created_ns = 0;
+  std::uint64_t version_base = 0;  // added to mesher versions (MeshResponse::version)
+  const ServiceConfig* service = nullptr;
+
+  // Ack side: WAL appends and seq assignment, in this order of locking:
+  // ingest_mutex -> state_mutex -> queue_mutex.
+  std::mutex ingest_mutex;
+  internal::WalWriter wal;
+  std::uint64_t acked_seq = 0;  // guarded by ingest_mutex (copy in state)
+  std::unordered_set<ViewId> used_views;
+  bool deleted = false;
+
+  // Metadata writes (createRun) are serialised by this.
+  std::mutex meta_mutex;
+
+  // Counters, runs, trajectories.
+  mutable std::mutex state_mutex;
+  mutable std::condition_variable fused_cv;
+  std::map<std::string, RunState> runs;
+  std::uint64_t state_acked_seq = 0;
+  std::uint64_t fused_seq = 0;
+  std::uint64_t acked_measurements = 0;
+  std::uint64_t fused_measurements = 0;
+  std::uint64_t snapshot_count = 0;
+  std::uint64_t fusion_errors = 0;
+  std::string last_fusion_error;
+  std::optional<SnapshotInfo> last_snapshot;
+  std::vector<std::uint64_t> kept_snapshots;  // seqs on disk, ascending
+  std::atomic<std::uint64_t> wal_bytes{0};
+
+  // Executor queue.
+  std::mutex queue_mutex;
+  std::condition_variable queue_cv;
+  std::deque<Task> queue;
+  std::thread executor;
+
+  // Writer-owned; readers of the volume take volume_mutex shared.
+  mutable std::shared_mutex volume_mutex;
+  std::unique_ptr<mapping::TsdfVolume> volume;
+  // MapConfig::per_run_meshes: one volume per run that has fused measurements.
+  std::map<std::string, std::unique_ptr<mapping::TsdfVolume>> run_volumes;
+  mapping::KeyframeStore keyframes;
+  std::unique_ptr<IncrementalMesher> mesher;
+  std::uint64_t batches_since_snapshot = 0;
+  std::uint64_t wal_bytes_since_snapshot = 0;
+
+  // Published mesh: an immutable snapshot swapped under a mutex that is held only to copy or
+  // replace the pointer (libstdc++ 12's std::atomic<shared_ptr> is a spin lock as well, and
+  // ThreadSanitizer does not understand it).
+  mutable std::mutex published_mutex;
+  std::shared_ptr<const PublishedMesh> published = std::make_shared<const PublishedMesh>();
+
+  std::shared_ptr<const PublishedMesh> loadPublished() const {
+    std::lock_guard lock(published_mutex);
+    return published;
+  }
+  void storePublished(std::shared_ptr<const PublishedMesh> next) {
+    std::lock_guard lock(published_mutex);
+    published.swap(next);
+    // `next` (the old snapshot) is released outside the lock when the last reader drops it.
+  }
+
+  std::string walDir() const { return (fs::path(dir) / "wal").string(); }
+  std::string snapshotsDir() const { return (fs::path(dir) / "snapshots").string(); }
+
+  // --- metadata ---
+  std::string encodeMeta(const std::map<std::string, RunState>& run_map) const {
+    internal::Writer w;
+    w.str(name);
+    w.i64(created_ns);
+    internal::encodeMapConfig(config, w);
+    w.u64(run_map.size());
+    for (const auto& [run_name, r] : run_map) {
+      w.str(run_name);
+      w.u8(static_cast<std::uint8_t>(r.info.source));
+      w.str(r.info.source_uri);
+      internal::encodeRig(r.info.rig, w);
+      w.i64(r.info.created_ns);
+    }
+    // Fields added later follow the runs, so older files still read.
+    w.boolean(config.per_run_meshes);
+    return internal::sealFile(kMapMetaMagic, w.bytes());
+  }
+
+  // --- fusion (writer thread, or recovery before the executor starts) ---
+  // Fuses one measurement into `target` (the map's volume or a run's).
+  StatusOr<mapping::ChangedBlocks> integrateInto(mapping::TsdfVolume& target,
+                                                 const Measurement& m) const {
+    const mapping::WeightModel weights = internal::toWeightModel(config.weights);
+    Eigen::Isometry3d T;
+    T.matrix() = m.T_W_S;
+    if (m.kind == Measurement::Kind::kPoints) {
+      mapping::PointIntegrationOptions o;
+      o.view_id = m.view_id;
+      o.weights = weights;
+      o.space_carving = config.space_carving;
+      o.lateral_kernel_voxels = config.lateral_kernel_voxels;
+      std::vector<float> sigmas;
+      if (m.points.sigma_m.size() == 1) {
+        sigmas.assign(m.points.points_S.size(), m.points.sigma_m[0]);
+        o.sigma_m = sigmas;
+      } else {
+        o.sigma_m = m.points.sigma_m;
+      }
+      return mapping::integratePoints(target, T, m.points.origin_S, m.points.points_S, o);
+    }
+    const DepthData& d = m.depth;
+    mapping::DepthImageView view;
+    if (!d.depth_m.empty()) {
+      view.depth_m = d.depth_m.data();
+    } else {
+      view.depth_raw = d.depth_raw.data();
+      view.raw_per_m = d.raw_per_m;
+    }
+    view.width_px = d.width_px;
+    view.height_px = d.height_px;
+    mapping::DepthIntegrationOptions o;
+    o.view_id = m.view_id;
+    o.weights = weights;
+    o.min_depth_m = d.min_depth_m;
+    o.max_depth_m = d.max_depth_m;
+    o.space_carving = config.space_carving;
+    return mapping::integrateDepth(target, view, d.intrinsics, T, o);
+  }
+
+  mapping::VolumeConfig runVolumeConfig() const {
+    mapping::VolumeConfig c = internal::toVolumeConfig(config);
+    c.track_moments = false;
+    return c;
+  }
+
+  Status integrate(const internal::Batch& batch, mapping::ChangedBlocks& changed) {
+    std::string sensor;
+    {
+      std::lock_guard lock(state_mutex);
+      auto it = runs.find(batch.run);
+      if (it != runs.end() && it->second.info.rig) sensor = it->second.info.rig->name;
+    }
+    Status first_error;
+    const auto note = [&](const Status& s, std::size_t i) {
+      if (first_error.isOk())
+        first_error = internal::withFieldPrefix(
+            s, "seq " + std::to_string(batch.seq) + " measurements[" + std::to_string(i) + "].");
+    };
+    std::unique_lock vlock(volume_mutex);
+    mapping::TsdfVolume* run_volume = nullptr;
+    if (config.per_run_meshes) {
+      auto& slot = run_volumes[batch.run];
+      if (!slot) slot = std::make_unique<mapping::TsdfVolume>(runVolumeConfig());
+      run_volume = slot.get();
+    }
+    for (std::size_t i = 0; i < batch.measurements.size(); ++i) {
+      const Measurement& m = batch.measurements[i];
+      StatusOr<mapping::ChangedBlocks> r = integrateInto(*volume, m);
+      if (!r) {
+        note(r.status(), i);
+        continue;
+      }
+      changed.insert(changed.end(), r->begin(), r->end());
+      if (run_volume) {
+        if (StatusOr<mapping::ChangedBlocks> rr = integrateInto(*run_volume, m); !rr)
+          note(rr.status(), i);
+      }
+      if (m.view_id != mapping::kNoView) {
+        mapping::Keyframe kf;
+        kf.id = m.view_id;
+        kf.run = batch.run;
+        kf.sensor = sensor;
+        kf.T_W_S.matrix() = m.T_W_S;
+        kf.covariance = m.covariance ? *m.covariance : Matrix6d::Zero();
+        kf.stamp_ns = m.stamp_ns;
+        if (Status s = keyframes.add(std::move(kf)); !s) note(s, i);
+      }
+    }
+    return first_error;
+  }
+
+  void markFused(const internal::Batch& batch, const Status& fusion) {
+    std::lock_guard lock(state_mutex);
+    fused_seq = batch.seq;
+    fused_measurements += batch.measurements.size();
+    auto it = runs.find(batch.run);
+    if (it != runs.end()) {
+      it->second.info.fused_batches += 1;
+      it->second.info.fused_measurements += batch.measurements.size();
+      it->second.info.fused_seq = batch.seq;
+    }
+    if (!fusion) {
+      ++fusion_errors;
+      last_fusion_error = fusion.toString();
+    }
+    fused_cv.notify_all();
+  }
+
+  // Records an acked batch in the run's trajectory and counters (state_mutex held).
+  void recordAcked(const internal::Batch& batch) {
+    state_acked_seq = batch.seq;
+    acked_measurements += batch.measurements.size();
+    auto it = runs.find(batch.run);
+    if (it == runs.end()) return;
+    RunState& r = it->second;
+    r.info.acked_batches += 1;
+    r.info.acked_measurements += batch.measurements.size();
+    r.info.acked_seq = batch.seq;
+    for (std::size_t i = 0; i < batch.measurements.size(); ++i) {
+      const Measurement& m = batch.measurements[i];
+      TrajectoryPose p;
+      p.seq = batch.seq;
+      p.index = static_cast<std::uint32_t>(i);
+      p.stamp_ns = m.stamp_ns;
+      p.T_W_S = m.T_W_S;
+      p.covariance = m.covariance;
+      p.view_id = m.view_id;
+      r.trajectory.push_back(p);
+    }
+  }
+
+  void publish() {
+    auto current = loadPublished();
+    const std::uint64_t v = mesher->version();
+    if (v == current->mesher_version) return;
+    IncrementalMesher::Delta d = mesher->changesSince(current->mesher_version);
+    auto next = std::make_shared<PublishedMesh>(*current);
+    next->mesher_version = d.version;
+    for (auto& b : d.changed) {
+      next->removed.erase(b.block);
+      const BlockIndex key = b.block;
+      next->blocks[key] = std::make_shared<const IncrementalMesher::BlockMesh>(std::move(b));
+    }
+    for (const BlockIndex& r : d.removed) {
+      next->blocks.erase(r);
+      next->removed[r] = d.version;
+    }
+    storePublished(std::shared_ptr<const PublishedMesh>(std::move(next)));
+  }
+
+  void applyBatch(const BatchTask& task) {
+    mapping::ChangedBlocks changed;
+    Status fusion = integrate(*task.batch, changed);
+    std::sort(changed.begin(), changed.end());
+    changed.erase(std::unique(changed.begin(), changed.end()), changed.end());
+    // The mesher reads the volume; this thread is its only writer, so no lock is needed
+    // (readers of the volume may run concurrently with it).
+    mesher->update(*volume, changed);
+    publish();
+    markFused(*task.batch, fusion);
+    ++batches_since_snapshot;
+    wal_bytes_since_snapshot += task.wal_bytes;
+  }
+
+  // --- snapshots (writer thread) ---
+  StatusOr<SnapshotInfo> snapshot() {
+    const auto t0 = std::chrono::steady_clock::now();
+    std::uint64_t seq = 0;
+    std::map<std::string, std::vector<TrajectoryPose>> trajectories;
+    {
+      std::lock_guard lock(state_mutex);
+      seq = fused_seq;
+      if (last_snapshot && last_snapshot->seq == seq) return *last_snapshot;
+      for (const auto& [run_name, r] : runs) {
+        auto& t = trajectories[run_name];
+        for (const auto& p : r.trajectory)
+          if (p.seq <= seq) t.push_back(p);
+      }
+    }
+    const std::string snap_dir = (fs::path(snapshotsDir()) / seqName(seq)).string();
+    std::error_code ec;
+    fs::remove_all(snap_dir, ec);  // an incomplete earlier attempt at the same seq
+    if (Status s = internal::createDirectoryDurable(snap_dir); !s) return s;
+    const std::string vdb = (fs::path(snap_dir) / kVdbFile).string();
+    if (Status s = mapping::writeSnapshot(*volume, &keyframes, vdb,
+                                          {{"map", name}, {"seq", std::to_string(seq)}});
+        !s)
+      return s;
+    for (const auto& [run_name, run_volume] : run_volumes) {
+      const std::string path = (fs::path(snap_dir) / ("run-" + run_name + ".vdb")).string();
+      if (Status s = mapping::writeSnapshot(*run_volume, nullptr, path,
+                                            {{"map", name}, {"run", run_name}});
+          !s)
+        return s;
+    }
+    internal::Writer w;
+    w.u64(seq);
+    w.u64(trajectories.size());
+    for (const auto& [run_name, t] : trajectories) {
+      w.str(run_name);
+      w.u64(t.size());
+      for (const auto& p : t) {
+        w.u64(p.seq);
+        w.u32(p.index);
+        w.i64(p.stamp_ns);
+        internal::encodeMatrix4(p.T_W_S, w);
+        w.boolean(p.covariance.has_value());
+        if (p.covariance) internal::encodeMatrix6(*p.covariance, w);
+        w.u32(p.view_id);
+      }
+    }
+    // state.bin last: a snapshot directory without a valid one is incomplete.
+    if (Status s = internal::writeFileAtomic((fs::path(snap_dir) / kStateFile).string(),
+                                             internal::sealFile(kSnapStateMagic, w.bytes()));
+        !s)
+      return s;
+    if (Status s = internal::fsyncDirectory(snapshotsDir()); !s) return s;
+
+    SnapshotInfo info;
+    info.map = name;
+    info.seq = seq;
+    info.created_ns = nowNs();
+    info.directory = snap_dir;
+    for (const auto& e : fs::directory_iterator(snap_dir, ec))
+      if (e.is_regular_file(ec)) info.bytes += static_cast<std::uint64_t>(e.file_size(ec));
+    info.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+
+    std::vector<std::uint64_t> drop;
+    {
+      std::lock_guard lock(state_mutex);
+      last_snapshot = info;
+      ++snapshot_count;
+      kept_snapshots.push_back(seq);
+      std::sort(kept_snapshots.begin(), kept_snapshots.end());
+      while (kept_snapshots.size() > service->keep_snapshots) {
+        drop.push_back(kept_snapshots.front());
+        kept_snapshots.erase(kept_snapshots.begin());
+      }
+    }
+    for (std::uint64_t old : drop) fs::remove_all(fs::path(snapshotsDir()) / seqName(old), ec);
+    batches_since_snapshot = 0;
+    wal_bytes_since_snapshot = 0;
+
+    // Rotate the WAL and drop the segments every kept snapshot already contains.
+    std::uint64_t oldest_kept = seq;
+    {
+      std::lock_guard lock(state_mutex);
+      oldest_kept = kept_snapshots.front();
+    }
+    {
+      std::lock_guard ilock(ingest_mutex);
+      if (!deleted) {
+        if (Status s = wal.rotate(acked_seq + 1); !s) return s;
+      }
+    }
+    const auto segments = internal::listWalSegments(walDir());
+    for (std::size_t i = 0; i + 1 < segments.size(); ++i) {
+      // Segment i holds seqs [first_i, first_{i+1}); deletable when all are <= oldest_kept.
+      if (segments[i + 1].first_seq <= oldest_kept + 1) {
+        if (fs::remove(segments[i].path, ec)) wal_bytes -= segments[i].bytes;
+      }
+    }
+    return info;
+  }
+
+  StatusOr<SnapshotInfo> snapshotNoThrow() {
+    try {
+      return snapshot();
+    } catch (const std::exception& e) {
+      return Status(StatusCode::kInternal, std::string("snapshot threw: ") + e.what(), "map");
+    }
+  }
+
+  // --- executor ---
+  void run() {
+    for (;;) {
+      Task task;
+      {
+        std::unique_lock lock(queue_mutex);
+        queue_cv.wait(lock, [&] { return !queue.empty(); });
+        task = std::move(queue.front());
+        queue.pop_front();
+      }
+      if (std::holds_alternative<StopTask>(task)) return;
+      if (auto* snap = std::get_if<SnapshotTask>(&task)) {
+        snap->done->set_value(snapshotNoThrow());
+        continue;
+      }
+      const BatchTask& batch = std::get<BatchTask>(task);
+      try {
+        applyBatch(batch);
+      } catch (const std::exception& e) {
+        // A broken invariant in fusion: record it, keep the map serving (the batch stays in
+        // the WAL and is fused again after a restart).
+        markFused(*batch.batch,
+                  Status(StatusCode::kInternal, std::string("fusion threw: ") + e.what(), "seq"));
+      }
+      const bool by_batches = service->snapshot_every_batches > 0 &&
+                              batches_since_snapshot >= service->snapshot_every_batches;
+      const bool by_bytes = service->snapshot_every_wal_bytes > 0 &&
+                            wal_bytes_since_snapshot >= service->snapshot_every_wal_bytes;
+      if (by_batches || by_bytes) {
+        StatusOr<SnapshotInfo> s = snapshotNoThrow();
+        if (!s) {
+          std::lock_guard lock(state_mutex);
+          ++fusion_errors;
+          last_fusion_error = "automatic snapshot failed: " + s.status().toString();
+        }
+      }
+    }
+  }
+
+  void push(Task task) {
+    {
+      std::lock_guard lock(queue_mutex);
+      queue.push_back(std::move(task));
+    }
+    queue_cv.notify_one();
+  }
+
+  void start() {
+    executor = std::thread([this] { run(); });
+  }
+
+  void stop() {
+    if (!executor.joinable()) return;
+    push(StopTask{});
+    executor.join();
+  }
+
+  // --- readers ---
+  MapInfo info() const {
+    MapInfo out;
+    out.name = name;
+    out.config = config;
+    out.created_ns = created_ns;
+    {
+      std::lock_guard lock(state_mutex);
+      for (const auto& [run_name, r] : runs) out.runs.push_back(run_name);
+      out.acked_seq = state_acked_seq;
+      out.fused_seq = fused_seq;
+      out.acked_measurements = acked_measurements;
+      out.fused_measurements = fused_measurements;
+      out.queue_depth = static_cast<std::size_t>(state_acked_seq - fused_seq);
+      out.snapshot_count = snapshot_count;
+      if (last_snapshot) out.last_snapshot_seq = last_snapshot->seq;
+      out.fusion_errors = fusion_errors;
+      out.last_fusion_error = last_fusion_error;
+      for (const auto& [run_name, r] : runs)
+        out.memory_bytes += r.trajectory.capacity() * sizeof(TrajectoryPose);
+    }
+    auto mesh = loadPublished();
+    out.mesh_version = version_base + mesh->mesher_version;
+    out.mesh_blocks = mesh->blocks.size();
+    for (const auto& [b, m] : mesh->blocks)
+      out.memory_bytes += m->mesh.vertices_W.size() * 24 + m->mesh.triangles.size() * 12 +
+                          m->edge_keys.size() * sizeof(mapping::EdgeKey);
+    {
+      std::shared_lock vlock(volume_mutex);
+      out.voxel_count = volume->observedVoxelCount();
+      out.block_count = volume->blockCount();
+      out.memory_bytes += volume->memoryUsage().totalBytes();
+      for (const auto& [run_name, v] : run_volumes)
+        out.memory_bytes += v->memoryUsage().totalBytes();
+    }
+    out.wal_bytes = wal_bytes.load();
+    return out;
+  }
+};
+
+// ---------------------------------------------------------------------------------------------
+struct MapService::Impl {
+  ServiceConfig config;
+  std::string root;
+  RecoveryReport report;
+  mutable std::shared_mutex maps_mutex;
+  std::map<std::string, std::shared_ptr<MapState>> maps;
+  std::mutex epoch_mutex;
+  std::uint64_t last_epoch_seconds = 0;
+
+  std::atomic<std::uint64_t> batches_ingested{0}, measurements_ingested{0}, batches_rejected{0};
+
+  std::string mapsDir() const { return (fs::path(root) / "maps").string(); }
+  std::string trashDir() const { return (fs::path(root) / "trash").string(); }
+
+  // A fresh version base for a map instance: seconds since 2024-01-01 (strictly increasing
+  // over instances) shifted left by 21, so versions grow across restarts and re-creations and
+  // stay below 2^53 until about 2160: JSON clients (JavaScript's doubles) read them exactly.
+  // An instance would have to publish 2^21 versions per second of its age to reach the base
+  // of a later instance.
+  std::uint64_t nextVersionBase() {
+    constexpr std::uint64_t kEpoch2024_s = 1'704'067'200;
+    constexpr int kVersionBaseShift = 21;
+    std::lock_guard lock(epoch_mutex);
+    const auto now_s = static_cast<std::uint64_t>(nowNs() / 1'000'000'000);
+    const std::uint64_t since_epoch_s = now_s > kEpoch2024_s ? now_s - kEpoch2024_s : 0;
+    last_epoch_seconds = std::max(since_epoch_s, last_epoch_seconds + 1);
+    return last_epoch_seconds << kVersionBaseShift;
+  }
+
+  std::shared_ptr<MapState> find(const std::string& name) const {
+    std::shared_lock lock(maps_mutex);
+    auto it = maps.find(name);
+    return it == maps.end() ? nullptr : it->second;
+  }
+
+  std::shared_ptr<MapState> newState(const std::string& name, const MapConfig& cfg) {
+    auto st = std::make_shared<MapState>();
+    st->name = name;
+    st->dir = (fs::path(mapsDir()) / name).string();
+    st->config = cfg;
+    st->service = &config;
+    st->version_base = nextVersionBase();
+    st->volume = std::make_unique<mapping::TsdfVolume>(internal::toVolumeConfig(cfg));
+    mapping::MesherConfig mc;
+    mc.min_weight = cfg.mesh_min_weight;
+    st->mesher = std::make_unique<IncrementalMesher>(mc);
+    return st;
+  }
+
+  Status recoverMap(const std::string& dir, RecoveryReport::MapRecovery& rep,
+                    std::shared_ptr<MapState>& out);
+};
+
+Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapRecovery& rep,
+                                    std::shared_ptr<MapState>& out) {
+  const std::string meta_path = (fs::path(dir) / kMapMetaFile).string();
+  StatusOr<std::string> raw = internal::readWholeFile(meta_path);
+  if (!raw) return raw.status();
+  StatusOr<std::string> payload = internal::unsealFile(kMapMetaMagic, *raw, meta_path);
+  if (!payload) return payload.status();
+  internal::Reader r(*payload);
+  const std::string name = r.str();
+  const std::int64_t created_ns = r.i64();
+  MapConfig cfg = internal::decodeMapConfig(r);
+  const std::uint64_t n_runs = r.u64();
+  if (r.failed() || name != fs::path(dir).filename().string())
+    return Status(StatusCode::kDataLoss, "map metadata is corrupt", meta_path);
+  CreateMapRequest check{name, cfg};
+  if (Status s = check.validate(); !s)
+    return Status(StatusCode::kDataLoss, "map metadata holds an invalid config: " + s.toString(),
+                  meta_path);
+  std::vector<RunState> run_list;
+  for (std::uint64_t i = 0; i < n_runs && !r.failed(); ++i) {
+    RunState run;
+    run.info.map = name;
+    run.info.name = r.str();
+    run.info.source = static_cast<SourceKind>(std::min<std::uint8_t>(r.u8(), 3));
+    run.info.source_uri = r.str();
+    run.info.rig = internal::decodeRig(r);
+    run.info.created_ns = r.i64();
+    run_list.push_back(std::move(run));
+  }
+  if (!r.failed() && !r.atEnd()) cfg.per_run_meshes = r.boolean();
+  if (r.failed()) return Status(StatusCode::kDataLoss, "map metadata is corrupt", meta_path);
+  auto st = newState(name, cfg);
+  st->created_ns = created_ns;
+  for (auto& run : run_list) st->runs[run.info.name] = std::move(run);
+  rep.map = name;
+  if (Status s = internal::createDirectoryDurable(st->walDir()); !s) return s;
+  if (Status s = internal::createDirectoryDurable(st->snapshotsDir()); !s) return s;
+
+  // Newest complete snapshot.
+  std::uint64_t snap_seq = 0;
+  std::error_code ec;
+  std::vector<std::uint64_t> snaps;
+  for (const auto& e : fs::directory_iterator(st->snapshotsDir(), ec)) {
+    const std::string n = e.path().filename().string();
+    if (n.size() == 20 &&
+        std::all_of(n.begin(), n.end(), [](char c) { return c >= '0' && c <= '9'; }))
+      snaps.push_back(std::stoull(n));
+    else
+      fs::remove_all(e.path(), ec);  // temporary files of an interrupted write
+  }
+  std::sort(snaps.begin(), snaps.end());
+  for (auto it = snaps.rbegin(); it != snaps.rend(); ++it) {
+    const fs::path sdir = fs::path(st->snapshotsDir()) / seqName(*it);
+    const std::string state_path = (sdir / kStateFile).string();
+    StatusOr<std::string> sraw = internal::readWholeFile(state_path);
+    StatusOr<std::string> sp =
+        sraw ? internal::unsealFile(kSnapStateMagic, *sraw, state_path) : sraw.status();
+    if (!sp) {
+      rep.warnings.push_back("snapshot " + sdir.string() + " is incomplete (" +
+                             sp.status().toString() + "); removed");
+      fs::remove_all(sdir, ec);
+      continue;
+    }
+    StatusOr<mapping::Snapshot> snap = mapping::readSnapshot((sdir / kVdbFile).string());
+    if (!snap) {
+      rep.warnings.push_back("snapshot " + sdir.string() +
+                             " is unreadable: " + snap.status().toString());
+      continue;
+    }
+    internal::Reader sr(*sp);
+    const std::uint64_t seq = sr.u64();
+    const std::uint64_t n_traj = sr.u64();
+    std::map<std::string, std::vector<TrajectoryPose>> trajectories;
+    for (std::uint64_t i = 0; i < n_traj && !sr.failed(); ++i) {
+      const std::string run_name = sr.str();
+      const std::uint64_t n = sr.u64();
+      if (n > sp->size()) break;
+      auto& t = trajectories[run_name];
+      for (std::uint64_t k = 0; k < n && !sr.failed(); ++k) {
+        TrajectoryPose p;
+        p.seq = sr.u64();
+        p.index = sr.u32();
+        p.stamp_ns = sr.i64();
+        p.T_W_S = internal::decodeMatrix4(sr);
+        if (sr.boolean()) p.covariance = internal::decodeMatrix6(sr);
+        p.view_id = sr.u32();
+        t.push_back(p);
+      }
+    }
+    if (sr.failed() || seq != *it) {
+      rep.warnings.push_back("snapshot " + sdir.string() + " has a corrupt state file");
+      continue;
+    }
+    if (snap->volume->config().voxel_size_m != cfg.voxel_size_m ||
+        snap->volume->config().truncation_m != cfg.truncation_m) {
+      rep.warnings.push_back("snapshot " + sdir.string() + " does not match the map config");
+      continue;
+    }
+    std::map<std::string, std::unique_ptr<mapping::TsdfVolume>> run_volumes;
+    bool runs_ok = true;
+    if (cfg.per_run_meshes) {
+      for (const auto& [run_name, run] : st->runs) {
+        const fs::path p = sdir / ("run-" + run_name + ".vdb");
+        if (!fs::exists(p, ec)) continue;  // no measurements before the snapshot
+        StatusOr<mapping::Snapshot> rs = mapping::readSnapshot(p.string());
+        if (!rs) {
+          rep.warnings.push_back("snapshot " + sdir.string() + ": " + rs.status().toString());
+          runs_ok = false;
+          break;
+        }
+        run_volumes[run_name] = std::move(rs->volume);
+      }
+    }
+    if (!runs_ok) continue;
+    st->run_volumes = std::move(run_volumes);
+    st->volume = std::move(snap->volume);
+    st->keyframes = std::move(snap->keyframes);
+    for (ViewId id : st->keyframes.ids()) st->used_views.insert(id);
+    // Counters of the runs up to the snapshot, from their trajectories.
+    for (auto& [run_name, t] : trajectories) {
+      auto rit = st->runs.find(run_name);
+      if (rit == st->runs.end()) continue;
+      RunInfo& info = rit->second.info;
+      std::uint64_t last = 0;
+      for (const auto& p : t) {
+        if (p.seq != last) ++info.acked_batches;
+        last = p.seq;
+        info.acked_seq = p.seq;
+      }
+      info.acked_measurements = t.size();
+      info.fused_batches = info.acked_batches;
+      info.fused_measurements = info.acked_measurements;
+      info.fused_seq = info.acked_seq;
+      st->acked_measurements += t.size();
+      rit->second.trajectory = std::move(t);
+    }
+    snap_seq = seq;
+    rep.snapshot_seq = seq;
+    SnapshotInfo info;
+    info.map = name;
+    info.seq = seq;
+    info.directory = sdir.string();
+    info.created_ns =
+        static_cast<std::int64_t>(std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                      fs::last_write_time(sdir / kStateFile, ec).time_since_epoch())
+                                      .count());
+    for (const auto& e : fs::directory_iterator(sdir, ec))
+      if (e.is_regular_file(ec)) info.bytes += static_cast<std::uint64_t>(e.file_size(ec));
+    st->last_snapshot = info;
+    break;
+  }
+  for (std::uint64_t s : snaps)
+    if (s <= snap_seq && fs::exists(fs::path(st->snapshotsDir()) / seqName(s) / kStateFile, ec))
+      st->kept_snapshots.push_back(s);
+  st->fused_measurements = st->acked_measurements;
+  st->acked_seq = snap_seq;
+
+  // Replay the WAL after the snapshot.
+  std::uint64_t last_seq = snap_seq;
+  const auto segments = internal::listWalSegments(st->walDir());
+  std::uint64_t wal_bytes = 0;
+  for (const auto& seg : segments) {
+    StatusOr<internal::WalScan> scan = internal::scanWalSegment(
+        seg.path, true, [&](std::uint64_t seq, std::string_view rec) -> Status {
+          if (seq <= last_seq) {
+            ++rep.skipped_records;
+            return Status::ok();
+          }
+          auto batch = std::make_shared<internal::Batch>();
+          if (!internal::decodeBatch(rec, *batch))
+            return Status(StatusCode::kDataLoss,
+                          "WAL record " + std::to_string(seq) +
+                              " has a valid checksum but does "
+                              "not decode",
+                          seg.path);
+          batch->seq = seq;
+          if (seq != last_seq + 1)
+            rep.warnings.push_back("WAL gap: seq " + std::to_string(last_seq + 1) + " to " +
+                                   std::to_string(seq - 1) + " missing in " + seg.path);
+          {
+            std::lock_guard lock(st->state_mutex);
+            st->recordAcked(*batch);
+          }
+          for (const auto& m : batch->measurements)
+            if (m.view_id != mapping::kNoView) st->used_views.insert(m.view_id);
+          mapping::ChangedBlocks changed;
+          Status fusion = st->integrate(*batch, changed);
+          st->markFused(*batch, fusion);
+          last_seq = seq;
+          ++rep.replayed_batches;
+          return Status::ok();
+        });
+    if (!scan) return scan.status();
+    if (scan->truncated_bytes > 0) {
+      rep.truncated_bytes += scan->truncated_bytes;
+      rep.warnings.push_back("cut a torn tail of " + std::to_string(scan->truncated_bytes) +
+                             " bytes off " + seg.path);
+    }
+    wal_bytes += scan->valid_bytes;
+  }
+  st->acked_seq = last_seq;
+  {
+    std::lock_guard lock(st->state_mutex);
+    st->state_acked_seq = last_seq;
+    st->fused_seq = last_seq;
+  }
+  st->wal_bytes = wal_bytes;
+  st->batches_since_snapshot = rep.replayed_batches;
+  st->mesher->rebuild(*st->volume);
+  st->publish();
+  if (Status s =
+          st->wal.open(st->walDir(), last_seq + 1, config.wal_segment_bytes, config.sync_wal);
+      !s)
+    return s;
+  rep.acked_seq = last_seq;
+  out = std::move(st);
+  return Status::ok();
+}
+
+// ---------------------------------------------------------------------------------------------
+MapService::MapService(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+
+MapService::~MapService() {
+  std::unique_lock lock(impl_->maps_mutex);
+  for (auto& [name, st] : impl_->maps) st->stop();
+}
+
+StatusOr<std::unique_ptr<MapService>> MapService::open(const ServiceConfig& config) {
+  if (Status s = config.validate(); !s) return s;
+  const auto t0 = std::chrono::steady_clock::now();
+  auto impl = std::make_unique<Impl>();
+  impl->config = config;
+  impl->root = config.storage_dir.empty() ? defaultStorageDir() : config.storage_dir;
+  if (Status s = internal::createDirectoryDurable(impl->mapsDir()); !s) return s;
+  if (Status s = internal::createDirectoryDurable(impl->trashDir()); !s) return s;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(impl->trashDir(), ec)) fs::remove_all(e.path(), ec);
+
+  std::vector<std::string> dirs;
+  for (const auto& e : fs::directory_iterator(impl->mapsDir(), ec))
+    if (e.is_directory(ec)) dirs.push_back(e.path().string());
+  std::sort(dirs.begin(), dirs.end());
+  for (const std::string& dir : dirs) {
+    if (!fs::exists(fs::path(dir) / kMapMetaFile, ec)) {
+      // A map whose creation did not complete (map.meta is written last): discard.
+      fs::rename(dir, fs::path(impl->trashDir()) / fs::path(dir).filename(), ec);
+      fs::remove_all(fs::path(impl->trashDir()) / fs::path(dir).filename(), ec);
+      continue;
+    }
+    RecoveryReport::MapRecovery rep;
+    std::shared_ptr<MapState> st;
+    Status recovered;
+    try {
+      recovered = impl->recoverMap(dir, rep, st);
+    } catch (const std::exception& e) {
+      recovered = Status(StatusCode::kInternal, std::string("recovery threw: ") + e.what(), dir);
+    }
+    if (Status s = recovered; !s) {
+      for (auto& [n, m] : impl->maps) m->stop();
+      return s;
+    }
+    impl->report.maps.push_back(std::move(rep));
+    st->start();
+    impl->maps[st->name] = std::move(st);
+  }
+  impl->report.seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return std::unique_ptr<MapService>(new MapService(std::move(impl)));
+}
+
+const ServiceConfig& MapService::config() const { return impl_->config; }
+const std::string& MapService::storageDir() const { return impl_->root; }
+const RecoveryReport& MapService::recoveryReport() const { return impl_->report; }
+
+// --- maps ---
+StatusOr<MapInfo> MapService::createMap(const CreateMapRequest& request) {
+  if (Status s = request.validate(); !s) return s;
+  std::unique_lock lock(impl_->maps_mutex);
+  if (impl_->maps.count(request.name))
+    return Status(StatusCode::kAlreadyExists, "a map named '" + request.name + "' exists", "name");
+  auto st = impl_->newState(request.name, request.config);
+  st->created_ns = nowNs();
+  std::error_code ec;
+  if (fs::exists(st->dir, ec)) fs::remove_all(st->dir, ec);  // leftover of a failed creation
+  if (Status s = internal::createDirectoryDurable(st->walDir()); !s) return s;
+  if (Status s = internal::createDirectoryDurable(st->snapshotsDir()); !s) return s;
+  if (Status s =
+          st->wal.open(st->walDir(), 1, impl_->config.wal_segment_bytes, impl_->config.sync_wal);
+      !s)
+    return s;
+  // map.meta last: its presence makes the map exist after a crash.
+  if (Status s = internal::writeFileAtomic((fs::path(st->dir) / kMapMetaFile).string(),
+                                           st->encodeMeta({}));
+      !s) {
+    st->wal.close();
+    fs::remove_all(st->dir, ec);
+    return s;
+  }
+  st->publish();
+  st->start();
+  impl_->maps[request.name] = st;
+  lock.unlock();
+  return st->info();
+}
+
+StatusOr<MapInfo> MapService::getMap(const MapRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  return st->info();
+}
+
+std::vector<MapInfo> MapService::listMaps() const {
+  std::vector<std::shared_ptr<MapState>> all;
+  {
+    std::shared_lock lock(impl_->maps_mutex);
+    for (const auto& [n, st] : impl_->maps) all.push_back(st);
+  }
+  std::vector<MapInfo> out;
+  for (const auto& st : all) out.push_back(st->info());
+  return out;
+}
+
+Status MapService::deleteMap(const MapRequest& request) {
+  if (Status s = request.validate(); !s) return s;
+  std::shared_ptr<MapState> st;
+  {
+    std::unique_lock lock(impl_->maps_mutex);
+    auto it = impl_->maps.find(request.map);
+    if (it == impl_->maps.end()) return notFoundMap(request.map);
+    st = it->second;
+    impl_->maps.erase(it);
+  }
+  {
+    std::lock_guard ilock(st->ingest_mutex);
+    st->deleted = true;
+    st->wal.close();
+  }
+  {
+    // Drop queued work: the map is going away.
+    std::lock_guard qlock(st->queue_mutex);
+    for (auto& t : st->queue)
+      if (auto* snap = std::get_if<SnapshotTask>(&t))
+        snap->done->set_value(notFoundMap(request.map));
+    st->queue.clear();
+  }
+  st->stop();
+  std::error_code ec;
+  const fs::path trash =
+      fs::path(impl_->trashDir()) / (request.map + "." + std::to_string(nowNs()));
+  fs::rename(st->dir, trash, ec);
+  if (ec)
+    return Status(StatusCode::kUnavailable, "cannot move the map to the trash: " + ec.message(),
+                  st->dir);
+  if (Status s = internal::fsyncDirectory(impl_->mapsDir()); !s) return s;
+  fs::remove_all(trash, ec);
+  return Status::ok();
+}
+
+// --- runs ---
+StatusOr<RunInfo> MapService::createRun(const CreateRunRequest& request) {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  std::lock_guard mlock(st->meta_mutex);
+  std::map<std::string, RunState> runs;
+  {
+    std::lock_guard lock(st->state_mutex);
+    if (st->runs.count(request.name))
+      return Status(StatusCode::kAlreadyExists,
+                    "map '" + request.map + "' has a run named '" + request.name + "'", "name");
+    for (const auto& [n, r] : st->runs) runs[n].info = r.info;  // static parts only
+  }
+  RunState run;
+  run.info.map = request.map;
+  run.info.name = request.name;
+  run.info.source = request.source;
+  run.info.source_uri = request.source_uri;
+  run.info.rig = request.rig;
+  run.info.created_ns = nowNs();
+  runs[request.name].info = run.info;
+  if (Status s = internal::writeFileAtomic((fs::path(st->dir) / kMapMetaFile).string(),
+                                           st->encodeMeta(runs));
+      !s)
+    return s;
+  std::lock_guard lock(st->state_mutex);
+  st->runs[request.name] = run;
+  return run.info;
+}
+
+StatusOr<RunInfo> MapService::getRun(const RunRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  std::lock_guard lock(st->state_mutex);
+  auto it = st->runs.find(request.run);
+  if (it == st->runs.end()) return notFoundRun(request.map, request.run);
+  return it->second.info;
+}
+
+StatusOr<std::vector<RunInfo>> MapService::listRuns(const MapRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  std::lock_guard lock(st->state_mutex);
+  std::vector<RunInfo> out;
+  for (const auto& [n, r] : st->runs) out.push_back(r.info);
+  return out;
+}
+
+// --- ingest ---
+StatusOr<IngestResponse> MapService::ingest(const IngestRequest& request) {
+  if (Status s = request.validate(impl_->config.limits); !s) {
+    ++impl_->batches_rejected;
+    return s;
+  }
+  IngestRequest copy = request;
+  return ingestValidated(std::move(copy));
+}
+
+StatusOr<IngestResponse> MapService::ingest(IngestRequest&& request) {
+  if (Status s = request.validate(impl_->config.limits); !s) {
+    ++impl_->batches_rejected;
+    return s;
+  }
+  return ingestValidated(std::move(request));
+}
+
+StatusOr<IngestResponse> MapService::ingestValidated(IngestRequest&& request) {
+  auto st = impl_->find(request.map);
+  if (!st) {
+    ++impl_->batches_rejected;
+    return notFoundMap(request.map);
+  }
+  auto batch = std::make_shared<internal::Batch>();
+  batch->run = request.run;
+  batch->measurements = std::move(request.measurements);
+  internal::Writer w;
+  internal::encodeBatch(*batch, w);
+  const std::string& payload = w.bytes();
+
+  std::lock_guard ilock(st->ingest_mutex);
+  if (st->deleted) {
+    ++impl_->batches_rejected;
+    return notFoundMap(request.map);
+  }
+  {
+    std::lock_guard lock(st->state_mutex);
+    if (!st->runs.count(request.run)) {
+      ++impl_->batches_rejected;
+      return notFoundRun(request.map, request.run);
+    }
+    if (st->state_acked_seq - st->fused_seq >= impl_->config.max_queue_batches) {
+      ++impl_->batches_rejected;
+      return Status(StatusCode::kResourceExhausted,
+                    "map '" + request.map + "' has " +
+                        std::to_string(st->state_acked_seq - st->fused_seq) +
+                        " batches waiting to be fused; retry later",
+                    "map");
+    }
+  }
+  for (std::size_t i = 0; i < batch->measurements.size(); ++i) {
+    const ViewId id = batch->measurements[i].view_id;
+    if (id != mapping::kNoView && st->used_views.count(id)) {
+      ++impl_->batches_rejected;
+      return Status(StatusCode::kAlreadyExists,
+                    "view " + std::to_string(id) + " already exists in map '" + request.map + "'",
+                    "measurements[" + std::to_string(i) + "].view_id");
+    }
+  }
+  const std::uint64_t seq = st->acked_seq + 1;
+  if (Status s = st->wal.append(seq, payload); !s) {
+    ++impl_->batches_rejected;
+    return s;
+  }
+  st->acked_seq = seq;
+  batch->seq = seq;
+  for (const auto& m : batch->measurements)
+    if (m.view_id != mapping::kNoView) st->used_views.insert(m.view_id);
+  const std::uint64_t record_bytes = internal::kWalHeaderBytes + payload.size();
+  st->wal_bytes += record_bytes;
+  {
+    std::lock_guard lock(st->state_mutex);
+    st->recordAcked(*batch);
+  }
+  st->push(BatchTask{batch, record_bytes});
+  ++impl_->batches_ingested;
+  impl_->measurements_ingested += batch->measurements.size();
+  IngestResponse out;
+  out.acked_seq = seq;
+  out.measurements = batch->measurements.size();
+  return out;
+}
+
+Status MapService::waitFused(const WaitFusedRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  return waitFused(request.map, request.seq, std::chrono::milliseconds(request.timeout_ms));
+}
+
+Status MapService::waitFused(const std::string& map, std::uint64_t seq,
+                             std::chrono::milliseconds timeout) const {
+  if (Status s = validateName(map, "map"); !s) return s;
+  auto st = impl_->find(map);
+  if (!st) return notFoundMap(map);
+  std::unique_lock lock(st->state_mutex);
+  if (seq > st->state_acked_seq)
+    return Status(StatusCode::kOutOfRange,
+                  "seq " + std::to_string(seq) + " is beyond the map's acked_seq " +
+                      std::to_string(st->state_acked_seq),
+                  "seq");
+  if (!st->fused_cv.wait_for(lock, timeout, [&] { return st->fused_seq >= seq; }))
+    return Status(StatusCode::kUnavailable,
+                  "timed out waiting for seq " + std::to_string(seq) + " to be fused (fused " +
+                      std::to_string(st->fused_seq) + ")",
+                  "seq");
+  return Status::ok();
+}
+
+// --- queries ---
+StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  const auto pub = st->loadPublished();
+  const std::uint64_t base = st->version_base;
+  MeshResponse out;
+  out.version = base + pub->mesher_version;
+  out.format = request.format;
+  out.mime_type = mapping::meshFormatMimeType(request.format);
+
+  const double vs = st->config.voxel_size_m;
+  const auto inBox = [&](const BlockIndex& b) {
+    if (!request.bbox) return true;
+    const Eigen::Vector3d lo = Eigen::Vector3d(b.x, b.y, b.z) * vs;
+    const Eigen::Vector3d hi = lo + Eigen::Vector3d::Constant(mapping::TsdfVolume::kLeafDim * vs);
+    return (lo.array() <= request.bbox->max_W.array()).all() &&
+           (hi.array() >= request.bbox->min_W.array()).all();
+  };
+
+  if (!request.since) {
+    std::vector<std::shared_ptr<const IncrementalMesher::BlockMesh>> blocks;
+    for (const auto& [b, m] : pub->blocks)
+      if (inBox(b)) blocks.push_back(m);
+    const mapping::TriangleMesh welded = weldBlocks(blocks);
+    out.bytes = mapping::encodeMesh(welded, request.format);
+    out.vertex_count = welded.vertexCount();
+    out.triangle_count = welded.triangleCount();
+    return out;
+  }
+  out.delta = true;
+  std::uint64_t since = *request.since;
+  // A version of another instance of the map (before a restart or a re-creation), or one
+  // that this instance never published: the client starts over.
+  if (since != 0 && (since < base || since > out.version)) {
+    out.reset = true;
+    since = 0;
+  }
+  const std::uint64_t since_mesher = since == 0 ? 0 : since - base;
+  for (const auto& [b, m] : pub->blocks) {
+    if (m->version <= since_mesher || !inBox(b)) continue;
+    MeshBlock mb;
+    mb.block = b;
+    mb.version = base + m->version;
+    mb.bytes = mapping::encodeMesh(m->mesh, request.format);
+    mb.vertex_count = m->mesh.vertexCount();
+    mb.triangle_count = m->mesh.triangleCount();
+    out.vertex_count += mb.vertex_count;
+    out.triangle_count += mb.triangle_count;
+    out.changed.push_back(std::move(mb));
+  }
+  if (since != 0) {
+    for (const auto& [b, v] : pub->removed)
+      if (v > since_mesher && inBox(b)) out.removed.push_back(b);
+  }
+  return out;
+}
+
+StatusOr<TrajectoryResponse> MapService::trajectory(const RunRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  std::lock_guard lock(st->state_mutex);
+  auto it = st->runs.find(request.run);
+  if (it == st->runs.end()) return notFoundRun(request.map, request.run);
+  TrajectoryResponse out;
+  out.map = request.map;
+  out.run = request.run;
+  out.poses = it->second.trajectory;
+  return out;
+}
+
+StatusOr<DriftResponse> MapService::drift(const RunRequest& request) const {
+  StatusOr<TrajectoryResponse> t = trajectory(request);
+  if (!t) return t.status();
+  DriftResponse out;
+  out.map = request.map;
+  out.run = request.run;
+  const auto& poses = t->poses;
+  out.measurements = poses.size();
+  for (std::size_t i = 1; i < poses.size(); ++i)
+    out.distance_travelled_m +=
+        (poses[i].T_W_S.block<3, 1>(0, 3) - poses[i - 1].T_W_S.block<3, 1>(0, 3)).norm();
+  if (!poses.empty()) out.duration_ns = poses.back().stamp_ns - poses.front().stamp_ns;
+  for (const auto& p : poses) {
+    if (!p.covariance) continue;
+    const Matrix6d& C = *p.covariance;
+    const double sp = std::sqrt(std::max(0.0, C(0, 0) + C(1, 1) + C(2, 2)));
+    out.sigma_position_m = sp;
+    out.sigma_heading_rad = std::sqrt(std::max(0.0, C(5, 5)));
+    out.max_sigma_position_m = std::max(out.max_sigma_position_m.value_or(0.0), sp);
+  }
+  if (out.sigma_position_m && out.distance_travelled_m > 0)
+    out.sigma_position_percent = *out.sigma_position_m / out.distance_travelled_m * 100.0;
+  return out;
+}
+
+StatusOr<ViewsAtResponse> MapService::viewsAt(const ViewsAtRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  ViewsAtResponse out;
+  std::vector<ViewId> ids;
+  {
+    std::shared_lock vlock(st->volume_mutex);
+    out.voxel = st->volume->voxelIndexOf(request.p_W);
+    ids = st->volume->viewsAt(out.voxel);
+  }
+  for (ViewId id : ids) {
+    ViewInfo v;
+    v.view_id = id;
+    if (auto kf = st->keyframes.get(id)) {
+      v.run = kf->run;
+      v.T_W_S = kf->T_W_S.matrix();
+      v.covariance = kf->covariance;
+      v.stamp_ns = kf->stamp_ns;
+    }
+    out.views.push_back(std::move(v));
+  }
+  return out;
+}
+
+StatusOr<CompareResponse> MapService::compare(const CompareRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  mapping::TriangleMesh run_mesh;
+  if (!request.run.empty()) {
+    {
+      std::lock_guard lock(st->state_mutex);
+      if (!st->runs.count(request.run)) return notFoundRun(request.map, request.run);
+    }
+    if (!st->config.per_run_meshes)
+      return Status(StatusCode::kFailedPrecondition,
+                    "map '" + request.map +
+                        "' keeps no per-run meshes (create it with config.per_run_meshes)",
+                    "run");
+    std::shared_lock vlock(st->volume_mutex);
+    auto it = st->run_volumes.find(request.run);
+    if (it == st->run_volumes.end())
+      return Status(StatusCode::kFailedPrecondition,
+                    "run '" + request.run + "' has no fused measurements yet", "run");
+    mapping::MesherConfig mc;
+    mc.min_weight = st->config.mesh_min_weight;
+    run_mesh = mapping::extractMesh(*it->second, mc);
+    if (run_mesh.empty())
+      return Status(StatusCode::kFailedPrecondition, "run '" + request.run + "' has no mesh yet",
+                    "run");
+  }
+  mapping::TriangleMesh reference = request.reference;
+  if (reference.empty()) {
+    StatusOr<mapping::TriangleMesh> read = mapping::readPly(request.reference_ply_path);
+    if (!read) return internal::withFieldPrefix(read.status(), "reference_ply_path: ");
+    reference = std::move(*read);
+  }
+  const auto pub = st->loadPublished();
+  mapping::TriangleMesh map_mesh;
+  if (request.run.empty()) {
+    std::vector<std::shared_ptr<const IncrementalMesher::BlockMesh>> blocks;
+    for (const auto& [b, m] : pub->blocks) blocks.push_back(m);
+    map_mesh = weldBlocks(blocks);
+  } else {
+    map_mesh = std::move(run_mesh);
+  }
+  if (map_mesh.empty())
+    return Status(StatusCode::kFailedPrecondition, "the map has no mesh yet", "map");
+  StatusOr<mapping::SymmetricDistance> d =
+      mapping::symmetricMeshDistance(map_mesh, reference, request.sampling, request.options);
+  if (!d) {
+    // a.<field> is the map, b.<field> the reference.
+    return d.status();
+  }
+  CompareResponse out;
+  out.mesh_version = st->version_base + pub->mesher_version;
+  out.map_triangles = map_mesh.triangleCount();
+  out.reference_triangles = reference.triangleCount();
+  out.distance = std::move(*d);
+  return out;
+}
+
+// --- snapshots ---
+StatusOr<SnapshotInfo> MapService::takeSnapshot(const MapRequest& request) {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  auto done = std::make_shared<std::promise<StatusOr<SnapshotInfo>>>();
+  auto future = done->get_future();
+  st->push(SnapshotTask{done});
+  return future.get();
+}
+
+StatusOr<SnapshotInfo> MapService::lastSnapshot(const MapRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  std::lock_guard lock(st->state_mutex);
+  if (!st->last_snapshot)
+    return Status(StatusCode::kNotFound, "map '" + request.map + "' has no snapshot", "map");
+  return *st->last_snapshot;
+}
+
+// --- metrics ---
+ServiceMetrics MapService::metrics() const {
+  ServiceMetrics m;
+  m.batches_ingested_total = impl_->batches_ingested.load();
+  m.measurements_ingested_total = impl_->measurements_ingested.load();
+  m.batches_rejected_total = impl_->batches_rejected.load();
+  for (const MapInfo& info : listMaps()) {
+    ++m.maps;
+    m.queue_depth += info.queue_depth;
+    m.wal_bytes += info.wal_bytes;
+    m.voxel_count += info.voxel_count;
+    m.memory_bytes += info.memory_bytes;
+    m.snapshot_count += info.snapshot_count;
+  }
+  std::shared_lock lock(impl_->maps_mutex);
+  for (const auto& [n, st] : impl_->maps) {
+    std::lock_guard slock(st->state_mutex);
+    m.measurements_fused_total += st->fused_measurements;
+    for (const auto& [rn, r] : st->runs) m.batches_fused_total += r.info.fused_batches;
+  }
+  return m;
+}
+
+}  // namespace adit::api
