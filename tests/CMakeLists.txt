@@ -81,6 +81,34 @@ adit_add_test(live_camera_tests
 target_compile_definitions(live_camera_tests PRIVATE ADIT_CLI_PATH="$<TARGET_FILE:adit>")
 add_dependencies(live_camera_tests adit)
 
+# aditd against real processes on 127.0.0.1 (REST with curl and httplib, SIGTERM/SIGKILL,
+# durability after kill -9).
+adit_add_test(server_tests
+  SOURCES integration/server/process.cpp
+          integration/server/test_aditd.cpp
+          integration/server/test_durability.cpp
+          integration/server/test_grpc.cpp
+  LIBS adit_api adit_proto PkgConfig::HTTPLIB nlohmann_json::nlohmann_json)
+target_compile_definitions(server_tests PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>")
+add_dependencies(server_tests aditd)
+
+# The gRPC API from Node (@grpc/grpc-js + @grpc/proto-loader on proto/adit/v1/*.proto): the
+# client starts its own aditd. `npm ci` runs first as a fixture (needs the npm registry).
+find_program(NODE_PROGRAM node)
+find_program(NPM_PROGRAM npm)
+if(NODE_PROGRAM AND NPM_PROGRAM)
+  set(_grpc_node_dir ${CMAKE_CURRENT_SOURCE_DIR}/integration/grpc_node)
+  add_test(NAME grpc_node_npm_ci COMMAND ${NPM_PROGRAM} ci --no-audit --no-fund
+           WORKING_DIRECTORY ${_grpc_node_dir})
+  set_tests_properties(grpc_node_npm_ci PROPERTIES FIXTURES_SETUP grpc_node_modules TIMEOUT 300)
+  add_test(NAME grpc_node_client
+           COMMAND ${NODE_PROGRAM} client.js $<TARGET_FILE:aditd> ${PROJECT_SOURCE_DIR}/proto
+           WORKING_DIRECTORY ${_grpc_node_dir})
+  set_tests_properties(grpc_node_client PROPERTIES FIXTURES_REQUIRED grpc_node_modules TIMEOUT 120)
+else()
+  message(STATUS "node/npm not found: the Node gRPC client test is not registered")
+endif()
+
 # Cross-check against Open3D on the real Redwood frames (a separate binary: Open3D is heavy).
 if(TARGET adit_open3d_peer)
   adit_add_test(mapping_open3d_tests
@@ -96,3 +124,5 @@ add_test(NAME ModuleIncludeRulesCatchViolations
                  -P ${CMAKE_CURRENT_SOURCE_DIR}/structure/check_module_includes.cmake)
 set_tests_properties(ModuleIncludeRulesCatchViolations PROPERTIES WILL_FAIL TRUE)
 
+# The web viewer in a real browser (tests/e2e).
+add_subdirectory(e2e)

@@ -1,5 +1,6 @@
-// `adit`: the command-line tool. Until the server and its facade exist it has one job, the
-// README's main job: fuse an RGB-D sequence into a TSDF volume and write the mesh.
+// `adit`: the command-line tool. Client commands against a running aditd (cmd_client), the
+// sources' offline commands (simulate, record, replay, calibrate) and fuse-rgbd, which fuses an
+// RGB-D sequence in-process and writes the mesh (no server needed).
 #include <CLI/CLI.hpp>
 #include <chrono>
 #include <cstdio>
@@ -10,6 +11,7 @@
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/snapshot.hpp"
 #include "adit/tracking/sources/rgbd_sequence.hpp"
+#include "cmd_client.hpp"
 #include "cmd_record.hpp"
 #include "cmd_replay.hpp"
 #include "cmd_calibrate.hpp"
@@ -120,6 +122,7 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   cmd->add_option("--snapshot", fuse.snapshot, "Also write the volume as a .vdb snapshot here");
   int exit_code = 0;
+  adit::cli::addClientCommands(app, exit_code);
   adit::cli::addRecordCommand(app, exit_code);
   adit::cli::addReplayCommand(app, exit_code);
   adit::cli::addCalibrateCommand(app, exit_code);

@@ -9,8 +9,9 @@ set(allowed_mapping   mapping openvdb tbb Eigen)
 set(allowed_tracking  tracking mapping openvdb tbb Eigen opencv2 embree3 arv pcl assimp)
 set(allowed_api       api tracking mapping Eigen)
 set(allowed_proto     proto google grpcpp)
-# server: until the api facade exists, the `adit` tool calls mapping and tracking directly;
-# drop them from this list when it does (DESIGN.md: the server includes only the facade).
+# server: aditd talks to the core only through api (of mapping it includes only status.hpp,
+# whose Status the api returns); the `adit` tool's offline commands (simulate,
+# record, replay, calibrate, fuse-rgbd) call tracking and mapping directly.
 set(allowed_server    server api proto tracking mapping Eigen httplib grpcpp google nlohmann spdlog CLI)
 # Third-party include prefixes this check knows; anything else (std headers) is not checked.
 set(known_libs openvdb tbb Eigen opencv2 embree3 arv pcl google grpcpp httplib nlohmann spdlog CLI open3d
