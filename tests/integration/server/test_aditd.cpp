@@ -477,6 +477,17 @@ TEST_F(AditdTest, SigtermExitsZeroAndKeepsData) {
   std::thread client([&] {
     httplib::Client cli("127.0.0.1", server_->httpPort());
     cli.set_read_timeout(std::chrono::seconds(20));
+    // "In flight" means the server has the connection: a first request on the same keep-alive
+    // connection makes sure it was accepted and handed to a worker before the signal (a
+    // connection still in the kernel's accept queue when the listener closes is refused, which
+    // is not what this test is about).
+    cli.set_keep_alive(true);
+    auto warm = cli.Get("/healthz");
+    if (!warm || warm->status != 200) {
+      half_sent = true;
+      inflight_status = -2;
+      return;
+    }
     auto r = cli.Post(
         "/v1/maps/m1/runs/r1/measurements", body.size(),
         [&](std::size_t offset, std::size_t length, httplib::DataSink& sink) {
