@@ -2,6 +2,8 @@
 # lists below are grouped by area so each area's files are listed in one place.
 set(ADIT_TRACKING_CORE_SOURCES
   src/camera.cpp
+  src/laser_line.cpp
+  src/laser_plane.cpp
 )
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES

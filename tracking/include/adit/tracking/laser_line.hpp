@@ -1,0 +1,168 @@
+// Laser-stripe extraction per image row and stereo triangulation of the stripe centres.
+//
+// Extraction (one centre per row, on the raw, distorted image):
+//  - kDogParabola: the row is filtered with the 1-D difference of Gaussians of
+//    000_ffe26f2a8e264b69.txt, Eq. (7) (sigma_1 about the stripe width, sigma_2 about half of it),
+//    the strongest peak of the response is the initial centre and a parabola fitted to the
+//    response around it gives the sub-pixel centre (000, Sect. 2.2.1). We use Eq. (7) with the
+//    sign flipped (narrow minus wide Gaussian) so a bright stripe is a maximum; the kernel sums
+//    to zero, so a constant background gives no response.
+//  - kGrayCentroid: the gray-weight centroid of 004_eb51918cca1b8cdd.txt, Sect. 3.2, over a
+//    window around the DoG peak, of the background-subtracted intensities.
+// Rows without one clear stripe are rejected with a reason (never guessed); see RejectReason.
+//
+// Detecting on raw rows and rectifying only the detected points (rectifyPoints) is much cheaper
+// than remapping whole images. triangulateStripe pairs left/right centres on the same rectified
+// row and triangulates them with the reprojection-error check of 003_7c45f54f13022bde.txt,
+// Sect. 3.3.
+//
+// Units: pixels (OpenCV convention, (0, 0) = centre of the top-left pixel), intensities in the
+// image's digital numbers (DN), metres for 3-D points (as T_L_R). Thread safety: reentrant.
+#pragma once
+
+#include <Eigen/Core>
+#include <array>
+#include <cstddef>
+#include <opencv2/core/mat.hpp>
+#include <vector>
+
+#include "adit/mapping/status.hpp"
+#include "adit/tracking/calibration.hpp"
+#include "adit/tracking/camera.hpp"
+
+namespace adit::tracking {
+
+enum class LineMethod { kDogParabola, kGrayCentroid };
+
+// Why a row has no stripe centre. The checks run in this order; the first failing one counts.
+enum class RejectReason : int {
+  kLowContrast =
+      0,          // DoG peak response < min_snr * the row's response noise (pure noise, dark row)
+  kAtBorder,      // the peak is on the first/last column: no fit possible
+  kLowIntensity,  // raw peak above the row background (median) < min_peak_above_background
+  kSaturated,     // more than max_saturated_px saturated pixels around the peak (flare)
+  kTooWide,       // full width at half maximum > max_width_px (or no half-level crossing)
+  kAmbiguous,     // a second DoG peak >= ambiguity_ratio * the strongest (two stripes)
+  kBadFit,        // the parabola is not a maximum or its vertex is > 1 px from the peak
+  kCount
+};
+const char* rejectReasonName(RejectReason reason);
+
+struct LineExtractionOptions {
+  LineMethod method = LineMethod::kDogParabola;
+  // Expected stripe width (about the FWHM of the cross-section): sigma_1 of Eq. (7) (000) is
+  // this, sigma_2 is half of it.
+  double stripe_width_px = 5.0;
+  // Contrast rule. The row's noise sigma_n is estimated robustly as 1.4826 * MAD of the first
+  // differences / sqrt(2) (the stripe occupies few pixels, so the median ignores it), floored at
+  // the quantisation noise 1/sqrt(12) DN; the DoG response noise is sigma_n * ||kernel||_2.
+  double min_snr = 8.0;                     // pure noise peaks at ~4-4.5 sigma on 640 columns
+  double min_peak_above_background = 10.0;  // DN; background = median of the row
+  double max_width_px = 15.0;               // FWHM limit
+  double saturation_level = 0;              // DN; 0 = full scale of the type (255 / 65535)
+  double max_saturated_px = 5.0;            // saturated pixels allowed within the peak window
+  double ambiguity_ratio = 0.5;             // second peak (outside the kernel support) / first
+  // Sub-pixel fit: least-squares parabola over 2k+1 response samples around the peak (k >= 1).
+  int parabola_half_window_px = 1;
+  // Centroid window half-width; 0 = 1.2 * stripe_width_px. Iterated on the centroid with
+  // fractional pixel weights at the window edges, so the truncation stays symmetric.
+  double centroid_half_window_px = 0;
+  // Rows to process: [row_begin, row_end); row_end = 0 means the image height.
+  int row_begin = 0;
+  int row_end = 0;
+
+  Status validate() const;  // names the bad field
+};
+
+struct LinePoint {
+  int row = 0;         // raw image row
+  double col_px = 0;   // sub-pixel centre (raw image column)
+  double peak_dn = 0;  // raw peak intensity (DN)
+  double background_dn = 0;
+  double response = 0;  // DoG response at the integer peak
+  double width_px = 0;  // FWHM of the raw profile above background
+  double snr = 0;       // response / response noise
+  // Standard deviation of col_px from the row noise: parabola: sigma_b / (2 |c|) with b, c the
+  // fitted slope and curvature (neighbouring-sample correlation ignored); centroid:
+  // sigma_n * sqrt(sum (x_i - x0)^2) / sum w_i.
+  double sigma_px = 0;
+};
+
+struct LineExtractionResult {
+  std::vector<LinePoint> points;  // ascending rows
+  std::array<std::size_t, static_cast<std::size_t>(RejectReason::kCount)> rejected{};
+  std::size_t rows_processed = 0;
+  std::size_t rejectedCount(RejectReason r) const { return rejected[static_cast<std::size_t>(r)]; }
+};
+
+// One row (any length >= 3) of intensities; `row_index` is copied into the point. Returns the
+// point or the reason it has none. Options must be valid (extractLaserLine checks them).
+struct RowResult {
+  bool found = false;
+  RejectReason reason = RejectReason::kLowContrast;
+  LinePoint point;
+};
+RowResult extractRow(const double* row, int width, int row_index, double saturation_level,
+                     const LineExtractionOptions& options);
+
+// CV_8UC1 or CV_16UC1 image. Errors: "image" (empty / unsupported type), option fields.
+StatusOr<LineExtractionResult> extractLaserLine(const cv::Mat& image,
+                                                const LineExtractionOptions& options = {});
+
+// Raw (distorted) pixels of `camera` -> rectified pixels: undistort, rotate by R_rect (R1 or R2
+// of StereoRectification), project with the 3x3 part of P_rect (P1 or P2).
+std::vector<Eigen::Vector2d> rectifyPoints(const CameraModel& camera, const Eigen::Matrix3d& R_rect,
+                                           const Eigen::Matrix<double, 3, 4>& P_rect,
+                                           const std::vector<Eigen::Vector2d>& raw_px);
+
+// ----- Stereo triangulation -----
+
+struct StereoCorrespondence {
+  Eigen::Vector2d left_px;     // raw left pixel
+  Eigen::Vector2d right_px;    // raw right pixel
+  double left_sigma_px = 0.1;  // std of the centres along the row (x)
+  double right_sigma_px = 0.1;
+};
+
+struct TriangulationOptions {
+  double max_row_gap_px = 2.0;       // right points bracketing a left row may be this far apart
+  double max_reprojection_px = 0.5;  // 003, Sect. 3.3: drop points beyond this in either image
+  double min_depth_m = 1e-3;         // points must be in front of both cameras
+  Status validate() const;
+};
+
+struct StripePoint3 {
+  Eigen::Vector3d p_L = Eigen::Vector3d::Zero();    // left camera frame
+  Eigen::Matrix3d cov_L = Eigen::Matrix3d::Zero();  // from the centre sigmas (first order)
+  double reprojection_left_px = 0;
+  double reprojection_right_px = 0;
+  std::size_t index = 0;  // into the correspondences (or the left points for triangulateStripe)
+};
+
+struct TriangulationResult {
+  std::vector<StripePoint3> points;
+  std::size_t unpaired = 0;               // left centres with no right centre on their row
+  std::size_t rejected_reprojection = 0;  // 003, Sect. 3.3
+  std::size_t rejected_depth = 0;         // behind a camera or rays (nearly) parallel
+};
+
+// Least-squares intersection (midpoint) of the two pixel rays, then the reprojection check in
+// both raw images (with distortion); covariance J diag(sl^2, sr^2) J^T with J = d p / d(x_l, x_r)
+// by central differences. Errors: the rig's validate() status, option fields.
+StatusOr<TriangulationResult> triangulateCorrespondences(
+    const StereoRig& rig, const std::vector<StereoCorrespondence>& pairs,
+    const TriangulationOptions& options = {});
+
+// Rectifies both point sets, and for each left centre interpolates the right stripe (linearly
+// between the two right centres whose rectified rows bracket the left's rectified row, at most
+// max_row_gap_px apart) to build the correspondence, then triangulateCorrespondences. The raw
+// right pixel of a pair is the same interpolation of the raw right centres. Note: a wrong
+// column along the epipolar line cannot be detected by a two-view reprojection check; only
+// row-inconsistent pairs are. Errors: rig/rectification validate() status, option fields.
+StatusOr<TriangulationResult> triangulateStripe(const StereoRig& rig,
+                                                const StereoRectification& rectification,
+                                                const LineExtractionResult& left,
+                                                const LineExtractionResult& right,
+                                                const TriangulationOptions& options = {});
+
+}  // namespace adit::tracking
