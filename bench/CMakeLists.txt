@@ -5,6 +5,13 @@ add_executable(simulator_bench simulator_bench.cpp)
 target_link_libraries(simulator_bench PRIVATE adit_tracking opencv_core)
 adit_target(simulator_bench)
 
+# stereo_middlebury: adit's stereo disparity vs stock OpenCV SGBM on Middlebury Aloe
+# (bench/run stereo_middlebury).
+add_executable(stereo_middlebury_bench stereo_middlebury_bench.cpp)
+target_link_libraries(stereo_middlebury_bench PRIVATE adit_tracking opencv_core opencv_calib3d
+                                                      opencv_imgcodecs)
+adit_target(stereo_middlebury_bench)
+
 if(NOT TARGET adit_test_support)
   message(STATUS "bench/: needs adit_test_support (ADIT_BUILD_TESTS=ON); benches not built")
   return()

@@ -57,6 +57,7 @@ adit_add_test(tracking_tests
   SOURCES unit/tracking/test_rgbd_sequence.cpp
           unit/tracking/test_dataset.cpp
           unit/tracking/test_calibration.cpp
+          unit/tracking/test_stereo_depth.cpp
           unit/tracking/test_laser_line.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
 

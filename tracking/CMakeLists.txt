@@ -4,6 +4,7 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/camera.cpp
   src/laser_line.cpp
   src/laser_plane.cpp
+  src/stereo_depth.cpp
 )
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES
@@ -18,6 +19,8 @@ set(ADIT_TRACKING_SIM_SOURCES
   src/sources/sim/artefacts.cpp
   src/sources/sim/renderer.cpp
   src/sources/sim/route.cpp
+  src/sources/sim/scanner.cpp
+  src/sources/sim/scanner_sim.cpp
   src/sources/sim/scene.cpp
   src/sources/sim/simulator.cpp
   src/sources/sim/vehicle.cpp

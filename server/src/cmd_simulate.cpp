@@ -22,8 +22,8 @@ struct SimulateArgs {
   std::string data;
   std::uint64_t seed = 1;
   std::int64_t frames = -1;
-  double speed_m_per_s = 0.4;
-  double fps = 7.0;
+  double speed_m_per_s = -1;  // < 0: the rig's and motion's default
+  double fps = -1;
   double read_noise_dn = -1;
   bool quiet = false;
 };
@@ -38,8 +38,14 @@ int runSimulate(const SimulateArgs& a) {
   c.data_dir = a.data;
   c.seed = a.seed;
   c.max_frames = a.frames;
-  c.speed_m_per_s = a.speed_m_per_s;
-  c.frame_rate_hz = a.fps;
+  if (a.speed_m_per_s > 0) {
+    c.speed_m_per_s = a.speed_m_per_s;
+    c.handheld.motion.speed_m_per_s = a.speed_m_per_s;
+  }
+  if (a.fps > 0) {
+    c.frame_rate_hz = a.fps;
+    c.handheld.motion.frame_rate_hz = a.fps;
+  }
   c.read_noise_dn = a.read_noise_dn;
   std::fprintf(stderr, "adit simulate: scene %s, rig %s, motion %s, seed %llu -> %s\n",
                a.scene.c_str(), a.rig.c_str(), a.motion.c_str(),
@@ -51,8 +57,8 @@ int runSimulate(const SimulateArgs& a) {
     const double eta = rate > 0 ? static_cast<double>(p.steps - p.step) / rate : 0.0;
     // One line rewritten in place on a terminal; every 5 % otherwise (logs stay short).
     if (tty) {
-      std::fprintf(stderr, "\r  step %zu/%zu  %.1f steps/s (4 images each)  eta %.0f s   ", p.step,
-                   p.steps, rate, eta);
+      std::fprintf(stderr, "\r  step %zu/%zu  %.1f steps/s (%d images each)  eta %.0f s   ", p.step,
+                   p.steps, rate, a.rig == "handheld" ? 6 : 4, eta);
       if (p.step == p.steps) std::fputc('\n', stderr);
     } else if (p.step == p.steps || p.step % std::max<std::size_t>(1, p.steps / 20) == 0) {
       std::fprintf(stderr, "  step %zu/%zu  %.1f steps/s  eta %.0f s\n", p.step, p.steps, rate,
@@ -82,20 +88,29 @@ void addSimulateCommand(CLI::App& app, int& exit_code) {
   auto* cmd = app.add_subcommand(
       "simulate", "Render a simulated survey run (Embree) and write it as a dataset");
   cmd->add_option("scene", args->scene,
-                  "edgar, edgar-section, tunnel, ballbar, plate, or a mesh file (.dae/.obj/.ply)")
+                  "edgar, edgar-section, tunnel, ballbar, plate, bunny, or a mesh file "
+                  "(.dae/.obj/.ply)")
       ->required();
-  cmd->add_option("rig", args->rig, "Sensor rig: vehicle (two stereo rigs, 70 deg combined)")
+  cmd->add_option("rig", args->rig,
+                  "Sensor rig: vehicle (two stereo rigs, 70 deg combined) or handheld (line "
+                  "scanner with 12 LEDs and two stereo trackers 6 m apart)")
       ->required();
-  cmd->add_option("motion", args->motion, "out-and-back (reverse to the start) or out")->required();
+  cmd->add_option("motion", args->motion,
+                  "vehicle: out-and-back (reverse to the start) or out; handheld: sweep (over "
+                  "the object and back) or longrange (2 m to 16 m from tracker 1)")
+      ->required();
   cmd->add_option("--out", args->out, "Output dataset directory (must not exist or be empty)")
       ->required();
   cmd->add_option("--seed", args->seed, "Seed for noise and calibration errors")
       ->capture_default_str();
   cmd->add_option("--frames", args->frames, "Stop after this many time steps (-1: all)")
       ->capture_default_str();
-  cmd->add_option("--speed", args->speed_m_per_s, "Vehicle speed (m/s); the paper: 0.3/0.4/0.5")
+  cmd->add_option("--speed", args->speed_m_per_s,
+                  "Speed (m/s); <= 0: vehicle 0.4 (the paper: 0.3/0.4/0.5), sweep 0.1, "
+                  "longrange 0.5")
       ->capture_default_str();
-  cmd->add_option("--fps", args->fps, "Frame rate (Hz)")->capture_default_str();
+  cmd->add_option("--fps", args->fps, "Frame rate (Hz); <= 0: vehicle 7, handheld 15")
+      ->capture_default_str();
   cmd->add_option("--read-noise", args->read_noise_dn, "Read noise sigma (DN); < 0: scene default")
       ->capture_default_str();
   cmd->add_option("--data", args->data,

@@ -18,6 +18,7 @@
 #include "adit/tracking/sources/sim/artefacts.hpp"
 #include "adit/tracking/sources/sim/renderer.hpp"
 #include "adit/tracking/sources/sim/route.hpp"
+#include "adit/tracking/sources/sim/scanner.hpp"
 #include "adit/tracking/sources/sim/scene.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "adit/tracking/sources/sim/vehicle.hpp"
@@ -624,8 +625,10 @@ TEST(SimRun, WritesADeterministicDatasetWithGroundTruth) {
 
   // Errors name what is wrong.
   c.out_dir = dir / "d";
-  c.rig = "handheld";
+  c.rig = "no-such-rig";
   EXPECT_EQ(runSimulation(c).field(), "rig");
+  c.rig = "handheld";  // a known rig, but not with the vehicle's motions
+  EXPECT_EQ(runSimulation(c).field(), "motion");
   c.rig = "vehicle";
   c.scene = "no-such-scene";
   EXPECT_EQ(runSimulation(c).code(), StatusCode::kNotFound);
@@ -657,6 +660,468 @@ TEST(SimRun, EdgarRouteRunsThroughTheMine) {
     }
     EXPECT_GE(walls, 6) << "route point " << i;
   }
+}
+
+// --- The metrology rigs of 000_ffe26f2a8e264b69.txt: line projector, LEDs, trackers -----------
+
+// A camera with a long focal length on a small image: the scanner's pixel footprint at its
+// working distance, few pixels.
+CameraModel scannerTestCamera(int w = 160, int h = 120, double f = 772) {
+  CameraModel m;
+  m.name = "scan";
+  m.width_px = w;
+  m.height_px = h;
+  m.fx_px = m.fy_px = f;
+  m.cx_px = 0.5 * (w - 1) + 0.3;  // off-centre: nothing relies on symmetry
+  m.cy_px = 0.5 * (h - 1) - 0.2;
+  return m;
+}
+
+AnalyticPrimitive uniformRect(const std::string& name, const Eigen::Vector3d& centre, double half_x,
+                              double half_y, double albedo = 0.8) {
+  AnalyticPrimitive r;
+  r.kind = AnalyticPrimitive::Kind::kRectangle;
+  r.name = name;
+  r.T_W_P.translation() = centre;
+  r.half_x = half_x;
+  r.half_y = half_y;
+  r.material = Material{Material::Kind::kUniform, albedo};
+  return r;
+}
+
+// The projector looking down from `eye` (z_P = -z_W), turned about its axis and tilted.
+Eigen::Isometry3d projectorPose(const Eigen::Vector3d& eye, double turn_rad, double tilt_rad) {
+  Eigen::Matrix3d R0;
+  R0 << 1, 0, 0, 0, -1, 0, 0, 0, -1;
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = R0 * Eigen::AngleAxisd(turn_rad, Eigen::Vector3d::UnitZ()).toRotationMatrix() *
+               Eigen::AngleAxisd(tilt_rad, Eigen::Vector3d::UnitY()).toRotationMatrix();
+  T.translation() = eye;
+  return T;
+}
+
+struct RowProfile {
+  double centroid_px = 0, fwhm_px = 0, peak = 0;
+};
+// Intensity centroid and Gaussian-equivalent FWHM (from the second moment) of row v around its
+// maximum, +-8 px.
+template <typename T>
+RowProfile rowProfile(const cv::Mat& img, int v) {
+  const T* row = img.ptr<T>(v);
+  int best = 0;
+  for (int u = 1; u < img.cols; ++u) {
+    if (row[u] > row[best]) best = u;
+  }
+  RowProfile p;
+  p.peak = static_cast<double>(row[best]);
+  double s0 = 0, s1 = 0, s2 = 0;
+  for (int u = std::max(0, best - 8); u <= std::min(img.cols - 1, best + 8); ++u) {
+    const double w = static_cast<double>(row[u]);
+    s0 += w;
+    s1 += w * u;
+    s2 += w * u * u;
+  }
+  if (s0 <= 0) return p;
+  p.centroid_px = s1 / s0;
+  p.fwhm_px = std::sqrt(8 * std::log(2.0)) *
+              std::sqrt(std::max(0.0, s2 / s0 - p.centroid_px * p.centroid_px));
+  return p;
+}
+
+TEST(SimScanner, StripeCentreOnAnAnalyticPlaneIsExact) {
+  SceneDescription d;
+  d.primitives.push_back(uniformRect("floor", {0, 0, 0}, 1.0, 1.0));
+  auto scene = build(d);
+  ASSERT_TRUE(scene);
+  StripeRenderConfig sc;
+  sc.background_gain = 0;
+  sc.ambient_dn = 0;
+  sc.read_noise_dn = 0;
+  LineScannerRenderer renderer(scene, sc);
+  LaserProjector proj;
+  proj.T_W_P = projectorPose({0, 0, 0.4}, 0.12, 0.08);
+  const CameraModel cam = scannerTestCamera();
+  // Camera 0.1 m to the side, looking at the stripe; image x along world x, so the stripe (along
+  // world y) runs down the image.
+  const Eigen::Isometry3d T_W_C = lookAt({0.1, 0.01, 0.4}, {0.03, 0, 0}, Eigen::Vector3d::UnitY());
+  auto out = renderer.render(cam, T_W_C, proj, 1);
+  ASSERT_TRUE(out.isOk()) << out.status().toString();
+  dump("stripe_plane", out->image);
+
+  // The plane-floor intersection line, independently: n . x = d with z = 0.
+  const Eigen::Vector3d n = proj.normal_W();
+  const double dd = proj.d_W();
+  const Eigen::Vector3d dir = n.cross(Eigen::Vector3d::UnitZ()).normalized();
+  Eigen::Vector3d p0(0, 0, 0);
+  p0.head<2>() = n.head<2>() * (dd / n.head<2>().squaredNorm());
+  const Eigen::Isometry3d T_C_W = T_W_C.inverse();
+  const Eigen::Vector2d a = cam.project(T_C_W * (p0 - 0.2 * dir));
+  const Eigen::Vector2d b = cam.project(T_C_W * (p0 + 0.2 * dir));
+
+  double worst_float = 0, worst_8bit = 0, worst_exact = 0, fwhm_sum = 0;
+  int rows = 0;
+  for (int v = 0; v < cam.height_px; ++v) {
+    const double u_true = a.x() + (v - a.y()) * (b.x() - a.x()) / (b.y() - a.y());
+    if (u_true < 10 || u_true > cam.width_px - 11) continue;
+    const RowProfile pf = rowProfile<float>(out->stripe_dn, v);
+    const RowProfile p8 = rowProfile<std::uint8_t>(out->image, v);
+    ASSERT_GT(pf.peak, 50.0) << "row " << v;
+    worst_float = std::max(worst_float, std::abs(pf.centroid_px - u_true));
+    worst_8bit = std::max(worst_8bit, std::abs(p8.centroid_px - u_true));
+    fwhm_sum += pf.fwhm_px;
+    ++rows;
+    int found = 0;
+    for (const auto& c : out->centres) {
+      if (c.v_px != v) continue;
+      ++found;
+      worst_exact = std::max(worst_exact, std::abs(c.u_px - u_true));
+      EXPECT_NEAR(c.p_W.z(), 0.0, 1e-7);
+    }
+    EXPECT_EQ(found, 1) << "row " << v;
+  }
+  ASSERT_GT(rows, 100);
+  const double fwhm = fwhm_sum / rows;
+  std::printf(
+      "stripe: %d rows, centroid error max %.4f px (float), %.4f px (8-bit), exact "
+      "centre %.2e px, FWHM %.2f px\n",
+      rows, worst_float, worst_8bit, worst_exact, fwhm);
+  EXPECT_LT(worst_float, 0.05);
+  EXPECT_LT(worst_8bit, 0.1);
+  EXPECT_LT(worst_exact, 1e-4);
+  EXPECT_GT(fwhm, 4.0);  // the issue: about 4-6 px at the working distance
+  EXPECT_LT(fwhm, 6.0);
+
+  // Noise, background and quantisation do what they say: the pure stripe image differs.
+  LineScannerRenderer noisy(scene, StripeRenderConfig{});
+  auto out2 = noisy.render(cam, T_W_C, proj, 1);
+  ASSERT_TRUE(out2.isOk());
+  EXPECT_GT(cv::norm(out2->image, out->image, cv::NORM_L1), 0.5 * cam.width_px * cam.height_px);
+  EXPECT_EQ(cv::norm(out2->stripe_dn, out->stripe_dn, cv::NORM_INF), 0.0);
+}
+
+TEST(SimScanner, StripeIsAbsentWhereShadowedOrOccluded) {
+  SceneDescription d;
+  d.primitives.push_back(uniformRect("floor", {0, 0, 0}, 1.0, 1.0));
+  // In the laser plane, half way up: casts a shadow on the floor for y in [0.02, 0.06].
+  d.primitives.push_back(uniformRect("bar", {0, 0.02, 0.2}, 0.01, 0.01));
+  // Off the plane, between the camera and the floor: hides the floor's stripe for y in
+  // [-0.10, -0.06] (a camera ray to (0, Y, 0) crosses z = 0.2 at x = 0.05, y = Y / 2).
+  d.primitives.push_back(uniformRect("occluder", {0.05, -0.04, 0.2}, 0.01, 0.01));
+  auto scene = build(d);
+  ASSERT_TRUE(scene);
+  StripeRenderConfig sc;
+  sc.read_noise_dn = 0;
+  sc.background_gain = 5e-5;
+  LineScannerRenderer renderer(scene, sc);
+  LaserProjector proj;
+  proj.T_W_P = projectorPose({0, 0, 0.4}, 0, 0);
+  const CameraModel cam = scannerTestCamera(120, 160, 260);
+  const Eigen::Isometry3d T_W_C = lookAt({0.1, 0, 0.4}, {0, 0, 0}, Eigen::Vector3d::UnitY());
+  auto out = renderer.render(cam, T_W_C, proj, 3);
+  ASSERT_TRUE(out.isOk());
+  dump("stripe_shadow", out->image);
+  const auto inShadow = [](double y) { return y > 0.0205 && y < 0.0595; };
+  const auto inOcclusion = [](double y) { return y > -0.0995 && y < -0.0605; };
+  int floor_before = 0, floor_between = 0, floor_after = 0, on_bar = 0;
+  for (const auto& c : out->centres) {
+    if (std::abs(c.p_W.z()) < 1e-6) {
+      EXPECT_FALSE(inShadow(c.p_W.y())) << c.p_W.transpose();
+      EXPECT_FALSE(inOcclusion(c.p_W.y())) << c.p_W.transpose();
+      floor_before += c.p_W.y() < -0.1;
+      floor_between += c.p_W.y() > -0.055 && c.p_W.y() < 0.015;
+      floor_after += c.p_W.y() > 0.065;
+    } else {
+      EXPECT_NEAR(c.p_W.z(), 0.2, 1e-6);
+      on_bar += std::abs(c.p_W.y() - 0.02) < 0.01;
+    }
+  }
+  EXPECT_GT(floor_before, 5);
+  EXPECT_GT(floor_between, 20);
+  EXPECT_GT(floor_after, 10);
+  EXPECT_GT(on_bar, 10);
+  // The rendered stripe: no laser light on the shadowed floor or on the occluder, light on the
+  // bar and on the floor outside the shadow.
+  int lit_bar = 0, lit_floor = 0;
+  for (int v = 0; v < cam.height_px; ++v) {
+    for (int u = 0; u < cam.width_px; ++u) {
+      if (out->stripe_dn.at<float>(v, u) < 1.0f) continue;
+      const Eigen::Vector3d ray = T_W_C.linear() * cam.backproject(Eigen::Vector2d(u, v));
+      const SceneHit hit = scene->intersect(T_W_C.translation(), ray);
+      ASSERT_GE(hit.geometry, 0);
+      const Eigen::Vector3d p = T_W_C.translation() + hit.t * ray;
+      EXPECT_NE(hit.geometry, 2) << "occluder lit at " << u << "," << v;
+      if (hit.geometry == 0) {
+        EXPECT_FALSE(inShadow(p.y())) << p.transpose();
+        ++lit_floor;
+      }
+      lit_bar += hit.geometry == 1;
+    }
+  }
+  EXPECT_GT(lit_bar, 10);
+  EXPECT_GT(lit_floor, 100);
+  // The occluded rows show the occluder, dark: their brightest pixel is background.
+  const Eigen::Vector2d occ = cam.project(T_W_C.inverse() * Eigen::Vector3d(0.05, -0.04, 0.2));
+  const RowProfile p = rowProfile<std::uint8_t>(out->image, static_cast<int>(std::lround(occ.y())));
+  EXPECT_LT(p.peak, 20.0);
+}
+
+TEST(SimLed, BlobCentroidIsTheProjectedLed) {
+  auto scene = build(makePlaneScene({12, 0, 0}, {-1, 0, 0}));
+  ASSERT_TRUE(scene);
+  LedConfig lc;
+  lc.read_noise_dn = 0;
+  lc.background_gain = 0;
+  lc.ambient_dn = 0;
+  lc.energy_dn_at_1m = 4000;  // peak well below 255 at 3 m
+  LedRenderer renderer(scene, lc);
+  const CameraModel cam = smallCamera(-0.12);  // distorted: blobs go where project() says
+  const Eigen::Isometry3d T_W_C = lookAt({0, 0, 0}, {1, 0, 0});
+  const std::vector<Eigen::Vector3d> leds = {
+      {3, 0.1234, 0.0567}, {3.2, -0.4321, 0.3141}, {2.8, 0.6, -0.5}, {3.1, -0.9, -0.7}};
+  auto out = renderer.render(cam, T_W_C, leds, 1);
+  ASSERT_TRUE(out.isOk()) << out.status().toString();
+  dump("leds", out->image);
+  double worst_f = 0, worst_8 = 0, peak = 0;
+  for (std::size_t i = 0; i < leds.size(); ++i) {
+    ASSERT_TRUE(out->visible[i]);
+    const Eigen::Vector2d px = cam.project(T_W_C.inverse() * leds[i]);
+    EXPECT_LT((px - out->px[i]).norm(), 1e-12);
+    const auto centroid = [&](const cv::Mat& img, bool bytes) {
+      double s0 = 0, su = 0, sv = 0;
+      const int u0 = static_cast<int>(std::lround(px.x())),
+                v0 = static_cast<int>(std::lround(px.y()));
+      for (int v = v0 - 6; v <= v0 + 6; ++v) {
+        for (int u = u0 - 6; u <= u0 + 6; ++u) {
+          const double w = bytes ? img.at<std::uint8_t>(v, u) : img.at<float>(v, u);
+          s0 += w;
+          su += w * u;
+          sv += w * v;
+          peak = std::max(peak, w);
+        }
+      }
+      return Eigen::Vector2d(su / s0, sv / s0);
+    };
+    worst_f = std::max(worst_f, (centroid(out->blob_dn, false) - px).norm());
+    worst_8 = std::max(worst_8, (centroid(out->image, true) - px).norm());
+  }
+  std::printf("LED blobs: centroid error max %.4f px (float), %.4f px (8-bit), peak %.0f DN\n",
+              worst_f, worst_8, peak);
+  EXPECT_LT(worst_f, 0.01);
+  EXPECT_LT(worst_8, 0.1);
+  EXPECT_LT(peak, 255.0);
+  // A longer exposure saturates the blobs.
+  lc.exposure = 10;
+  LedRenderer bright(scene, lc);
+  auto sat = bright.render(cam, T_W_C, leds, 1);
+  ASSERT_TRUE(sat.isOk());
+  double maxv = 0;
+  cv::minMaxLoc(sat->image, nullptr, &maxv);
+  EXPECT_EQ(maxv, 255.0);
+}
+
+TEST(SimLed, OccludedLedIsNotRendered) {
+  SceneDescription d = makePlaneScene({12, 0, 0}, {-1, 0, 0});
+  // A small card between the camera and the second LED.
+  AnalyticPrimitive card = uniformRect("card", {0, 0, 0}, 0.05, 0.05);
+  card.T_W_P = lookAt({1.5, -0.15, 0}, {3, -0.15, 0});  // facing the camera, at x = 1.5
+  d.primitives.push_back(card);
+  auto scene = build(d);
+  ASSERT_TRUE(scene);
+  LedConfig lc;
+  lc.read_noise_dn = 0;
+  lc.background_gain = 0;
+  lc.ambient_dn = 0;
+  LedRenderer renderer(scene, lc);
+  const CameraModel cam = smallCamera();
+  const Eigen::Isometry3d T_W_C = lookAt({0, 0, 0}, {1, 0, 0});
+  const std::vector<Eigen::Vector3d> leds = {{3, 0.3, 0}, {3, -0.3, 0}};
+  auto out = renderer.render(cam, T_W_C, leds, 1);
+  ASSERT_TRUE(out.isOk());
+  EXPECT_TRUE(out->visible[0]);
+  EXPECT_FALSE(out->visible[1]);
+  EXPECT_FALSE(renderer.ledVisible(T_W_C.translation(), leds[1]));
+  const auto windowMax = [&](const Eigen::Vector3d& led) {
+    const Eigen::Vector2d px = cam.project(T_W_C.inverse() * led);
+    const cv::Rect r(static_cast<int>(px.x()) - 5, static_cast<int>(px.y()) - 5, 11, 11);
+    double m = 0;
+    cv::minMaxLoc(out->image(r), nullptr, &m);
+    return m;
+  };
+  EXPECT_GT(windowMax(leds[0]), 100.0);
+  EXPECT_EQ(windowMax(leds[1]), 0.0);
+}
+
+TEST(SimMarkers, LayoutsHaveDistinctDistancesAndAreNotCoplanar) {
+  MarkerLayoutConfig c;
+  std::vector<std::vector<Eigen::Vector3d>> layouts;
+  for (std::uint64_t seed = 1; seed <= 4; ++seed) {
+    auto m = makeMarkerLayout(c, seed);
+    ASSERT_TRUE(m.isOk()) << m.status().toString();
+    ASSERT_EQ(m->size(), 12u);
+    const MarkerLayoutStats s = markerLayoutStats(*m);
+    EXPECT_GE(s.min_distance_gap_m, c.min_distance_gap_m);
+    EXPECT_GE(s.min_distance_m, c.min_distance_m);
+    EXPECT_GE(s.plane_rms_m, c.min_plane_rms_m);
+    for (const auto& p : *m) {
+      EXPECT_TRUE(((p - c.centre_m).cwiseAbs().array() <= c.half_extent_m.array()).all());
+    }
+    if (seed == 1) {
+      std::printf("markers: min distance %.1f mm, min distance gap %.2f mm, plane RMS %.1f mm\n",
+                  1e3 * s.min_distance_m, 1e3 * s.min_distance_gap_m, 1e3 * s.plane_rms_m);
+    }
+    layouts.push_back(*m);
+  }
+  auto again = makeMarkerLayout(c, 1);
+  ASSERT_TRUE(again.isOk());
+  EXPECT_EQ((*again)[5], layouts[0][5]);
+  EXPECT_NE(layouts[0][5], layouts[1][5]);
+  // The stats see through a bad layout: coplanar, repeated distances.
+  std::vector<Eigen::Vector3d> square = {{0, 0, 0}, {1, 0, 0}, {0, 1, 0}, {1, 1, 0}};
+  const MarkerLayoutStats bad = markerLayoutStats(square);
+  EXPECT_LT(bad.plane_rms_m, 1e-12);
+  EXPECT_LT(bad.min_distance_gap_m, 1e-12);
+  // Impossible constraints are reported, not looped on.
+  c.min_distance_m = 1.0;
+  c.restarts = 2;
+  c.candidates_per_marker = 200;
+  EXPECT_EQ(makeMarkerLayout(c, 1).status().field(), "marker_layout");
+}
+
+TEST(SimScanner, MotionsFollowThePaper) {
+  auto named = makeNamedScene("plate", kData);
+  ASSERT_TRUE(named.isOk());
+  auto scene = build(named->description);
+  ASSERT_TRUE(scene);
+  ScannerMotionConfig mc;
+  auto lr = makeScannerMotion(*scene, "longrange", mc);
+  ASSERT_TRUE(lr.isOk()) << lr.status().toString();
+  const Eigen::Vector3d t1 = lr->T_W_T1.translation();
+  EXPECT_NEAR((lr->T_W_T2.translation() - t1).x(), 6.0, 1e-12);  // tracker 2 6 m down the line
+  EXPECT_NEAR(lr->T_W_S.front().translation().x() - t1.x(), 2.0, 1e-9);
+  EXPECT_NEAR(lr->T_W_S.back().translation().x() - t1.x(), 16.0, 0.01);
+  double max_step_xy = 0, max_step = 0, min_clear = 1e9, max_clear = 0;
+  for (std::size_t k = 0; k < lr->T_W_S.size(); ++k) {
+    const Eigen::Vector3d p = lr->T_W_S[k].translation();
+    if (k > 0) {
+      const Eigen::Vector3d step = p - lr->T_W_S[k - 1].translation();
+      max_step_xy = std::max(max_step_xy, step.head<2>().norm());
+      max_step = std::max(max_step, step.norm());
+    }
+    // The scanner looks down (z_S within the wobble of -z_W) and keeps at least the working
+    // distance above the surface; over the plate not much more.
+    EXPECT_LT(lr->T_W_S[k].linear().col(2).dot(-Eigen::Vector3d::UnitZ()), 1.0 + 1e-12);
+    EXPECT_GT(lr->T_W_S[k].linear().col(2).dot(-Eigen::Vector3d::UnitZ()), std::cos(0.15));
+    const SceneHit h = scene->intersect(p, -Eigen::Vector3d::UnitZ());
+    ASSERT_GE(h.geometry, 0);
+    min_clear = std::min(min_clear, h.t);
+    if (std::abs(p.x()) < 2.8) max_clear = std::max(max_clear, h.t);
+  }
+  std::printf("longrange: %zu frames, max step %.3f m, vertical clearance %.3f-%.3f m\n",
+              lr->T_W_S.size(), max_step, min_clear, max_clear);
+  // Eased start and stop: the peak speed is pi/2 x 0.5 m/s at 15 frames/s.
+  EXPECT_LT(max_step_xy, 0.5 * M_PI / 2 / 15 + 2e-3);
+  EXPECT_LT(max_step, 0.08);
+  EXPECT_GT(min_clear, mc.working_distance_m - 1e-3);
+  EXPECT_LT(max_clear, mc.working_distance_m + 0.2);
+  auto sw = makeScannerMotion(*scene, "sweep", mc);
+  ASSERT_TRUE(sw.isOk());
+  EXPECT_NEAR(sw->T_W_S.front().translation().x(), -0.3, 1e-12);
+  EXPECT_NEAR(sw->T_W_S.back().translation().x(), -0.3, 1e-3);  // back and forth
+  EXPECT_NEAR(sw->T_W_S[sw->T_W_S.size() / 2].translation().x(), 0.3, 1e-3);
+  EXPECT_EQ(makeScannerMotion(*scene, "out-and-back", mc).status().field(), "motion");
+}
+
+TEST(SimRun, HandheldDatasetReadsBack) {
+  const auto dir = uniqueTempDir("handheld");
+  SimulationConfig c;
+  c.scene = "ballbar";
+  c.rig = "handheld";
+  c.motion = "sweep";
+  c.data_dir = kData;
+  c.max_frames = 3;
+  c.seed = 5;
+  c.handheld.scanner.width_px = 320;  // small renders keep the test fast
+  c.handheld.scanner.height_px = 240;
+  c.handheld.scanner.fov_deg = 25;
+  c.handheld.tracker.width_px = 320;
+  c.handheld.tracker.height_px = 240;
+  c.out_dir = dir / "a";
+  ASSERT_TRUE(runSimulation(c).isOk());
+  auto reader = DatasetReader::open(dir / "a");
+  ASSERT_TRUE(reader.isOk()) << reader.status().toString();
+  const DatasetManifest& m = reader->manifest();
+  ASSERT_EQ(m.cameras.size(), 6u);
+  ASSERT_EQ(m.rigs.size(), 3u);
+  EXPECT_EQ(reader->totalFrameCount(), 18u);
+  ASSERT_EQ(m.laser_planes.size(), 1u);
+  ASSERT_EQ(m.ground_truth.true_laser_planes.size(), 1u);
+  const LaserPlane& plane = m.ground_truth.true_laser_planes[0];
+  EXPECT_EQ(plane.camera, "scanner_left");
+  EXPECT_NEAR(plane.normal_C.norm(), 1.0, 1e-12);
+  EXPECT_LT((m.laser_planes[0].normal_C - plane.normal_C).norm(), 1e-3);
+  ASSERT_EQ(m.marker_bodies.size(), 2u);
+  for (const auto& body : m.marker_bodies) {
+    ASSERT_EQ(body.markers_B.size(), 12u) << body.name;
+    EXPECT_GE(markerLayoutStats(body.markers_B).min_distance_gap_m, 1.5e-3);
+    EXPECT_GE(markerLayoutStats(body.markers_B).plane_rms_m, 0.01);
+  }
+  const SensorDescription* scanner = m.findSensor("scanner");
+  ASSERT_NE(scanner, nullptr);
+  EXPECT_EQ(scanner->kind, SensorKind::kLineScanner);
+  EXPECT_EQ(scanner->marker_body, "scanner_leds");
+  ASSERT_NE(m.findSensor("tracker2"), nullptr);
+  EXPECT_EQ(m.findSensor("tracker2")->marker_body, "tracker2_leds");
+  const auto poses = reader->groundTruthPoses("scanner");
+  ASSERT_EQ(poses.size(), 3u);
+  ASSERT_EQ(reader->groundTruthPoses("tracker1").size(), 3u);
+  ASSERT_EQ(reader->groundTruthPoses("scanner_stereo").size(), 3u);
+  // The true plane in scanner_left is the plane x_S = 0 of the scanner pose.
+  const Eigen::Isometry3d T_W_L = reader->groundTruthPoses("scanner_stereo")[1].T_W_S;
+  const Eigen::Isometry3d T_W_S = poses[1].T_W_S;
+  for (const Eigen::Vector3d& q_S :
+       {Eigen::Vector3d(0, 0.05, 0.4), Eigen::Vector3d(0, -0.1, 0.3)}) {
+    const Eigen::Vector3d q_L = T_W_L.inverse() * (T_W_S * q_S);
+    EXPECT_NEAR(plane.normal_C.dot(q_L), plane.d_m, 1e-9);
+  }
+  // The scanner frames show the stripe on a dark background.
+  auto sl = reader->readFrame("scanner_left", 1);
+  ASSERT_TRUE(sl.isOk());
+  double maxv = 0;
+  cv::minMaxLoc(sl->image, nullptr, &maxv);
+  EXPECT_GT(maxv, 60.0);
+  EXPECT_LT(cv::mean(sl->image)[0], 20.0);
+  dump("handheld_scanner_left", sl->image);
+  // Tracker 1 sees the scanner's LEDs where the truth projects them.
+  auto tl = reader->readFrame("tracker1_left", 1);
+  ASSERT_TRUE(tl.isOk());
+  dump("handheld_tracker1_left", tl->image);
+  const CameraModel& t1cam = m.ground_truth.true_cameras[2].model;
+  ASSERT_EQ(t1cam.name, "tracker1_left");
+  const Eigen::Isometry3d T_W_T1 = reader->groundTruthPoses("tracker1")[1].T_W_S;
+  int bright = 0;
+  for (const auto& led_S : m.findMarkerBody("scanner_leds")->markers_B) {
+    const Eigen::Vector2d px = t1cam.project(T_W_T1.inverse() * (T_W_S * led_S));
+    ASSERT_TRUE(px.x() > 2 && px.y() > 2 && px.x() < t1cam.width_px - 3 &&
+                px.y() < t1cam.height_px - 3);
+    bright += tl->image.at<std::uint8_t>(static_cast<int>(std::lround(px.y())),
+                                         static_cast<int>(std::lround(px.x()))) > 100;
+  }
+  EXPECT_GE(bright, 10);  // a few may hide behind each other's blobs or the ball bar
+  EXPECT_LT(cv::mean(tl->image)[0], 10.0);
+  // LED world positions per step.
+  std::ifstream leds(dir / "a/ground_truth/leds_W.csv");
+  int lines = 0;
+  for (std::string line; std::getline(leds, line);) ++lines;
+  EXPECT_EQ(lines, 1 + 3 * 24);
+  EXPECT_GE(m.ground_truth.control_points.size(), 12u);
+  // Deterministic for a seed.
+  c.out_dir = dir / "b";
+  c.max_frames = 2;
+  ASSERT_TRUE(runSimulation(c).isOk());
+  for (const char* f : {"frames/scanner_right/00000001.png", "frames/tracker1_left/00000001.png"}) {
+    EXPECT_EQ(fileBytes(dir / "a" / f), fileBytes(dir / "b" / f)) << f;
+  }
+  std::filesystem::remove_all(dir);
 }
 
 }  // namespace

@@ -147,6 +147,40 @@ StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
     s.route_W = straightRoute({-12, 0, 0}, {-5.5, 0, 0});
     return s;
   }
+  if (name == "bunny") {
+    // The Stanford bunny (y up, metres) scaled to 150 mm tall, standing on the origin, on a
+    // textured floor 1 mm below its lowest vertex.
+    MeshLoadOptions bo;
+    bo.up_axis = UpAxis::kY;
+    bo.material = Material{Material::Kind::kUniform, 0.7};
+    auto loaded = loadMeshFile(data_dir / "meshes/stanford-bunny.obj", bo);
+    if (!loaded) return loaded.status();
+    SceneDescription d = std::move(loaded->scene);
+    const Eigen::AlignedBox3d box = d.bounds();
+    const double scale = 0.150 / box.sizes().z();
+    const Eigen::Vector3d shift(-scale * box.center().x(), -scale * box.center().y(),
+                                -scale * box.min().z());
+    for (auto& mesh : d.meshes) {
+      for (auto& v : mesh.vertices_W) {
+        v = (scale * v.cast<double>() + shift).cast<float>();
+      }
+    }
+    d.mesh_metres_per_unit *= scale;
+    Eigen::Isometry3d T = d.T_W_M;
+    T.translation() = scale * T.translation() + shift;
+    d.T_W_M = T;
+    AnalyticPrimitive floor;
+    floor.kind = AnalyticPrimitive::Kind::kRectangle;
+    floor.name = "floor";
+    floor.half_x = floor.half_y = 15.0;
+    floor.T_W_P.translation() = Eigen::Vector3d(0, 0, -0.001);
+    floor.material = Material{Material::Kind::kNoise, 0.35, 0.5, 0.3, 5, 0.6, 7};
+    d.primitives.push_back(floor);
+    d.name = "bunny";
+    s.description = std::move(d);
+    s.route_W = straightRoute({-4.5, 0, 0}, {-2.2, 0, 0});
+    return s;
+  }
   std::filesystem::path mesh;
   MeshLoadOptions opt;
   std::vector<Eigen::Vector2d> via;
@@ -185,7 +219,10 @@ StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
 Status runSimulation(const SimulationConfig& c,
                      const std::function<void(const SimulationProgress&)>& progress) {
   using Clock = std::chrono::steady_clock;
-  if (c.rig != "vehicle") return Status::invalidArgument("rig", "unknown rig (known: vehicle)");
+  if (c.rig == "handheld") return runHandheldSimulation(c, progress);
+  if (c.rig != "vehicle") {
+    return Status::invalidArgument("rig", "unknown rig (known: vehicle, handheld)");
+  }
   if (c.motion != "out-and-back" && c.motion != "out") {
     return Status::invalidArgument("motion", "unknown motion (known: out-and-back, out)");
   }

@@ -15,6 +15,7 @@
 
 #include "adit/mapping/status.hpp"
 #include "adit/tracking/sources/sim/renderer.hpp"
+#include "adit/tracking/sources/sim/scanner.hpp"
 #include "adit/tracking/sources/sim/scene.hpp"
 #include "adit/tracking/sources/sim/vehicle.hpp"
 
@@ -28,7 +29,8 @@ struct SimulatorScene {
 
 // Scene names: "edgar" (edgar_mine.dae, a route through a drive, an intersection and back),
 // "edgar-section" (edgar_section_03.dae, centimetre units), "tunnel" (procedural, route into
-// the muck bay), "ballbar", "plate", or a path to a mesh file (.dae/.obj/.ply; route found
+// the muck bay), "ballbar", "plate", "bunny" (meshes/stanford-bunny.obj scaled to 150 mm tall,
+// on a floor), or a path to a mesh file (.dae/.obj/.ply; route found
 // between the floor cell with most clearance and the farthest cell reachable from it).
 // `data_dir` holds mines/ (the shared data directory). kNotFound for an unknown name or a
 // missing file; kNotFound naming "route" when no drivable route is found.
@@ -37,8 +39,10 @@ StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
 
 struct SimulationConfig {
   std::string scene = "tunnel";
-  std::string rig = "vehicle";          // the only rig so far
-  std::string motion = "out-and-back";  // or "out" (no reversing)
+  // "vehicle" (motions "out-and-back", "out") or "handheld" (the line scanner with two stereo
+  // trackers of 000_ffe26f2a8e264b69.txt; motions "sweep", "longrange"; see scanner.hpp).
+  std::string rig = "vehicle";
+  std::string motion = "out-and-back";
   std::filesystem::path out_dir;
   std::filesystem::path data_dir;
   std::uint64_t seed = 1;
@@ -47,7 +51,8 @@ struct SimulationConfig {
   double frame_rate_hz = 7.0;
   VehicleRigConfig vehicle;
   CalibrationErrorConfig calibration_error;
-  double read_noise_dn = -1;  // < 0: the scene's default
+  double read_noise_dn = -1;   // < 0: the scene's default
+  HandheldSimConfig handheld;  // rig "handheld" (speed and frame rate: handheld.motion)
 };
 
 struct SimulationProgress {
@@ -61,5 +66,15 @@ struct SimulationProgress {
 // and the renderer; kInvalidArgument naming "rig" / "motion" for unknown names.
 Status runSimulation(const SimulationConfig& config,
                      const std::function<void(const SimulationProgress&)>& progress = {});
+
+// The rig "handheld" part of runSimulation (scanner_sim.cpp). Dataset: cameras scanner_left /
+// scanner_right (rig scanner_stereo), tracker1_* and tracker2_* (rigs tracker1_stereo,
+// tracker2_stereo); laser plane scanner_laser (in scanner_left); marker bodies scanner_leds
+// (in S) and tracker2_leds (in tracker 2's frame); sensors scanner (line_scanner), tracker1,
+// tracker2 (stereo_tracker); poses.csv: T_W_S of the three sensors and T_W_L of the three rigs
+// per time step; control points: tracker 2's LEDs in W; ground_truth/leds_W.csv: every LED in W
+// per time step ("body,stamp_ns,led,x_m,y_m,z_m").
+Status runHandheldSimulation(const SimulationConfig& config,
+                             const std::function<void(const SimulationProgress&)>& progress);
 
 }  // namespace adit::tracking::sim

@@ -1,0 +1,304 @@
+// Stereo depth (adit/tracking/stereo_depth.hpp) on synthetic pairs with known answers: analytic
+// textures shifted by a known sub-pixel disparity, a fronto-parallel plane through the
+// rectifier, a two-layer scene with an occlusion, and the covariance against Monte Carlo.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <opencv2/core.hpp>
+#include <random>
+#include <vector>
+
+#include "adit/tracking/stereo_depth.hpp"
+
+namespace adit::tracking {
+namespace {
+
+// A band-limited analytic texture: sums of plane waves below the Nyquist rate, so an image
+// of f(x + s, y) is an exact sample of the texture shifted by s (no interpolation error).
+struct Texture {
+  struct Wave {
+    double wx, wy, phase, amplitude;
+  };
+  std::vector<Wave> waves;
+
+  explicit Texture(unsigned seed) {
+    std::mt19937 rng(seed);
+    std::uniform_real_distribution<double> freq(0.12, 1.3), sign(-1, 1), phase(0, 2 * M_PI);
+    for (int k = 0; k < 16; ++k) waves.push_back({freq(rng), 0.6 * sign(rng), phase(rng), 9.0});
+  }
+  double operator()(double x, double y) const {
+    double s = 128;
+    for (const Wave& w : waves) s += w.amplitude * std::sin(w.wx * x + w.wy * y + w.phase);
+    return std::clamp(s, 0.0, 255.0);
+  }
+};
+
+// Image whose pixel (u, v) is texture(u + shift(u), v).
+template <class Shift>
+cv::Mat render(const Texture& t, int w, int h, Shift shift) {
+  cv::Mat img(h, w, CV_8UC1);
+  for (int v = 0; v < h; ++v)
+    for (int u = 0; u < w; ++u)
+      img.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(t(u + shift(u), v));
+  return img;
+}
+
+StereoMatchingOptions baseOptions(StereoMatcherKind kind) {
+  StereoMatchingOptions o;
+  o.matcher = kind;
+  o.min_disparity_px = 0;
+  o.max_disparity_px = 31;
+  o.block_size_px = 7;
+  return o;
+}
+
+class BothMatchers : public ::testing::TestWithParam<StereoMatcherKind> {};
+
+TEST_P(BothMatchers, RecoversSubpixelShiftOverTheInterior) {
+  const Texture tex(7);
+  const int w = 220, h = 120;
+  const double d_true = 7.25;
+  const cv::Mat left = render(tex, w, h, [](int) { return 0.0; });
+  const cv::Mat right = render(tex, w, h, [&](int) { return d_true; });
+  StereoMatchingOptions o = baseOptions(GetParam());
+  auto r = computeDisparity(left, right, o);
+  ASSERT_TRUE(r.isOk()) << r.status().toString();
+  int count = 0, within = 0;
+  double max_err = 0, sum_err = 0;
+  for (int v = 10; v < h - 10; ++v)
+    for (int u = 20; u < w - 10; ++u) {
+      ++count;
+      const float d = r->disparity_px.at<float>(v, u);
+      ASSERT_EQ(r->flags.at<std::uint8_t>(v, u), kDisparityMeasured) << u << "," << v;
+      const double err = std::abs(d - d_true);
+      sum_err += d - d_true;
+      max_err = std::max(max_err, err);
+      if (err < 0.1) ++within;
+    }
+  EXPECT_EQ(within, count) << "max error " << max_err << " mean " << sum_err / count;
+}
+
+INSTANTIATE_TEST_SUITE_P(Stereo, BothMatchers,
+                         ::testing::Values(StereoMatcherKind::kSemiGlobal,
+                                           StereoMatcherKind::kBlockSad),
+                         [](const ::testing::TestParamInfo<StereoMatcherKind>& info) {
+                           return info.param == StereoMatcherKind::kSemiGlobal ? "Sgbm" : "Sad";
+                         });
+
+TEST(StereoDepth, PaddingLetsTheLeftBorderBeMatched) {
+  // Without padding SGBM leaves the first columns unmatched; with it every column whose match
+  // lies inside the right image is measured.
+  const Texture tex(11);
+  const cv::Mat left = render(tex, 160, 60, [](int) { return 0.0; });
+  const cv::Mat right = render(tex, 160, 60, [](int) { return 5.0; });
+  for (StereoMatcherKind kind : {StereoMatcherKind::kSemiGlobal, StereoMatcherKind::kBlockSad}) {
+    StereoMatchingOptions o = baseOptions(kind);
+    o.fill_holes = false;
+    auto r = computeDisparity(left, right, o);
+    ASSERT_TRUE(r.isOk());
+    for (int u = 8; u < 40; ++u)
+      EXPECT_NEAR(r->disparity_px.at<float>(30, u), 5.0, 0.1) << "column " << u;
+  }
+}
+
+TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
+  // Background at d = 8 everywhere, a foreground slab at d = 20 over left columns [80, 120).
+  // The slab covers right columns [60, 100), so background left pixels u in [68, 80) (whose
+  // match u - 8 lies in [60, 72)) are hidden in the right view.
+  const Texture bg(3), fg(4);
+  const int w = 200, h = 80;
+  const int fg_begin = 80, fg_end = 120, d_bg = 8, d_fg = 20;
+  cv::Mat left(h, w, CV_8UC1), right(h, w, CV_8UC1);
+  for (int v = 0; v < h; ++v)
+    for (int u = 0; u < w; ++u) {
+      const bool in_fg = u >= fg_begin && u < fg_end;
+      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
+      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
+      right.at<std::uint8_t>(v, u) =
+          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
+    }
+  for (StereoMatcherKind kind : {StereoMatcherKind::kSemiGlobal, StereoMatcherKind::kBlockSad}) {
+    SCOPED_TRACE(kind == StereoMatcherKind::kSemiGlobal ? "sgbm" : "sad");
+    StereoMatchingOptions o = baseOptions(kind);
+    o.speckle_window_px = 0;
+    auto r = computeDisparity(left, right, o);
+    ASSERT_TRUE(r.isOk());
+    int occluded = 0, occluded_measured = 0, occluded_filled_bg = 0;
+    for (int v = 10; v < h - 10; ++v)
+      for (int u = fg_begin - (d_fg - d_bg) + 1; u < fg_begin - 1; ++u) {
+        ++occluded;
+        const auto f = r->flags.at<std::uint8_t>(v, u);
+        if (f == kDisparityMeasured) ++occluded_measured;
+        if (f == kDisparityFilled && std::abs(r->disparity_px.at<float>(v, u) - d_bg) <= 1.0)
+          ++occluded_filled_bg;
+      }
+    EXPECT_LE(occluded_measured, occluded / 20) << "of " << occluded;
+    // The fill takes the background (smaller) disparity.
+    EXPECT_GE(occluded_filled_bg, occluded * 9 / 10);
+    // The visible layers stay measured and correct away from the edges.
+    int visible = 0, good = 0;
+    for (int v = 10; v < h - 10; ++v)
+      for (int u = 20; u < w - 10; ++u) {
+        if (u > fg_begin - (d_fg - d_bg) - 5 && u < fg_begin + 5) continue;
+        if (u > fg_end - 5 && u < fg_end + 5) continue;
+        ++visible;
+        const double truth = (u >= fg_begin && u < fg_end) ? d_fg : d_bg;
+        if (r->flags.at<std::uint8_t>(v, u) == kDisparityMeasured &&
+            std::abs(r->disparity_px.at<float>(v, u) - truth) < 0.5)
+          ++good;
+      }
+    EXPECT_GE(good, visible * 98 / 100);
+
+    // Filled pixels are flagged, counted, and left out of the points unless asked for.
+    EXPECT_EQ(static_cast<std::size_t>(cv::countNonZero(r->flags == kDisparityMeasured)),
+              r->measured);
+    EXPECT_EQ(static_cast<std::size_t>(cv::countNonZero(r->flags == kDisparityFilled)), r->filled);
+    EXPECT_GT(r->filled, static_cast<std::size_t>(occluded));
+    StereoGeometry g;
+    g.fx_px = g.fy_px = 200;
+    g.cx_px = 100;
+    g.cy_px = 40;
+    g.baseline_m = 0.1;
+    // Points exist where d > 0 (d <= 0 lies at or beyond infinity).
+    std::size_t positive_measured = 0, positive_all = 0;
+    for (int v = 0; v < h; ++v)
+      for (int u = 0; u < w; ++u) {
+        const auto f = r->flags.at<std::uint8_t>(v, u);
+        if (f == kDisparityNone || !(r->disparity_px.at<float>(v, u) > 0)) continue;
+        ++positive_all;
+        if (f == kDisparityMeasured) ++positive_measured;
+      }
+    EXPECT_GE(positive_all, (r->measured + r->filled) * 99 / 100);
+    auto measured_points = disparityToPoints(*r, g);
+    ASSERT_TRUE(measured_points.isOk());
+    EXPECT_EQ(measured_points->size(), positive_measured);
+    PointConversionOptions all;
+    all.include_filled = true;
+    auto all_points = disparityToPoints(*r, g, all);
+    ASSERT_TRUE(all_points.isOk());
+    EXPECT_EQ(all_points->size(), positive_all);
+  }
+}
+
+TEST(StereoDepth, FrontoParallelPlaneThroughTheRectifier) {
+  StereoRig rig;
+  rig.name = "synthetic";
+  CameraModel cam;
+  cam.width_px = 240;
+  cam.height_px = 120;
+  cam.fx_px = cam.fy_px = 300;
+  cam.cx_px = 119.5;
+  cam.cy_px = 59.5;
+  cam.name = "left";
+  rig.left = cam;
+  cam.name = "right";
+  rig.right = cam;
+  rig.T_L_R.translation() = Eigen::Vector3d(0.12, 0, 0);  // right camera 12 cm to the right
+  auto rectifier = StereoRectifier::create(rig);
+  ASSERT_TRUE(rectifier.isOk()) << rectifier.status().toString();
+  const StereoGeometry& g = rectifier->geometry();
+  EXPECT_NEAR(g.baseline_m, 0.12, 1e-9);
+  EXPECT_NEAR(g.doffs_px, 0, 1e-9);
+
+  const double z_true = 3.1;  // d = f b / Z = 11.61 px in the raw cameras
+  const Texture tex(5);
+  const double d_raw = cam.fx_px * 0.12 / z_true;
+  const cv::Mat left = render(tex, cam.width_px, cam.height_px, [](int) { return 0.0; });
+  const cv::Mat right = render(tex, cam.width_px, cam.height_px, [&](int) { return d_raw; });
+  cv::Mat left_r, right_r;
+  ASSERT_TRUE(rectifier->rectify(left, right, &left_r, &right_r).isOk());
+  for (StereoMatcherKind kind : {StereoMatcherKind::kSemiGlobal, StereoMatcherKind::kBlockSad}) {
+    auto r = computeDisparity(left_r, right_r, baseOptions(kind));
+    ASSERT_TRUE(r.isOk());
+    auto depth = depthFromDisparity(r->disparity_px, g);
+    ASSERT_TRUE(depth.isOk());
+    auto points = disparityToPoints(*r, g);
+    ASSERT_TRUE(points.isOk());
+    ASSERT_GT(points->size(), 100u);
+    int inner = 0, good = 0;
+    for (const StereoPoint& p : *points) {
+      if (p.u_px < 30 || p.u_px >= cam.width_px - 20 || p.v_px < 15 || p.v_px >= cam.height_px - 15)
+        continue;
+      ++inner;
+      if (std::abs(p.p_Cr.z() - z_true) < 0.01 * z_true) ++good;
+      EXPECT_NEAR(depth->at<float>(p.v_px, p.u_px), p.p_Cr.z(), 1e-4);
+      // The ray through the pixel: X / Z = (u - cx) / f.
+      EXPECT_NEAR(p.p_Cr.x() / p.p_Cr.z(), (p.u_px - g.cx_px) / g.fx_px, 1e-9);
+    }
+    EXPECT_GE(good, inner * 99 / 100) << inner;
+  }
+}
+
+TEST(StereoDepth, CovarianceMatchesClosedFormAndMonteCarlo) {
+  StereoGeometry g;
+  g.fx_px = 600;
+  g.fy_px = 610;
+  g.cx_px = 320;
+  g.cy_px = 240;
+  g.baseline_m = 0.2;
+  const StereoNoise noise{0.2, 0.4};
+  const double u = 500, v = 100, d = 30;  // Z = 4 m, off-axis so X, Y, Z all correlate
+  const Eigen::Vector3d p = triangulateStereo(u, v, d, g);
+  EXPECT_NEAR(p.z(), 4.0, 1e-12);
+  const Eigen::Matrix3d cov = stereoPointCovariance(u, v, d, g, noise);
+  const double sigma_z = p.z() * p.z() * noise.sigma_disparity_px / (g.fx_px * g.baseline_m);
+  EXPECT_NEAR(std::sqrt(cov(2, 2)), sigma_z, 1e-12);
+  EXPECT_TRUE(cov.isApprox(cov.transpose()));
+
+  std::mt19937_64 rng(42);
+  std::normal_distribution<double> n(0, 1);
+  const int samples = 200000;
+  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+  Eigen::Matrix3d second = Eigen::Matrix3d::Zero();
+  for (int i = 0; i < samples; ++i) {
+    const Eigen::Vector3d q =
+        triangulateStereo(u + noise.sigma_pixel_px * n(rng), v + noise.sigma_pixel_px * n(rng),
+                          d + noise.sigma_disparity_px * n(rng), g);
+    mean += q;
+    second += q * q.transpose();
+  }
+  mean /= samples;
+  const Eigen::Matrix3d sample = second / samples - mean * mean.transpose();
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      const double scale = std::sqrt(cov(i, i) * cov(j, j));
+      EXPECT_NEAR(sample(i, j), cov(i, j), 0.05 * scale) << i << "," << j;
+    }
+}
+
+TEST(StereoDepth, BadInputNamesTheField) {
+  const cv::Mat a(40, 60, CV_8UC1, cv::Scalar(1));
+  const cv::Mat b(40, 61, CV_8UC1, cv::Scalar(1));
+  const cv::Mat f(40, 60, CV_32FC1, cv::Scalar(1));
+  StereoMatchingOptions o = baseOptions(StereoMatcherKind::kBlockSad);
+  EXPECT_EQ(computeDisparity(a, b, o).status().field(), "right");
+  EXPECT_EQ(computeDisparity(f, a, o).status().field(), "left");
+  EXPECT_EQ(computeDisparity(a, f, o).status().field(), "right");
+  EXPECT_EQ(computeDisparity(cv::Mat(), a, o).status().field(), "left");
+  o.min_disparity_px = 10;
+  o.max_disparity_px = 10;
+  auto bad = computeDisparity(a, a, o);
+  EXPECT_EQ(bad.status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(bad.status().field(), "max_disparity_px");
+  o = baseOptions(StereoMatcherKind::kSemiGlobal);
+  o.block_size_px = 4;
+  EXPECT_EQ(computeDisparity(a, a, o).status().field(), "block_size_px");
+  o = baseOptions(StereoMatcherKind::kSemiGlobal);
+  o.min_disparity_px = -1;
+  EXPECT_EQ(computeDisparity(a, a, o).status().field(), "min_disparity_px");
+
+  StereoGeometry g;
+  g.fx_px = g.fy_px = 100;
+  EXPECT_EQ(depthFromDisparity(f, g).status().field(), "baseline_m");
+  g.baseline_m = 0.1;
+  EXPECT_EQ(depthFromDisparity(a, g).status().field(), "disparity_px");
+  DisparityResult r;
+  r.disparity_px = f;
+  EXPECT_EQ(disparityToPoints(r, g).status().field(), "flags");
+
+  StereoRig rig;  // empty rig: the rig's own validation names the field
+  EXPECT_FALSE(StereoRectifier::create(rig).isOk());
+}
+
+}  // namespace
+}  // namespace adit::tracking

@@ -1,0 +1,181 @@
+// Stereo depth: disparity from a rectified pair, depth and 3D points with per-point covariance,
+// and rectification of raw pairs from a StereoRig.
+//
+// Conventions: images are rectified (epipolar lines are rows). A left pixel (u, v) with
+// disparity d matches the right pixel (u - d, v); d > 0 for points in front of the rig. The
+// right disparity map holds, for a right pixel (u, v), the d whose left match is (u + d, v).
+// Points are in the rectified left camera frame Cr (z forward, x right, y down), metres.
+// Pipeline of computeDisparity: optional left padding, the matcher (OpenCV SGBM or adit's SAD
+// block matcher), Gauss-Newton sub-pixel refinement, speckle filter, the same for the right
+// map, left-right check, background fill of the holes (flagged). Stereo from calibrated rigs
+// on a mine vehicle, with undefined disparities left as gaps, is the setting of
+// 002_520b8a1c6b683a35.txt (Sec. I); the fill here is optional and flagged for that reason.
+// Thread safety: free functions are reentrant; a StereoRectifier is immutable after create()
+// and may be shared between threads.
+#pragma once
+
+#include <Eigen/Core>
+#include <cstdint>
+#include <opencv2/core/mat.hpp>
+#include <vector>
+
+#include "adit/mapping/status.hpp"
+#include "adit/tracking/calibration.hpp"
+#include "adit/tracking/camera.hpp"
+
+namespace adit::tracking {
+
+enum class StereoMatcherKind {
+  kSemiGlobal,  // OpenCV's cv::StereoSGBM (Hirschmueller's semi-global matching, 5 paths)
+  kBlockSad,    // adit's SAD block matcher over the horopter (winner-take-all)
+};
+
+enum class SubpixelFit {
+  kParabola,     // parabola through the costs at d-1, d, d+1
+  kEquiangular,  // two lines of equal slope (exact for the V-shaped SAD curve of a shift)
+};
+
+struct StereoMatchingOptions {
+  StereoMatcherKind matcher = StereoMatcherKind::kSemiGlobal;
+  // The horopter: disparities searched, both ends included. d_min < d_max.
+  int min_disparity_px = 0;
+  int max_disparity_px = 127;
+  int block_size_px = 5;              // odd window edge (SAD window; SGBM's blockSize)
+  int uniqueness_ratio_percent = 10;  // best cost must beat every non-neighbour by this margin
+  // Sub-pixel disparity: the SAD matcher fits `subpixel_fit` on its cost curve; SGBM always
+  // returns its own 1/16 px (parabola) estimate. false rounds to whole pixels.
+  bool subpixel = true;
+  SubpixelFit subpixel_fit = SubpixelFit::kParabola;
+  // Then, when subpixel: Gauss-Newton steps on the window SSD with the right image
+  // interpolated along the row (removes the cost fits' bias towards whole pixels); a result
+  // more than 0.5 px from the matcher's value is discarded (the matcher's value stays). 0 = off.
+  int subpixel_refine_iterations = 3;
+  // Left-right consistency: the right disparity map is computed too and a left pixel is
+  // rejected when |dL(x) - dR(x - dL(x))| > lr_max_difference_px.
+  bool left_right_check = true;
+  double lr_max_difference_px = 1.0;
+  // Pad both images on the left by d_max so every left column can be searched over the whole
+  // horopter (SGBM otherwise leaves the first d_max columns unmatched).
+  bool pad_left = true;
+  // Fill holes (LR rejects, unmatched, speckles) from the background side (see
+  // computeDisparity). Filled pixels carry kDisparityFilled in the flag image.
+  bool fill_holes = true;
+  // Speckle filter (cv::filterSpeckles) before the LR check: blobs of fewer than
+  // speckle_window_px pixels whose disparities differ by at most speckle_range_px are removed.
+  // 0 disables.
+  int speckle_window_px = 100;
+  double speckle_range_px = 2.0;
+  // SGBM smoothness penalties per channel and window pixel (OpenCV's stereo_match sample:
+  // P1 = 8 cn b^2, P2 = 32 cn b^2).
+  int sgbm_p1_per_pixel = 8;
+  int sgbm_p2_per_pixel = 32;
+  int sgbm_prefilter_cap = 63;
+
+  // Names the bad field ("max_disparity_px", "block_size_px", ...).
+  Status validate() const;
+};
+
+// Per-pixel flags of a disparity map.
+enum DisparityFlag : std::uint8_t {
+  kDisparityNone = 0,      // no estimate (disparity is NaN)
+  kDisparityMeasured = 1,  // matched and, when enabled, passed the LR check
+  kDisparityFilled = 2,    // hole filled from neighbours; not a measurement
+};
+
+struct DisparityResult {
+  cv::Mat disparity_px;  // CV_32FC1, left image; NaN where flags == kDisparityNone
+  cv::Mat flags;         // CV_8UC1 DisparityFlag
+  std::size_t measured = 0;
+  std::size_t filled = 0;
+};
+
+// Disparity of the left image of a rectified pair. Holes (no match, speckles, LR rejects,
+// matches that fall off the right image) are filled, when fill_holes, along the row with the
+// smaller of the nearest measured disparities to the left and right (the background side, as
+// Hirschmueller's "Stereo Processing by Semiglobal Matching and Mutual Information" fills
+// occlusions); those pixels carry kDisparityFilled. Images: CV_8UC1 or CV_8UC3 (BGR), same
+// size, both at least block_size_px on a side. Errors (kInvalidArgument) name "left", "right"
+// or the option field.
+StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& right,
+                                           const StereoMatchingOptions& options = {});
+
+// One-way disparity maps (no LR check, no fill): the left map, and the right map as defined
+// above. Invalid pixels are NaN. Exposed for tests and diagnostics.
+StatusOr<cv::Mat> computeLeftDisparity(const cv::Mat& left, const cv::Mat& right,
+                                       const StereoMatchingOptions& options);
+StatusOr<cv::Mat> computeRightDisparity(const cv::Mat& left, const cv::Mat& right,
+                                        const StereoMatchingOptions& options);
+
+// The rectified geometry triangulation needs. With cv::CALIB_ZERO_DISPARITY the principal
+// points share a column and doffs_px = 0; otherwise doffs_px = cx_right - cx_left (the
+// Middlebury convention) and Z = f b / (d + doffs).
+struct StereoGeometry {
+  double fx_px = 0, fy_px = 0, cx_px = 0, cy_px = 0;  // rectified left camera
+  double baseline_m = 0;
+  double doffs_px = 0;
+
+  Status validate() const;
+};
+
+// From cv::stereoRectify's P1, P2 (P2(0,3) = -fx * baseline).
+StatusOr<StereoGeometry> stereoGeometryFromRectification(const StereoRectification& rect);
+
+// Noise model of one measurement: independent Gaussian noise on the disparity and on the
+// pixel position (each of u and v) of the left pixel.
+struct StereoNoise {
+  double sigma_disparity_px = 0.25;
+  double sigma_pixel_px = 0.5;
+};
+
+// The point of left pixel (u, v) with disparity d: Z = f b / (d + doffs),
+// X = (u - cx) Z / fx, Y = (v - cy) Z / fy. The caller ensures d + doffs > 0.
+Eigen::Vector3d triangulateStereo(double u_px, double v_px, double d_px, const StereoGeometry& g);
+
+// First-order covariance of triangulateStereo: J diag(s_px^2, s_px^2, s_d^2) J^T with J the
+// Jacobian with respect to (u, v, d). Its zz entry is (Z^2 s_d / (f b))^2.
+Eigen::Matrix3d stereoPointCovariance(double u_px, double v_px, double d_px,
+                                      const StereoGeometry& g, const StereoNoise& noise);
+
+// Depth image (CV_32FC1, metres, NaN where there is no disparity or d + doffs <= 0).
+StatusOr<cv::Mat> depthFromDisparity(const cv::Mat& disparity_px, const StereoGeometry& g);
+
+struct StereoPoint {
+  Eigen::Vector3d p_Cr = Eigen::Vector3d::Zero();
+  Eigen::Matrix3d cov_Cr = Eigen::Matrix3d::Zero();  // m^2
+  int u_px = 0, v_px = 0;
+  bool filled = false;  // from a filled disparity (only when include_filled)
+};
+
+struct PointConversionOptions {
+  StereoNoise noise;
+  bool include_filled = false;  // true: also convert kDisparityFilled pixels
+  double max_depth_m = 1e9;     // points farther than this are dropped
+  int stride_px = 1;            // every stride-th pixel in u and v
+};
+
+// Points (with covariance) of every measured pixel of a disparity result.
+StatusOr<std::vector<StereoPoint>> disparityToPoints(const DisparityResult& disparity,
+                                                     const StereoGeometry& g,
+                                                     const PointConversionOptions& options = {});
+
+// Rectifies raw pairs of a rig: maps from cv::initUndistortRectifyMap are computed once in
+// create() and reused by every rectify() call (cv::remap, bilinear).
+class StereoRectifier {
+ public:
+  static StatusOr<StereoRectifier> create(const StereoRig& rig,
+                                          const RectificationOptions& options = {});
+
+  // Images must have the rig's size; any type cv::remap takes. Errors name "left"/"right".
+  Status rectify(const cv::Mat& left, const cv::Mat& right, cv::Mat* left_rect,
+                 cv::Mat* right_rect) const;
+
+  const StereoRectification& rectification() const { return rect_; }
+  const StereoGeometry& geometry() const { return geometry_; }
+
+ private:
+  StereoRectification rect_;
+  RectificationMaps maps_;
+  StereoGeometry geometry_;
+};
+
+}  // namespace adit::tracking

@@ -1,0 +1,532 @@
+#include "adit/tracking/stereo_depth.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <opencv2/calib3d.hpp>
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
+#include <string>
+
+namespace adit::tracking {
+
+namespace {
+
+constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
+// The refinement corrects the fits' bias (~0.1-0.2 px); a larger move is not trusted.
+constexpr double kRefineMaxStepPx = 0.5;
+
+Status checkImage(const cv::Mat& image, const char* field) {
+  if (image.empty()) return Status::invalidArgument(field, "is empty");
+  if (image.depth() != CV_8U) return Status::invalidArgument(field, "must be 8-bit (CV_8U)");
+  if (image.channels() != 1 && image.channels() != 3)
+    return Status::invalidArgument(field, "must have 1 or 3 channels");
+  return Status::ok();
+}
+
+Status checkPair(const cv::Mat& left, const cv::Mat& right, const StereoMatchingOptions& o) {
+  if (Status s = o.validate(); !s) return s;
+  if (Status s = checkImage(left, "left"); !s) return s;
+  if (Status s = checkImage(right, "right"); !s) return s;
+  if (left.size() != right.size())
+    return Status::invalidArgument("right", "size differs from the left image");
+  if (left.type() != right.type())
+    return Status::invalidArgument("right", "type differs from the left image");
+  if (left.cols < o.block_size_px || left.rows < o.block_size_px)
+    return Status::invalidArgument("left", "is smaller than block_size_px");
+  return Status::ok();
+}
+
+cv::Mat toGray(const cv::Mat& image) {
+  if (image.channels() == 1) return image;
+  cv::Mat gray;
+  cv::cvtColor(image, gray, cv::COLOR_BGR2GRAY);
+  return gray;
+}
+
+// OpenCV's SGBM over the horopter. Its search range must be a multiple of 16, so it searches
+// [d_min, d_min + n - 1] with n >= d_max - d_min + 1 and results above d_max are dropped.
+// Returns CV_32FC1, NaN where SGBM has no estimate.
+cv::Mat sgbmOneWay(const cv::Mat& left, const cv::Mat& right, const StereoMatchingOptions& o) {
+  const int range = o.max_disparity_px - o.min_disparity_px + 1;
+  const int n = (range + 15) / 16 * 16;
+  // SGBM leaves columns x < d_min + n without a full search; padding moves them into the pad.
+  const int pad = o.pad_left ? o.min_disparity_px + n : 0;
+  cv::Mat lp, rp;
+  cv::copyMakeBorder(left, lp, 0, 0, pad, 0, cv::BORDER_REPLICATE);
+  cv::copyMakeBorder(right, rp, 0, 0, pad, 0, cv::BORDER_REPLICATE);
+  const int cn = left.channels();
+  const int b2 = o.block_size_px * o.block_size_px;
+  // disp12MaxDiff = -1 and speckle window 0: the LR check and the speckle filter are ours and
+  // run the same way for both matchers.
+  cv::Ptr<cv::StereoSGBM> sgbm =
+      cv::StereoSGBM::create(o.min_disparity_px, n, o.block_size_px, o.sgbm_p1_per_pixel * cn * b2,
+                             o.sgbm_p2_per_pixel * cn * b2, -1, o.sgbm_prefilter_cap,
+                             o.uniqueness_ratio_percent, 0, 0, cv::StereoSGBM::MODE_SGBM);
+  cv::Mat d16;
+  sgbm->compute(lp, rp, d16);
+  d16 = d16.colRange(pad, pad + left.cols);
+  cv::Mat out(left.size(), CV_32FC1);
+  for (int v = 0; v < out.rows; ++v) {
+    const auto* in = d16.ptr<std::int16_t>(v);
+    auto* o_row = out.ptr<float>(v);
+    for (int u = 0; u < out.cols; ++u) {
+      const float d = static_cast<float>(in[u]) / 16.0f;
+      const bool valid =
+          in[u] >= o.min_disparity_px * 16 && d <= static_cast<float>(o.max_disparity_px);
+      o_row[u] = valid ? (o.subpixel ? d : std::round(d)) : kNaN;
+    }
+  }
+  return out;
+}
+
+// SAD block matching over the horopter [d_min, d_max] with winner-take-all, a uniqueness test
+// and a sub-pixel fit on the cost curve. Costs are window sums of |L(u, v) - R(u - d, v)| on
+// the grey images. Two passes over the disparities keep memory at a few images instead of a
+// W x H x D cost volume: the first finds the minimum, the second the costs next to it (for the
+// sub-pixel fit) and the best cost away from it (for the uniqueness test).
+cv::Mat sadOneWay(const cv::Mat& left_in, const cv::Mat& right_in, const StereoMatchingOptions& o) {
+  const cv::Mat left = toGray(left_in);
+  const cv::Mat right = toGray(right_in);
+  const int w = left.cols;
+  const int h = left.rows;
+  const int pad = o.pad_left ? o.max_disparity_px : 0;
+  cv::Mat lp, rp;
+  cv::copyMakeBorder(left, lp, 0, 0, pad, 0, cv::BORDER_REPLICATE);
+  cv::copyMakeBorder(right, rp, 0, 0, pad, 0, cv::BORDER_REPLICATE);
+  const cv::Mat l_roi = lp.colRange(pad, pad + w);
+  const cv::Size window(o.block_size_px, o.block_size_px);
+
+  // cost(d)(v, u): window SAD; +inf where u - d falls outside the (padded) right image.
+  cv::Mat diff, cost;
+  auto computeCost = [&](int d) {
+    const int first_u = std::max(0, d - pad);  // first column whose match exists
+    cost.create(h, w, CV_32FC1);
+    if (first_u >= w) {
+      cost.setTo(std::numeric_limits<float>::infinity());
+      return;
+    }
+    cv::absdiff(l_roi.colRange(first_u, w), rp.colRange(pad + first_u - d, pad + w - d), diff);
+    cv::Mat part = cost.colRange(first_u, w);
+    // Sums of at most b^2 * 255 are exact in float.
+    cv::boxFilter(diff, part, CV_32F, window, cv::Point(-1, -1), false, cv::BORDER_REPLICATE);
+    if (first_u > 0) cost.colRange(0, first_u).setTo(std::numeric_limits<float>::infinity());
+  };
+
+  constexpr float kInf = std::numeric_limits<float>::infinity();
+  cv::Mat best(h, w, CV_32FC1, cv::Scalar(kInf));
+  cv::Mat best_d(h, w, CV_32SC1, cv::Scalar(o.min_disparity_px));
+  for (int d = o.min_disparity_px; d <= o.max_disparity_px; ++d) {
+    computeCost(d);
+    for (int v = 0; v < h; ++v) {
+      const float* c = cost.ptr<float>(v);
+      float* b = best.ptr<float>(v);
+      int* bd = best_d.ptr<int>(v);
+      for (int u = 0; u < w; ++u)
+        if (c[u] < b[u]) {
+          b[u] = c[u];
+          bd[u] = d;
+        }
+    }
+  }
+  cv::Mat second(h, w, CV_32FC1, cv::Scalar(kInf));
+  cv::Mat minus(h, w, CV_32FC1, cv::Scalar(kInf));
+  cv::Mat plus(h, w, CV_32FC1, cv::Scalar(kInf));
+  for (int d = o.min_disparity_px; d <= o.max_disparity_px; ++d) {
+    computeCost(d);
+    for (int v = 0; v < h; ++v) {
+      const float* c = cost.ptr<float>(v);
+      const int* bd = best_d.ptr<int>(v);
+      float* s = second.ptr<float>(v);
+      float* m = minus.ptr<float>(v);
+      float* p = plus.ptr<float>(v);
+      for (int u = 0; u < w; ++u) {
+        const int k = d - bd[u];
+        if (k == -1)
+          m[u] = c[u];
+        else if (k == 1)
+          p[u] = c[u];
+        else if (k != 0 && c[u] < s[u])
+          s[u] = c[u];
+      }
+    }
+  }
+
+  cv::Mat out(h, w, CV_32FC1);
+  const float ratio = 1.0f + static_cast<float>(o.uniqueness_ratio_percent) / 100.0f;
+  for (int v = 0; v < h; ++v) {
+    const float* b = best.ptr<float>(v);
+    const int* bd = best_d.ptr<int>(v);
+    const float* s = second.ptr<float>(v);
+    const float* m = minus.ptr<float>(v);
+    const float* p = plus.ptr<float>(v);
+    float* o_row = out.ptr<float>(v);
+    for (int u = 0; u < w; ++u) {
+      // Unique: every cost away from the minimum exceeds best * (1 + ratio). "<=" also rejects
+      // textureless windows, where best and second are both 0.
+      if (!std::isfinite(b[u]) || s[u] <= b[u] * ratio) {
+        o_row[u] = kNaN;
+        continue;
+      }
+      float d = static_cast<float>(bd[u]);
+      if (o.subpixel && std::isfinite(m[u]) && std::isfinite(p[u])) {
+        float offset = 0;
+        if (o.subpixel_fit == SubpixelFit::kParabola) {
+          const float denom = m[u] - 2.0f * b[u] + p[u];
+          if (denom > 0) offset = (m[u] - p[u]) / (2.0f * denom);
+        } else {
+          const float denom = std::max(m[u], p[u]) - b[u];
+          if (denom > 0) offset = (m[u] - p[u]) / (2.0f * denom);
+        }
+        d += std::clamp(offset, -0.5f, 0.5f);
+      }
+      o_row[u] = d;
+    }
+  }
+  return out;
+}
+
+// cv::filterSpeckles on a 1/16 px fixed-point copy (as SGBM does internally); removed pixels
+// become NaN.
+void removeSpeckles(cv::Mat& disparity, const StereoMatchingOptions& o) {
+  if (o.speckle_window_px <= 0) return;
+  constexpr std::int16_t kInvalid = std::numeric_limits<std::int16_t>::min();
+  cv::Mat d16(disparity.size(), CV_16SC1);
+  for (int v = 0; v < disparity.rows; ++v) {
+    const float* in = disparity.ptr<float>(v);
+    auto* out = d16.ptr<std::int16_t>(v);
+    for (int u = 0; u < disparity.cols; ++u)
+      out[u] =
+          std::isfinite(in[u]) ? static_cast<std::int16_t>(std::lround(in[u] * 16.0f)) : kInvalid;
+  }
+  cv::filterSpeckles(d16, kInvalid, o.speckle_window_px, o.speckle_range_px * 16.0);
+  for (int v = 0; v < disparity.rows; ++v) {
+    const auto* in = d16.ptr<std::int16_t>(v);
+    float* out = disparity.ptr<float>(v);
+    for (int u = 0; u < disparity.cols; ++u)
+      if (in[u] == kInvalid) out[u] = kNaN;
+  }
+}
+
+// Gauss-Newton refinement of each disparity on the window's sum of squared differences, with
+// the right image interpolated linearly along the row (Lucas-Kanade restricted to the
+// epipolar line). Cost-curve fits at whole-pixel samples are biased towards integers ("pixel
+// locking": a parabola on the V-shaped SAD curve of a 0.25 px shift returns 0.17 px, SGBM's
+// 1/16 px parabola shows the same bias); the refinement removes it where the window has
+// texture. A step that leaves +-max_step of the matcher's value is not taken.
+void refineSubpixel(const cv::Mat& left_in, const cv::Mat& right_in, cv::Mat& disparity,
+                    const StereoMatchingOptions& o) {
+  cv::Mat left, right;
+  toGray(left_in).convertTo(left, CV_32F);
+  toGray(right_in).convertTo(right, CV_32F);
+  const int w = left.cols;
+  const int h = left.rows;
+  cv::Mat grad(h, w, CV_32FC1, cv::Scalar(0));
+  for (int v = 0; v < h; ++v) {
+    const float* r = right.ptr<float>(v);
+    float* g = grad.ptr<float>(v);
+    for (int u = 1; u + 1 < w; ++u) g[u] = 0.5f * (r[u + 1] - r[u - 1]);
+  }
+  const int half = o.block_size_px / 2;
+  const double max_step = kRefineMaxStepPx;
+  for (int v = half; v < h - half; ++v) {
+    float* drow = disparity.ptr<float>(v);
+    for (int u = half; u < w - half; ++u) {
+      const double d0 = drow[u];
+      if (!std::isfinite(d0)) continue;
+      double d = d0;
+      bool ok = true;
+      for (int it = 0; it < o.subpixel_refine_iterations && ok; ++it) {
+        double jtj = 0, jtr = 0;
+        for (int j = -half; j <= half && ok; ++j) {
+          const float* l = left.ptr<float>(v + j);
+          const float* r = right.ptr<float>(v + j);
+          const float* g = grad.ptr<float>(v + j);
+          for (int i = -half; i <= half; ++i) {
+            const double x = u + i - d;
+            const int x0 = static_cast<int>(std::floor(x));
+            if (x0 < 1 || x0 + 2 >= w) {
+              ok = false;
+              break;
+            }
+            const double a = x - x0;
+            const double rv = (1 - a) * r[x0] + a * r[x0 + 1];
+            const double gv = (1 - a) * g[x0] + a * g[x0 + 1];
+            const double res = l[u + i] - rv;  // d(res)/dd = +gv
+            jtj += gv * gv;
+            jtr += gv * res;
+          }
+        }
+        if (!ok || jtj <= 1e-6) break;
+        d -= jtr / jtj;
+        if (std::abs(d - d0) > max_step) ok = false;
+      }
+      if (ok) drow[u] = static_cast<float>(d);
+    }
+  }
+}
+
+cv::Mat oneWay(const cv::Mat& left, const cv::Mat& right, const StereoMatchingOptions& o) {
+  cv::Mat d = o.matcher == StereoMatcherKind::kSemiGlobal ? sgbmOneWay(left, right, o)
+                                                          : sadOneWay(left, right, o);
+  if (o.subpixel && o.subpixel_refine_iterations > 0) refineSubpixel(left, right, d, o);
+  removeSpeckles(d, o);
+  return d;
+}
+
+// The right map from the mirrored pair: mirroring both images and swapping them turns "right
+// pixel u matches left u + d" into a left-image search, so both matchers run unchanged.
+cv::Mat rightOneWay(const cv::Mat& left, const cv::Mat& right, const StereoMatchingOptions& o) {
+  cv::Mat lf, rf;
+  cv::flip(left, lf, 1);
+  cv::flip(right, rf, 1);
+  cv::Mat d = oneWay(rf, lf, o);
+  cv::Mat out;
+  cv::flip(d, out, 1);
+  return out;
+}
+
+}  // namespace
+
+Status StereoMatchingOptions::validate() const {
+  if (min_disparity_px < 0) return Status::invalidArgument("min_disparity_px", "must be >= 0");
+  if (max_disparity_px <= min_disparity_px)
+    return Status::invalidArgument("max_disparity_px", "must be > min_disparity_px");
+  if (max_disparity_px - min_disparity_px > 4096)
+    return Status::invalidArgument("max_disparity_px", "horopter wider than 4096 px");
+  if (block_size_px < 1 || block_size_px % 2 == 0 || block_size_px > 51)
+    return Status::invalidArgument("block_size_px", "must be odd and in [1, 51]");
+  if (uniqueness_ratio_percent < 0 || uniqueness_ratio_percent > 100)
+    return Status::invalidArgument("uniqueness_ratio_percent", "must be in [0, 100]");
+  if (!(lr_max_difference_px >= 0))
+    return Status::invalidArgument("lr_max_difference_px", "must be >= 0");
+  if (speckle_window_px < 0) return Status::invalidArgument("speckle_window_px", "must be >= 0");
+  if (!(speckle_range_px >= 0) || speckle_range_px > 1000)
+    return Status::invalidArgument("speckle_range_px", "must be in [0, 1000]");
+  if (subpixel_refine_iterations < 0 || subpixel_refine_iterations > 20)
+    return Status::invalidArgument("subpixel_refine_iterations", "must be in [0, 20]");
+  if (sgbm_p1_per_pixel < 0) return Status::invalidArgument("sgbm_p1_per_pixel", "must be >= 0");
+  if (sgbm_p2_per_pixel <= sgbm_p1_per_pixel)
+    return Status::invalidArgument("sgbm_p2_per_pixel", "must be > sgbm_p1_per_pixel");
+  if (sgbm_prefilter_cap < 1 || sgbm_prefilter_cap > 63)
+    return Status::invalidArgument("sgbm_prefilter_cap", "must be in [1, 63]");
+  return Status::ok();
+}
+
+StatusOr<cv::Mat> computeLeftDisparity(const cv::Mat& left, const cv::Mat& right,
+                                       const StereoMatchingOptions& options) {
+  if (Status s = checkPair(left, right, options); !s) return s;
+  return oneWay(left, right, options);
+}
+
+StatusOr<cv::Mat> computeRightDisparity(const cv::Mat& left, const cv::Mat& right,
+                                        const StereoMatchingOptions& options) {
+  if (Status s = checkPair(left, right, options); !s) return s;
+  return rightOneWay(left, right, options);
+}
+
+StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& right,
+                                           const StereoMatchingOptions& options) {
+  if (Status s = checkPair(left, right, options); !s) return s;
+  const int w = left.cols;
+  const int h = left.rows;
+  DisparityResult r;
+  r.disparity_px = oneWay(left, right, options);
+  r.flags = cv::Mat(h, w, CV_8UC1, cv::Scalar(kDisparityNone));
+
+  cv::Mat right_d;
+  if (options.left_right_check) right_d = rightOneWay(left, right, options);
+  const float max_diff = static_cast<float>(options.lr_max_difference_px);
+  for (int v = 0; v < h; ++v) {
+    float* dl = r.disparity_px.ptr<float>(v);
+    std::uint8_t* f = r.flags.ptr<std::uint8_t>(v);
+    const float* dr = options.left_right_check ? right_d.ptr<float>(v) : nullptr;
+    for (int u = 0; u < w; ++u) {
+      if (!std::isfinite(dl[u])) continue;
+      if (dr != nullptr) {
+        // A match in the left pad (u - d < 0) has no right pixel: rejected like an occlusion.
+        const long ur = std::lround(static_cast<float>(u) - dl[u]);
+        if (ur < 0 || ur >= w || !std::isfinite(dr[ur]) || std::abs(dl[u] - dr[ur]) > max_diff) {
+          dl[u] = kNaN;
+          continue;
+        }
+      }
+      f[u] = kDisparityMeasured;
+      ++r.measured;
+    }
+  }
+
+  if (options.fill_holes) {
+    // Holes are filled along the row from the background side: the smaller of the nearest
+    // measured disparities to the left and to the right (one side alone at the row ends).
+    // Occlusions in a left image lie next to a depth edge, on the side of the farther surface,
+    // so the smaller disparity is the one the hidden pixels most likely share -- the rule of
+    // Hirschmueller's "Stereo Processing by Semiglobal Matching and Mutual Information"
+    // (IEEE PAMI 2008) for occluded pixels. We apply it to every hole (mismatches too, where
+    // he interpolates): simpler, and such pixels are flagged kDisparityFilled either way.
+    std::vector<float> left_valid(static_cast<std::size_t>(w));
+    for (int v = 0; v < h; ++v) {
+      float* d = r.disparity_px.ptr<float>(v);
+      std::uint8_t* f = r.flags.ptr<std::uint8_t>(v);
+      float last = kNaN;
+      for (int u = 0; u < w; ++u) {
+        if (f[u] == kDisparityMeasured) last = d[u];
+        left_valid[static_cast<std::size_t>(u)] = last;
+      }
+      float next = kNaN;
+      for (int u = w - 1; u >= 0; --u) {
+        if (f[u] == kDisparityMeasured) {
+          next = d[u];
+          continue;
+        }
+        const float a = left_valid[static_cast<std::size_t>(u)];
+        float fill = kNaN;
+        if (std::isfinite(a) && std::isfinite(next))
+          fill = std::min(a, next);
+        else if (std::isfinite(a))
+          fill = a;
+        else if (std::isfinite(next))
+          fill = next;
+        if (std::isfinite(fill)) {
+          d[u] = fill;
+          f[u] = kDisparityFilled;
+          ++r.filled;
+        }
+      }
+    }
+  }
+  return r;
+}
+
+Status StereoGeometry::validate() const {
+  auto positive = [](double x) { return std::isfinite(x) && x > 0; };
+  if (!positive(fx_px)) return Status::invalidArgument("fx_px", "must be positive");
+  if (!positive(fy_px)) return Status::invalidArgument("fy_px", "must be positive");
+  if (!std::isfinite(cx_px)) return Status::invalidArgument("cx_px", "must be finite");
+  if (!std::isfinite(cy_px)) return Status::invalidArgument("cy_px", "must be finite");
+  if (!positive(baseline_m)) return Status::invalidArgument("baseline_m", "must be positive");
+  if (!std::isfinite(doffs_px)) return Status::invalidArgument("doffs_px", "must be finite");
+  return Status::ok();
+}
+
+StatusOr<StereoGeometry> stereoGeometryFromRectification(const StereoRectification& rect) {
+  if (Status s = rect.validate(); !s) return s;
+  StereoGeometry g;
+  g.fx_px = rect.P1(0, 0);
+  g.fy_px = rect.P1(1, 1);
+  g.cx_px = rect.P1(0, 2);
+  g.cy_px = rect.P1(1, 2);
+  if (rect.P2(1, 3) != 0)
+    return Status::invalidArgument("P2", "vertical rectification is not supported");
+  if (!(rect.P2(0, 0) > 0)) return Status::invalidArgument("P2", "focal length must be positive");
+  // P2 = [f 0 cx2 f*Tx; ...] with Tx = -baseline for a right camera to the right.
+  g.baseline_m = -rect.P2(0, 3) / rect.P2(0, 0);
+  g.doffs_px = rect.P2(0, 2) - rect.P1(0, 2);
+  if (Status s = g.validate(); !s)
+    return Status::invalidArgument("P2", "does not give a positive baseline: " + s.message());
+  return g;
+}
+
+Eigen::Vector3d triangulateStereo(double u_px, double v_px, double d_px, const StereoGeometry& g) {
+  const double z = g.fx_px * g.baseline_m / (d_px + g.doffs_px);
+  return {(u_px - g.cx_px) * z / g.fx_px, (v_px - g.cy_px) * z / g.fy_px, z};
+}
+
+Eigen::Matrix3d stereoPointCovariance(double u_px, double v_px, double d_px,
+                                      const StereoGeometry& g, const StereoNoise& noise) {
+  const double dd = d_px + g.doffs_px;
+  const Eigen::Vector3d p = triangulateStereo(u_px, v_px, d_px, g);
+  // d/d(u, v, d) of X = (u - cx) b fx / (fx dd), Y = (v - cy) b fx / (fy dd), Z = fx b / dd.
+  Eigen::Matrix3d J;
+  J << p.z() / g.fx_px, 0, -p.x() / dd,  //
+      0, p.z() / g.fy_px, -p.y() / dd,   //
+      0, 0, -p.z() / dd;                 // = -Z^2 / (fx b)
+  const double sp2 = noise.sigma_pixel_px * noise.sigma_pixel_px;
+  const double sd2 = noise.sigma_disparity_px * noise.sigma_disparity_px;
+  const Eigen::Vector3d var(sp2, sp2, sd2);
+  return J * var.asDiagonal() * J.transpose();
+}
+
+StatusOr<cv::Mat> depthFromDisparity(const cv::Mat& disparity_px, const StereoGeometry& g) {
+  if (Status s = g.validate(); !s) return s;
+  if (disparity_px.empty() || disparity_px.type() != CV_32FC1)
+    return Status::invalidArgument("disparity_px", "must be a non-empty CV_32FC1 image");
+  cv::Mat depth(disparity_px.size(), CV_32FC1);
+  const double fb = g.fx_px * g.baseline_m;
+  for (int v = 0; v < depth.rows; ++v) {
+    const float* d = disparity_px.ptr<float>(v);
+    float* z = depth.ptr<float>(v);
+    for (int u = 0; u < depth.cols; ++u) {
+      const double dd = static_cast<double>(d[u]) + g.doffs_px;
+      z[u] = std::isfinite(dd) && dd > 0 ? static_cast<float>(fb / dd) : kNaN;
+    }
+  }
+  return depth;
+}
+
+StatusOr<std::vector<StereoPoint>> disparityToPoints(const DisparityResult& disparity,
+                                                     const StereoGeometry& g,
+                                                     const PointConversionOptions& options) {
+  if (Status s = g.validate(); !s) return s;
+  if (disparity.disparity_px.empty() || disparity.disparity_px.type() != CV_32FC1)
+    return Status::invalidArgument("disparity_px", "must be a non-empty CV_32FC1 image");
+  if (disparity.flags.size() != disparity.disparity_px.size() || disparity.flags.type() != CV_8UC1)
+    return Status::invalidArgument("flags", "must be CV_8UC1 of the disparity's size");
+  if (options.stride_px < 1) return Status::invalidArgument("stride_px", "must be >= 1");
+  if (!(options.noise.sigma_disparity_px >= 0))
+    return Status::invalidArgument("noise.sigma_disparity_px", "must be >= 0");
+  if (!(options.noise.sigma_pixel_px >= 0))
+    return Status::invalidArgument("noise.sigma_pixel_px", "must be >= 0");
+  std::vector<StereoPoint> points;
+  for (int v = 0; v < disparity.disparity_px.rows; v += options.stride_px) {
+    const float* d = disparity.disparity_px.ptr<float>(v);
+    const std::uint8_t* f = disparity.flags.ptr<std::uint8_t>(v);
+    for (int u = 0; u < disparity.disparity_px.cols; u += options.stride_px) {
+      const bool filled = f[u] == kDisparityFilled;
+      if (f[u] == kDisparityNone || (filled && !options.include_filled)) continue;
+      const double dd = static_cast<double>(d[u]) + g.doffs_px;
+      if (!std::isfinite(dd) || dd <= 0) continue;
+      StereoPoint p;
+      p.p_Cr = triangulateStereo(u, v, d[u], g);
+      if (p.p_Cr.z() > options.max_depth_m) continue;
+      p.cov_Cr = stereoPointCovariance(u, v, d[u], g, options.noise);
+      p.u_px = u;
+      p.v_px = v;
+      p.filled = filled;
+      points.push_back(p);
+    }
+  }
+  return points;
+}
+
+StatusOr<StereoRectifier> StereoRectifier::create(const StereoRig& rig,
+                                                  const RectificationOptions& options) {
+  StatusOr<StereoRectification> rect = computeRectification(rig, options);
+  if (!rect.isOk()) return rect.status();
+  StatusOr<RectificationMaps> maps = computeRectificationMaps(rig, *rect);
+  if (!maps.isOk()) return maps.status();
+  StatusOr<StereoGeometry> geometry = stereoGeometryFromRectification(*rect);
+  if (!geometry.isOk()) return geometry.status();
+  StereoRectifier r;
+  r.rect_ = *rect;
+  r.maps_ = *maps;
+  r.geometry_ = *geometry;
+  return r;
+}
+
+Status StereoRectifier::rectify(const cv::Mat& left, const cv::Mat& right, cv::Mat* left_rect,
+                                cv::Mat* right_rect) const {
+  const cv::Size size(rect_.width_px, rect_.height_px);
+  if (left.empty() || left.size() != size)
+    return Status::invalidArgument("left", "must have the rig's image size");
+  if (right.empty() || right.size() != size)
+    return Status::invalidArgument("right", "must have the rig's image size");
+  if (left_rect == nullptr || right_rect == nullptr)
+    return Status::invalidArgument("left_rect", "output images must not be null");
+  cv::remap(left, *left_rect, maps_.left_x, maps_.left_y, cv::INTER_LINEAR, cv::BORDER_CONSTANT);
+  cv::remap(right, *right_rect, maps_.right_x, maps_.right_y, cv::INTER_LINEAR,
+            cv::BORDER_CONSTANT);
+  return Status::ok();
+}
+
+}  // namespace adit::tracking
