@@ -12,6 +12,18 @@ target_link_libraries(stereo_middlebury_bench PRIVATE adit_tracking opencv_core 
                                                       opencv_imgcodecs)
 adit_target(stereo_middlebury_bench)
 
+# server_load: a real aditd (spawned like the integration tests do) under ingest and mesh
+# polling, then full-mesh throughput against nginx (bench/run server_load).
+add_executable(server_load server_load.cpp
+                           ${PROJECT_SOURCE_DIR}/tests/integration/server/process.cpp)
+target_include_directories(server_load PRIVATE ${PROJECT_SOURCE_DIR}/tests/integration/server)
+target_link_libraries(server_load PRIVATE adit_tracking adit_proto PkgConfig::HTTPLIB
+                                          nlohmann_json::nlohmann_json)
+target_compile_definitions(server_load PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>"
+                                               ADIT_REPO_ROOT="${PROJECT_SOURCE_DIR}")
+add_dependencies(server_load aditd)
+adit_target(server_load)
+
 if(NOT TARGET adit_test_support)
   message(STATUS "bench/: needs adit_test_support (ADIT_BUILD_TESTS=ON); benches not built")
   return()
