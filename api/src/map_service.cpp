@@ -1,6 +1,7 @@
 #include "adit/api/map_service.hpp"
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
@@ -75,11 +76,42 @@ Status notFoundRun(const std::string& map, const std::string& run) {
   return Status(StatusCode::kNotFound, "map '" + map + "' has no run named '" + run + "'", "run");
 }
 
-// The mesh as published to readers: immutable once shared.
+constexpr std::size_t kMeshFormats = 3;  // mapping::MeshFormat: kPly, kObj, kGlb
+std::size_t formatIndex(mapping::MeshFormat f) { return static_cast<std::size_t>(f); }
+
+// Encoded bytes made once, on the first request, by whichever reader asks first; the other
+// readers wait for it and then share it. Readers poll at many times the ingest rate (the web
+// viewer, `mesh?since=` clients), so encoding per request would cost more than fusion.
+class EncodingCache {
+ public:
+  template <class Encode>
+  const std::string& get(mapping::MeshFormat f, Encode&& encode) const {
+    const std::size_t i = formatIndex(f);
+    std::call_once(once_[i], [&] { bytes_[i] = encode(); });
+    return bytes_[i];
+  }
+
+ private:
+  mutable std::array<std::once_flag, kMeshFormats> once_;
+  mutable std::array<std::string, kMeshFormats> bytes_;
+};
+
+// One block of the published mesh. Immutable once shared (its cache fills on demand); a block
+// re-meshed by a later batch is a new PublishedBlock, so cached bytes never go stale.
+struct PublishedBlock {
+  std::shared_ptr<const IncrementalMesher::BlockMesh> mesh;
+  EncodingCache encoded;
+};
+
+// The mesh as published to readers: immutable once shared, apart from the caches of its
+// encodings (the welded full mesh per format, for requests without a bounding box).
 struct PublishedMesh {
   std::uint64_t mesher_version = 0;
-  std::map<BlockIndex, std::shared_ptr<const IncrementalMesher::BlockMesh>> blocks;
+  std::map<BlockIndex, std::shared_ptr<const PublishedBlock>> blocks;
   std::map<BlockIndex, std::uint64_t> removed;  // block -> mesher version of its removal
+  EncodingCache full;
+  mutable std::once_flag full_counts_once;
+  mutable std::size_t full_vertices = 0, full_triangles = 0;
 };
 
 struct RunState {
@@ -371,12 +403,16 @@ struct MapState {
     const std::uint64_t v = mesher->version();
     if (v == current->mesher_version) return;
     IncrementalMesher::Delta d = mesher->changesSince(current->mesher_version);
-    auto next = std::make_shared<PublishedMesh>(*current);
+    auto next = std::make_shared<PublishedMesh>();
+    next->blocks = current->blocks;  // unchanged blocks keep their cached encodings
+    next->removed = current->removed;
     next->mesher_version = d.version;
     for (auto& b : d.changed) {
       next->removed.erase(b.block);
       const BlockIndex key = b.block;
-      next->blocks[key] = std::make_shared<const IncrementalMesher::BlockMesh>(std::move(b));
+      auto block = std::make_shared<PublishedBlock>();
+      block->mesh = std::make_shared<const IncrementalMesher::BlockMesh>(std::move(b));
+      next->blocks[key] = std::move(block);
     }
     for (const BlockIndex& r : d.removed) {
       next->blocks.erase(r);
@@ -589,9 +625,11 @@ struct MapState {
     auto mesh = loadPublished();
     out.mesh_version = version_base + mesh->mesher_version;
     out.mesh_blocks = mesh->blocks.size();
-    for (const auto& [b, m] : mesh->blocks)
-      out.memory_bytes += m->mesh.vertices_W.size() * 24 + m->mesh.triangles.size() * 12 +
-                          m->edge_keys.size() * sizeof(mapping::EdgeKey);
+    for (const auto& [b, pb] : mesh->blocks) {
+      const auto& m = *pb->mesh;
+      out.memory_bytes += m.mesh.vertices_W.size() * 24 + m.mesh.triangles.size() * 12 +
+                          m.edge_keys.size() * sizeof(mapping::EdgeKey);
+    }
     {
       std::shared_lock vlock(volume_mutex);
       out.voxel_count = volume->observedVoxelCount();
@@ -1198,14 +1236,32 @@ StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
            (hi.array() >= request.bbox->min_W.array()).all();
   };
 
-  if (!request.since) {
+  const auto weld = [&] {
     std::vector<std::shared_ptr<const IncrementalMesher::BlockMesh>> blocks;
-    for (const auto& [b, m] : pub->blocks)
-      if (inBox(b)) blocks.push_back(m);
-    const mapping::TriangleMesh welded = weldBlocks(blocks);
+    for (const auto& [b, pb] : pub->blocks)
+      if (inBox(b)) blocks.push_back(pb->mesh);
+    return weldBlocks(blocks);
+  };
+  if (!request.since && request.bbox) {
+    const mapping::TriangleMesh welded = weld();
     out.bytes = mapping::encodeMesh(welded, request.format);
     out.vertex_count = welded.vertexCount();
     out.triangle_count = welded.triangleCount();
+    return out;
+  }
+  if (!request.since) {
+    // The whole mesh of this version: welded and encoded once per format, then shared.
+    out.bytes = pub->full.get(request.format, [&] {
+      const mapping::TriangleMesh welded = weld();
+      std::call_once(pub->full_counts_once, [&] {
+        pub->full_vertices = welded.vertexCount();
+        pub->full_triangles = welded.triangleCount();
+      });
+      return mapping::encodeMesh(welded, request.format);
+    });
+    // (The first full request of any format set the counts while welding.)
+    out.vertex_count = pub->full_vertices;
+    out.triangle_count = pub->full_triangles;
     return out;
   }
   out.delta = true;
@@ -1217,12 +1273,14 @@ StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
     since = 0;
   }
   const std::uint64_t since_mesher = since == 0 ? 0 : since - base;
-  for (const auto& [b, m] : pub->blocks) {
+  for (const auto& [b, pb] : pub->blocks) {
+    const auto& m = pb->mesh;
     if (m->version <= since_mesher || !inBox(b)) continue;
     MeshBlock mb;
     mb.block = b;
     mb.version = base + m->version;
-    mb.bytes = mapping::encodeMesh(m->mesh, request.format);
+    mb.bytes = pb->encoded.get(request.format,
+                               [&] { return mapping::encodeMesh(m->mesh, request.format); });
     mb.vertex_count = m->mesh.vertexCount();
     mb.triangle_count = m->mesh.triangleCount();
     out.vertex_count += mb.vertex_count;
@@ -1337,7 +1395,7 @@ StatusOr<CompareResponse> MapService::compare(const CompareRequest& request) con
   mapping::TriangleMesh map_mesh;
   if (request.run.empty()) {
     std::vector<std::shared_ptr<const IncrementalMesher::BlockMesh>> blocks;
-    for (const auto& [b, m] : pub->blocks) blocks.push_back(m);
+    for (const auto& [b, pb] : pub->blocks) blocks.push_back(pb->mesh);
     map_mesh = weldBlocks(blocks);
   } else {
     map_mesh = std::move(run_mesh);

@@ -329,7 +329,8 @@ void HttpServer::Impl::registerRoutes() {
           res.set_header("X-Adit-Vertex-Count", std::to_string(m->vertex_count));
           res.set_header("X-Adit-Triangle-Count", std::to_string(m->triangle_count));
           if (m->delta) {
-            setJson(res, 200, meshDeltaToJson(*m));
+            res.status = 200;
+            res.set_content(meshDeltaJsonText(*m), kJson);
           } else {
             res.status = 200;
             res.set_content(std::move(m->bytes), m->mime_type.c_str());

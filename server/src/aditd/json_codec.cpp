@@ -473,26 +473,41 @@ Json toJson(const api::CompareResponse& c) {
           {"complete", c.distance.complete}};
 }
 
-Json meshDeltaToJson(const api::MeshResponse& m) {
-  Json changed = Json::array();
-  for (const auto& b : m.changed) {
-    changed.push_back({{"block", blockJson(b.block)},
-                       {"version", b.version},
-                       {"vertex_count", b.vertex_count},
-                       {"triangle_count", b.triangle_count},
-                       {"data", base64Encode(b.bytes)}});
-  }
+std::string meshDeltaJsonText(const api::MeshResponse& m) {
+  // Written by hand rather than through Json::dump: the block data is base64 (nothing to
+  // escape) and makes up nearly all of the body, and clients poll deltas several times per
+  // fused frame, so a serialiser that escapes character by character costs more than fusion.
   Json removed = Json::array();
   for (const auto& b : m.removed) removed.push_back(blockJson(b));
-  return {{"version", m.version},
-          {"format", mapping::meshFormatName(m.format)},
-          {"mime_type", m.mime_type},
-          {"delta", true},
-          {"reset", m.reset},
-          {"vertex_count", m.vertex_count},
-          {"triangle_count", m.triangle_count},
-          {"changed", std::move(changed)},
-          {"removed", std::move(removed)}};
+  const Json head = {{"version", m.version},
+                     {"format", mapping::meshFormatName(m.format)},
+                     {"mime_type", m.mime_type},
+                     {"delta", true},
+                     {"reset", m.reset},
+                     {"vertex_count", m.vertex_count},
+                     {"triangle_count", m.triangle_count},
+                     {"removed", std::move(removed)}};
+  std::string out = head.dump();
+  std::size_t data_bytes = 0;
+  for (const auto& b : m.changed) data_bytes += (b.bytes.size() + 2) / 3 * 4 + 128;
+  out.reserve(out.size() + data_bytes + 16);
+  out.pop_back();  // the closing brace; "changed" goes last
+  out += ",\"changed\":[";
+  bool first = true;
+  for (const auto& b : m.changed) {
+    if (!first) out += ',';
+    first = false;
+    out += "{\"block\":";
+    out += blockJson(b.block).dump();
+    out += ",\"version\":" + std::to_string(b.version);
+    out += ",\"vertex_count\":" + std::to_string(b.vertex_count);
+    out += ",\"triangle_count\":" + std::to_string(b.triangle_count);
+    out += ",\"data\":\"";
+    base64Append(out, b.bytes);
+    out += "\"}";
+  }
+  out += "]}";
+  return out;
 }
 
 std::string restFieldName(const std::string& f) {
@@ -528,28 +543,34 @@ namespace {
 constexpr char kB64[] = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
 }
 
-std::string base64Encode(std::string_view in) {
-  std::string out;
-  out.reserve((in.size() + 2) / 3 * 4);
+void base64Append(std::string& out, std::string_view in) {
+  const std::size_t start = out.size();
+  out.resize(start + (in.size() + 2) / 3 * 4);
+  char* o = out.data() + start;
+  const auto byte = [&](std::size_t k) {
+    return static_cast<std::uint32_t>(static_cast<unsigned char>(in[k]));
+  };
   std::size_t i = 0;
   for (; i + 2 < in.size(); i += 3) {
-    const auto n = static_cast<std::uint32_t>(static_cast<unsigned char>(in[i])) << 16 |
-                   static_cast<std::uint32_t>(static_cast<unsigned char>(in[i + 1])) << 8 |
-                   static_cast<std::uint32_t>(static_cast<unsigned char>(in[i + 2]));
-    out += kB64[(n >> 18) & 63];
-    out += kB64[(n >> 12) & 63];
-    out += kB64[(n >> 6) & 63];
-    out += kB64[n & 63];
+    const std::uint32_t n = byte(i) << 16 | byte(i + 1) << 8 | byte(i + 2);
+    *o++ = kB64[(n >> 18) & 63];
+    *o++ = kB64[(n >> 12) & 63];
+    *o++ = kB64[(n >> 6) & 63];
+    *o++ = kB64[n & 63];
   }
   if (i < in.size()) {
-    std::uint32_t n = static_cast<std::uint32_t>(static_cast<unsigned char>(in[i])) << 16;
-    if (i + 1 < in.size())
-      n |= static_cast<std::uint32_t>(static_cast<unsigned char>(in[i + 1])) << 8;
-    out += kB64[(n >> 18) & 63];
-    out += kB64[(n >> 12) & 63];
-    out += i + 1 < in.size() ? kB64[(n >> 6) & 63] : '=';
-    out += '=';
+    std::uint32_t n = byte(i) << 16;
+    if (i + 1 < in.size()) n |= byte(i + 1) << 8;
+    *o++ = kB64[(n >> 18) & 63];
+    *o++ = kB64[(n >> 12) & 63];
+    *o++ = i + 1 < in.size() ? kB64[(n >> 6) & 63] : '=';
+    *o++ = '=';
   }
+}
+
+std::string base64Encode(std::string_view in) {
+  std::string out;
+  base64Append(out, in);
   return out;
 }
 

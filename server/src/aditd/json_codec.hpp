@@ -39,13 +39,15 @@ Json toJson(const api::ViewsAtResponse& views);
 Json toJson(const api::SnapshotInfo& snapshot);
 Json toJson(const api::CompareResponse& compare);
 // The delta form of a mesh response (since=...): block list with base64 bodies.
-Json meshDeltaToJson(const api::MeshResponse& mesh);
+// The mesh delta as a JSON document (docs/api.md), serialised directly.
+std::string meshDeltaJsonText(const api::MeshResponse& mesh);
 
 // {"error": {"code": "INVALID_ARGUMENT", "message": ..., "field": ...}} with REST field names.
 Json errorJson(const Status& status);
 std::string restFieldName(const std::string& api_field);
 
 std::string base64Encode(std::string_view bytes);
+void base64Append(std::string& out, std::string_view bytes);
 // kInvalidArgument naming `field` when the text is not base64.
 StatusOr<std::string> base64Decode(std::string_view text, const std::string& field);
 
