@@ -132,6 +132,7 @@ struct Options {
   int throughput_clients = 8;
   double throughput_s = 10;  // per server, split into two alternating rounds
   bool quick = false;
+  bool binary_deltas = false;  // Accept: application/x-protobuf for the delta polls
 };
 
 void usage() {
@@ -144,6 +145,8 @@ void usage() {
       "  --http-threads N    aditd http_threads (default: one per client connection + 8)\n"
       "  --throughput-s S  full-mesh throughput time per server (default 10 s)\n"
       "  --quick        a 10 s smoke run with 3 s throughput rounds (not figures to quote)\n"
+      "  --binary-deltas  pollers ask for the protobuf delta (Accept: application/x-protobuf)\n"
+      "                 instead of the JSON one\n"
       "  --data DIR     shared data (default <repo>/../shared/data)\n");
 }
 
@@ -172,6 +175,8 @@ Options parseOptions(int argc, char** argv) {
       tput_given = true;
     } else if (a == "--quick") {
       o.quick = true;
+    } else if (a == "--binary-deltas") {
+      o.binary_deltas = true;
     } else if (a == "--data") {
       o.data_dir = next();
     } else if (a == "-h" || a == "--help") {
@@ -441,12 +446,11 @@ int run(const Options& opt) {
                                : opt.pollers + opt.ingest_clients + opt.throughput_clients + 8;
   note(
       "server_load: duration %.0f s, %.1f frames/s offered (640x480 uint16 depth, protobuf, "
-      "one frame per POST, %d ingest clients), %d pollers every %.0f ms, throughput %d clients x "
-      "%.1f s per "
-      "server; aditd http_threads %d; load average %.2f; %u cores",
+      "one frame per POST, %d ingest clients), %d pollers every %.0f ms (%s deltas), throughput "
+      "%d clients x %.1f s per server; aditd http_threads %d; load average %.2f; %u cores",
       opt.duration_s, opt.fps, opt.ingest_clients, opt.pollers, opt.poll_period_s * 1e3,
-      opt.throughput_clients, opt.throughput_s, http_threads, load_start,
-      std::thread::hardware_concurrency());
+      opt.binary_deltas ? "protobuf" : "JSON", opt.throughput_clients, opt.throughput_s,
+      http_threads, load_start, std::thread::hardware_concurrency());
 
   auto seq_or = tracking::loadRgbdSequence(opt.data_dir / "rgbd_redwood");
   if (!seq_or) throw BenchError("loading rgbd_redwood: " + seq_or.status().toString());
@@ -504,7 +508,9 @@ int run(const Options& opt) {
         if (next >= t_end || stop_polls) break;
         const std::string path = "/v1/maps/load/mesh?format=glb&since=" + std::to_string(since);
         const auto a = Clock::now();
-        auto r = c->Get(path);
+        auto r = opt.binary_deltas
+                     ? c->Get(path, httplib::Headers{{"Accept", "application/x-protobuf"}})
+                     : c->Get(path);
         const auto b = Clock::now();
         if (!r) {
           load_errors.add("poll: " + httplib::to_string(r.error()));

@@ -22,6 +22,13 @@ using httplib::Response;
 constexpr const char* kJson = "application/json";
 constexpr const char* kProtobuf = "application/x-protobuf";
 
+// True when the client asked for the binary (protobuf) form of a response.
+bool acceptsProtobuf(const httplib::Request& req) {
+  const std::string accept = req.get_header_value("Accept");
+  return accept.find(kProtobuf) != std::string::npos ||
+         accept.find("application/protobuf") != std::string::npos;
+}
+
 // The outcome of a handler: a Status (error), or a body already set on the response.
 using HandlerFn = std::function<Status(const Request&, Response&)>;
 
@@ -328,7 +335,14 @@ void HttpServer::Impl::registerRoutes() {
           res.set_header("X-Adit-Mesh-Version", std::to_string(m->version));
           res.set_header("X-Adit-Vertex-Count", std::to_string(m->vertex_count));
           res.set_header("X-Adit-Triangle-Count", std::to_string(m->triangle_count));
-          if (m->delta) {
+          if (m->delta && acceptsProtobuf(req)) {
+            // The compact binary delta: adit.v1.MeshResponse, block bytes as they are (no
+            // base64, no JSON), for clients that poll often.
+            adit::v1::MeshResponse msg;
+            toProto(*m, &msg);
+            res.status = 200;
+            res.set_content(msg.SerializeAsString(), kProtobuf);
+          } else if (m->delta) {
             res.status = 200;
             res.set_content(meshDeltaJsonText(*m), kJson);
           } else {

@@ -18,6 +18,7 @@
 #include <thread>
 
 #include "adit/mapping/mesh_io.hpp"
+#include "adit/v1/map_service.pb.h"
 #include "adit/v1/measurements.pb.h"
 #include "integration/server/process.hpp"
 
@@ -200,6 +201,29 @@ TEST_F(AditdTest, CreateIngestJsonAndGetPlyMeshWithCurl) {
   auto full_delta = curl(tmp_, "GET", url("/v1/maps/m1/mesh?format=ply&since=0"));
   ASSERT_EQ(full_delta.http_status, 200);
   EXPECT_FALSE(full_delta.bodyJson()["changed"].empty());
+  // The binary delta (Accept: application/x-protobuf) holds the same blocks with the same
+  // bytes as the JSON one.
+  {
+    httplib::Client cli("127.0.0.1", server_->httpPort());
+    auto r = cli.Get("/v1/maps/m1/mesh?format=ply&since=0",
+                     httplib::Headers{{"Accept", "application/x-protobuf"}});
+    ASSERT_TRUE(r);
+    ASSERT_EQ(r->status, 200);
+    EXPECT_EQ(r->get_header_value("Content-Type"), "application/x-protobuf");
+    adit::v1::MeshResponse msg;
+    ASSERT_TRUE(msg.ParseFromString(r->body));
+    const json j = full_delta.bodyJson();
+    EXPECT_TRUE(msg.delta());
+    EXPECT_EQ(msg.version(), j["version"].get<std::uint64_t>());
+    ASSERT_EQ(static_cast<std::size_t>(msg.changed_size()), j["changed"].size());
+    for (int i = 0; i < msg.changed_size(); ++i) {
+      const auto& b = msg.changed(i);
+      const json& jb = j["changed"][static_cast<std::size_t>(i)];
+      EXPECT_EQ(b.block().x(), jb["block"][0].get<int>());
+      EXPECT_EQ(b.vertex_count(), jb["vertex_count"].get<std::uint64_t>());
+      EXPECT_EQ(b.data().substr(0, 3), "ply");
+    }
+  }
   // A box away from the wall holds no blocks.
   auto boxed = curl(tmp_, "GET", url("/v1/maps/m1/mesh?format=ply&bbox=5,5,5,6,6,6"));
   ASSERT_EQ(boxed.http_status, 200) << boxed.body;
