@@ -59,6 +59,8 @@ adit_add_test(tracking_tests
           unit/tracking/test_calibration.cpp
           unit/tracking/test_stereo_depth.cpp
           unit/tracking/test_laser_line.cpp
+          unit/tracking/test_markers.cpp
+          unit/tracking/test_absolute_orientation.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
 
 # The api facade (maps, runs, WAL, recovery); test_wal.cpp also tests api/src internals.

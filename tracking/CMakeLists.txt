@@ -4,7 +4,9 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/camera.cpp
   src/laser_line.cpp
   src/laser_plane.cpp
+  src/markers.cpp
   src/stereo_depth.cpp
+  src/absolute_orientation.cpp
 )
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES
