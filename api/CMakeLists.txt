@@ -2,7 +2,6 @@
 # log), queries, recovery. Uses mapping and tracking only; knows nothing of HTTP, gRPC or JSON.
 find_package(Threads REQUIRED)
 add_library(adit_api STATIC
-  src/status_map.cpp
   src/requests.cpp
   src/codec.cpp
   src/durable_file.cpp

@@ -14,6 +14,7 @@ add_executable(aditd
   src/aditd/config.cpp
   src/aditd/auth.cpp
   src/aditd/metrics.cpp
+  src/aditd/status_map.cpp
   src/aditd/json_codec.cpp
   src/aditd/proto_codec.cpp
   src/aditd/http_server.cpp

@@ -92,7 +92,10 @@ adit_add_test(server_tests
           integration/server/test_aditd.cpp
           integration/server/test_durability.cpp
           integration/server/test_grpc.cpp
+          unit/server/test_status_map.cpp
+          ${PROJECT_SOURCE_DIR}/server/src/aditd/status_map.cpp
   LIBS adit_api adit_proto PkgConfig::HTTPLIB nlohmann_json::nlohmann_json)
+target_include_directories(server_tests PRIVATE ${PROJECT_SOURCE_DIR}/server/src/aditd)
 target_compile_definitions(server_tests PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>")
 add_dependencies(server_tests aditd)
 

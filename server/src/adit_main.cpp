@@ -11,10 +11,10 @@
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/snapshot.hpp"
 #include "adit/tracking/sources/rgbd_sequence.hpp"
+#include "cmd_calibrate.hpp"
 #include "cmd_client.hpp"
 #include "cmd_record.hpp"
 #include "cmd_replay.hpp"
-#include "cmd_calibrate.hpp"
 #include "cmd_simulate.hpp"
 
 namespace {

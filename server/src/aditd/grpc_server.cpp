@@ -1,4 +1,5 @@
 #include "grpc_server.hpp"
+#include "status_map.hpp"
 
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
@@ -8,7 +9,6 @@
 #include <chrono>
 #include <thread>
 
-#include "adit/api/status_map.hpp"
 #include "adit/v1/map_service.grpc.pb.h"
 #include "proto_codec.hpp"
 
@@ -23,7 +23,7 @@ grpc::Status toGrpc(const Status& s) {
   if (s.isOk()) return grpc::Status::OK;
   const std::string msg =
       s.field().empty() ? s.message() : protoFieldName(s.field()) + ": " + s.message();
-  return {static_cast<grpc::StatusCode>(api::grpcStatusFor(s.code())), msg};
+  return {static_cast<grpc::StatusCode>(grpcStatusFor(s.code())), msg};
 }
 
 class MapServiceImpl final : public v1::MapService::Service {

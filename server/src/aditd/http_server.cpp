@@ -1,4 +1,5 @@
 #include "http_server.hpp"
+#include "status_map.hpp"
 
 #include <spdlog/spdlog.h>
 
@@ -7,7 +8,6 @@
 #include <chrono>
 #include <sstream>
 
-#include "adit/api/status_map.hpp"
 #include "json_codec.hpp"
 #include "proto_codec.hpp"
 
@@ -38,7 +38,7 @@ void setJson(Response& res, int http_status, const Json& body) {
 }
 
 void setError(Response& res, const Status& s) {
-  setJson(res, api::httpStatusFor(s.code()), errorJson(s));
+  setJson(res, httpStatusFor(s.code()), errorJson(s));
 }
 
 std::string pathArg(const Request& req, std::size_t i) {

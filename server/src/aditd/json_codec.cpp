@@ -1,11 +1,10 @@
 #include "json_codec.hpp"
+#include "status_map.hpp"
 
 #include <cmath>
 #include <cstring>
 #include <limits>
 #include <regex>
-
-#include "adit/api/status_map.hpp"
 
 namespace adit::server {
 
@@ -534,7 +533,7 @@ std::string restFieldName(const std::string& f) {
 }
 
 Json errorJson(const Status& s) {
-  Json e = {{"code", api::grpcStatusName(s.code())}, {"message", s.message()}};
+  Json e = {{"code", grpcStatusName(s.code())}, {"message", s.message()}};
   e["field"] = s.field().empty() ? Json(nullptr) : Json(restFieldName(s.field()));
   return {{"error", std::move(e)}};
 }

@@ -1,6 +1,6 @@
-#include "adit/api/status_map.hpp"
+#include "status_map.hpp"
 
-namespace adit::api {
+namespace adit::server {
 
 int httpStatusFor(StatusCode code) {
   switch (code) {
@@ -57,4 +57,4 @@ int grpcStatusFor(StatusCode code) {
 // The names of StatusCode are gRPC's canonical code names already.
 const char* grpcStatusName(StatusCode code) { return statusCodeName(code); }
 
-}  // namespace adit::api
+}  // namespace adit::server

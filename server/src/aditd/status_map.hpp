@@ -1,5 +1,6 @@
 // The one mapping from adit::StatusCode to HTTP and gRPC status codes, so REST and gRPC answer
-// the same failure the same way. Plain ints: no gRPC or HTTP headers here.
+// the same failure the same way (the facade returns Status and knows no transport; this table
+// is the server's). Plain ints: no gRPC or HTTP headers here.
 //
 //   StatusCode            HTTP  gRPC
 //   kOk                   200   0  OK
@@ -17,11 +18,11 @@
 
 #include "adit/mapping/status.hpp"
 
-namespace adit::api {
+namespace adit::server {
 
 int httpStatusFor(StatusCode code);
 int grpcStatusFor(StatusCode code);
 // "OK", "INVALID_ARGUMENT", ... (gRPC's canonical names).
 const char* grpcStatusName(StatusCode code);
 
-}  // namespace adit::api
+}  // namespace adit::server
