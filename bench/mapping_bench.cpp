@@ -26,6 +26,7 @@
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/tsdf_volume.hpp"
 #include "adit/tracking/sources/rgbd_sequence.hpp"
+#include "report.hpp"
 #include "support/open3d_peer.hpp"
 #include "support/tunnel_scans.hpp"
 
@@ -71,58 +72,6 @@ template <class T>
 T orDie(StatusOr<T> r, const char* what) {
   if (!r) fail(std::string(what) + ": " + r.status().toString());
   return std::move(r).value();
-}
-
-// ---------------------------------------------------------------------------------------------
-// Figures.
-
-struct Figure {
-  std::string name;
-  double value = 0;
-  int precision = 3;
-  std::string target;  // e.g. ">= 2"; empty = information only
-  bool met = true;
-};
-
-class Report {
- public:
-  void info(const std::string& name, double value, int precision = 3) {
-    figures_.push_back({name, value, precision, {}, true});
-  }
-  void atLeast(const std::string& name, double value, double bound, int precision = 3) {
-    figures_.push_back({name, value, precision, ">= " + format(bound), value >= bound});
-  }
-  void atMost(const std::string& name, double value, double bound, int precision = 3) {
-    figures_.push_back({name, value, precision, "<= " + format(bound), value <= bound});
-  }
-  void print() const {
-    std::printf("\n");
-    for (const Figure& f : figures_) {
-      std::printf("%s: %.*f", f.name.c_str(), f.precision, f.value);
-      if (!f.target.empty())
-        std::printf("  (target %s: %s)", f.target.c_str(), f.met ? "met" : "MISSED");
-      std::printf("\n");
-    }
-    std::fflush(stdout);
-  }
-
- private:
-  static std::string format(double v) {
-    char buf[64];
-    std::snprintf(buf, sizeof buf, "%g", v);
-    return buf;
-  }
-  std::vector<Figure> figures_;
-};
-
-// A progress line (before the figures).
-__attribute__((format(printf, 1, 2))) void note(const char* fmt, ...) {
-  va_list args;
-  va_start(args, fmt);
-  std::vprintf(fmt, args);
-  va_end(args);
-  std::printf("\n");
-  std::fflush(stdout);
 }
 
 // ---------------------------------------------------------------------------------------------
