@@ -1,5 +1,6 @@
 // MapService: adit's transport-free facade. The server (REST, gRPC) converts its wire messages
-// to the structs of requests.hpp, calls one method, and maps the Status with its one table (server/src/aditd/status_map.hpp).
+// to the structs of requests.hpp, calls one method, and maps the Status with its one table
+// (server/src/aditd/status_map.hpp).
 //
 // Storage layout (ServiceConfig::storage_dir, default defaultStorageDir()):
 //   <dir>/maps/<map>/map.meta                  map config and runs (atomic temp+fsync+rename)
