@@ -22,6 +22,7 @@
 #include "adit/tracking/sources/sim/scene.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "adit/tracking/sources/sim/vehicle.hpp"
+#include "support/scenes.hpp"
 
 namespace adit::tracking::sim {
 namespace {
@@ -42,21 +43,7 @@ CameraModel smallCamera(double k1 = 0.0) {
   return m;
 }
 
-// T_W_C of a camera at `eye` looking at `target` with image "up" near world +z.
-Eigen::Isometry3d lookAt(const Eigen::Vector3d& eye, const Eigen::Vector3d& target,
-                         const Eigen::Vector3d& up = Eigen::Vector3d::UnitZ()) {
-  const Eigen::Vector3d z = (target - eye).normalized();
-  Eigen::Vector3d x = z.cross(up);
-  if (x.norm() < 1e-6) x = z.cross(Eigen::Vector3d::UnitY());
-  x.normalize();
-  const Eigen::Vector3d y = z.cross(x);
-  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-  T.linear().col(0) = x;
-  T.linear().col(1) = y;
-  T.linear().col(2) = z;
-  T.translation() = eye;
-  return T;
-}
+using test::lookAt;  // tests/support/scenes.hpp
 
 MeshLoadOptions upAxis(UpAxis up) {
   MeshLoadOptions o;
