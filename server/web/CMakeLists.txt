@@ -1,22 +1,14 @@
 # The web viewer (index.html + src/*.js), bundled with three.js by esbuild. npm installs the
 # pinned packages (package-lock.json) into the build tree, never into the source tree; the
 # bundle lands in ${ADIT_WEB_DIR}, which aditd serves under /viewer/.
-find_program(ADIT_NPM npm REQUIRED)
 set(web_build ${CMAKE_CURRENT_BINARY_DIR})
 set(ADIT_WEB_DIR ${web_build}/dist CACHE INTERNAL "Bundled web viewer")
 set(viewer_sources
   ${CMAKE_CURRENT_SOURCE_DIR}/src/viewer.js
   ${CMAKE_CURRENT_SOURCE_DIR}/src/drift_plot.js)
 
-add_custom_command(
-  OUTPUT ${web_build}/node_modules/.adit-installed
-  COMMAND ${CMAKE_COMMAND} -E copy ${CMAKE_CURRENT_SOURCE_DIR}/package.json
-          ${CMAKE_CURRENT_SOURCE_DIR}/package-lock.json ${web_build}
-  COMMAND ${ADIT_NPM} ci --no-audit --no-fund --loglevel=error --prefix ${web_build}
-  COMMAND ${CMAKE_COMMAND} -E touch ${web_build}/node_modules/.adit-installed
-  DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/package.json ${CMAKE_CURRENT_SOURCE_DIR}/package-lock.json
-  COMMENT "npm ci (three.js, esbuild) for the web viewer"
-  VERBATIM)
+include(AditNpm)
+adit_npm_ci(npm_stamp "npm ci (three.js, esbuild) for the web viewer")
 
 add_custom_command(
   OUTPUT ${ADIT_WEB_DIR}/viewer.js ${ADIT_WEB_DIR}/index.html
@@ -24,7 +16,7 @@ add_custom_command(
           ${web_build}/node_modules/.bin/esbuild ${CMAKE_CURRENT_SOURCE_DIR}/src/viewer.js
           --bundle --format=esm --minify --log-level=warning --outfile=${ADIT_WEB_DIR}/viewer.js
   COMMAND ${CMAKE_COMMAND} -E copy ${CMAKE_CURRENT_SOURCE_DIR}/index.html ${ADIT_WEB_DIR}/index.html
-  DEPENDS ${web_build}/node_modules/.adit-installed ${viewer_sources}
+  DEPENDS ${npm_stamp} ${viewer_sources}
           ${CMAKE_CURRENT_SOURCE_DIR}/index.html
   COMMENT "Bundling the web viewer"
   VERBATIM)
