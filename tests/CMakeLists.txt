@@ -56,6 +56,7 @@ adit_add_test(mapping_tests
 adit_add_test(tracking_tests
   SOURCES unit/tracking/test_rgbd_sequence.cpp
           unit/tracking/test_dataset.cpp
+          unit/tracking/test_survey.cpp
           unit/tracking/test_calibration.cpp
           unit/tracking/test_stereo_depth.cpp
           unit/tracking/test_laser_line.cpp

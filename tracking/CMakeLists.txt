@@ -14,6 +14,7 @@ set(ADIT_TRACKING_DATASET_SOURCES
   src/sources/dataset.cpp
   src/sources/replay.cpp
   src/sources/stereo_pairing.cpp
+  src/sources/survey.cpp
   src/calibration.cpp
 )
 # sources/sim: the Embree simulator.

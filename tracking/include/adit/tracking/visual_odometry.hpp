@@ -1,0 +1,179 @@
+// Stereo visual odometry with view-bank data association (002_520b8a1c6b683a35.txt, Sect. IV):
+// one or more calibrated stereo rigs on one rigid body B (a mine vehicle: S = V in the dataset)
+// are tracked frame by frame from their images alone.
+//
+// Per frame set (one raw stereo pair per rig, same trigger):
+//   1. rectify, compute disparity (stereo_depth.hpp), keep the measured pixels;
+//   2. predict the body pose from the motion model (constant velocity, with its uncertainty);
+//   3. pick the reference view through the map (TrackingMap): the views recorded in the surface
+//      voxels the predicted pose should see, and among them the one with the closest pose (002
+//      Sect. IV-A); the current reference is kept while its RANSAC inlier ratio stays at or above
+//      `reference_min_inlier_ratio` (0.7, 002 Sect. V), so frames register to the oldest view
+//      that still overlaps enough and error does not accumulate frame by frame;
+//   4. match the reference keyframe's features in the new images by 2-D correlation in search
+//      windows sized from the propagated pose uncertainty (features.hpp);
+//   5. RANSAC absolute orientation over 3-point subsets of the 3-D correspondences (both frames'
+//      stereo depth, all rigs together in B), refinement on all inliers, covariance C_d (Eq. 5),
+//      accumulated through the chain of reference poses (Eq. 6-7);
+//   6. hand the frame to the map: depth of every rig with its view id, weighted by its stereo
+//      noise, and a keyframe (pose, covariance, the features later frames match against).
+//
+// Frames: W world, B body (the rig mount; the vehicle frame V of the simulator), L a rig's left
+// camera, Cr its rectified left camera (depth images and feature points live in Cr).
+// Thread safety: a VisualOdometry is used by one thread; it calls its TrackingMap from that
+// thread only. Internally it may use TBB (the rigs' disparities are computed in parallel).
+#pragma once
+
+#include <Eigen/Geometry>
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "adit/mapping/keyframes.hpp"
+#include "adit/mapping/status.hpp"
+#include "adit/mapping/types.hpp"
+#include "adit/mapping/view_bank.hpp"
+#include "adit/tracking/absolute_orientation.hpp"
+#include "adit/tracking/camera.hpp"
+#include "adit/tracking/stereo_depth.hpp"
+
+namespace adit::tracking {
+
+// One rig of the body: its calibration and where its left camera sits in B.
+struct BodyRig {
+  StereoRig rig;
+  Eigen::Isometry3d T_B_L = Eigen::Isometry3d::Identity();
+};
+
+// One raw (distorted, unrectified) stereo pair per rig, in the order of
+// VisualOdometryConfig::rigs, all from one trigger. 8-bit images (CV_8UC1); 16-bit frames are
+// scaled down by the caller.
+struct StereoFrameSet {
+  std::int64_t stamp_ns = 0;
+  std::vector<cv::Mat> left;
+  std::vector<cv::Mat> right;
+};
+
+// What the map receives for one rig of a tracked frame: a depth image in the rectified left
+// camera Cr with its pinhole intrinsics and pose.
+struct RigDepth {
+  std::size_t rig = 0;
+  cv::Mat depth_m;  // CV_32FC1, NaN = no measurement
+  mapping::PinholeIntrinsics intrinsics;
+  Eigen::Isometry3d T_W_Cr = Eigen::Isometry3d::Identity();
+  // Stereo noise model of this rig (for the mapping library's kStereoNoise weight).
+  double focal_px = 0, baseline_m = 0, sigma_disparity_px = 0;
+};
+
+enum class TrackingState {
+  kInitialised,  // first frame: the pose is the configured start pose
+  kTracked,      // registered to a reference view
+  kLost,         // not enough inliers: pose from the motion model only, not fused
+};
+const char* trackingStateName(TrackingState state);
+
+struct TrackedFrame {
+  std::int64_t stamp_ns = 0;
+  TrackingState state = TrackingState::kInitialised;
+  mapping::ViewId view = mapping::kNoView;       // this frame's view id (0 when kLost)
+  mapping::ViewId reference = mapping::kNoView;  // the view it was registered to
+  bool reference_switched = false;               // a new reference view was chosen this frame
+  Eigen::Isometry3d T_W_B = Eigen::Isometry3d::Identity();
+  PoseCovariance6d covariance = PoseCovariance6d::Zero();  // accumulated, absoluteOrientation
+                                                           // convention, in W
+  std::size_t features_matched = 0;  // correlation matches with depth in both frames
+  std::size_t inliers = 0;           // RANSAC inliers among them
+  double inlier_ratio = 0;
+  std::vector<RigDepth> depth;  // one per rig (empty when kLost)
+  // The keyframe the map should store under `view` (payload = features, see features.hpp).
+  std::optional<mapping::Keyframe> keyframe;
+};
+
+// Drift statistics of a run, updated with every frame (issue 5, method 7).
+struct DriftStatistics {
+  std::size_t frames = 0, tracked = 0, lost = 0;
+  double distance_m = 0;         // path length of the estimated trajectory
+  double sigma_position_m = 0;   // sqrt(trace) of the accumulated translation covariance
+  double sigma_heading_deg = 0;  // 1-sigma of the rotation about the world up axis
+  std::size_t reference_switches = 0;
+  double last_inlier_ratio = 0;
+  double mean_inlier_ratio = 0;  // over tracked frames
+  // With ground truth (setGroundTruth / control points): the current position error and it as
+  // a percentage of distance travelled. Never used by the tracker, only for scoring.
+  std::optional<double> position_error_m;
+  std::optional<double> error_pct_of_distance;
+};
+
+// What the tracker needs from the map it builds: the view-bank query, the keyframes, and
+// somewhere to put tracked frames. LocalTrackingMap implements it over a TsdfVolume and a
+// KeyframeStore; the server implements it over a map of its MapService (through the WAL).
+class TrackingMap {
+ public:
+  virtual ~TrackingMap() = default;
+  virtual StatusOr<std::vector<mapping::ViewVotes>> visibleViews(
+      const mapping::VisibleViewsQuery& query) = 0;
+  virtual std::optional<mapping::Keyframe> keyframe(mapping::ViewId id) = 0;
+  // Fuses the frame's depth (with its view id) and stores its keyframe. Called for
+  // kInitialised and kTracked frames.
+  virtual Status fuse(const TrackedFrame& frame) = 0;
+};
+
+// A TrackingMap over a volume and a keyframe store the caller owns (both must outlive it).
+class LocalTrackingMap : public TrackingMap {
+ public:
+  LocalTrackingMap(mapping::TsdfVolume* volume, mapping::KeyframeStore* keyframes,
+                   double max_depth_m = 10.0);
+  StatusOr<std::vector<mapping::ViewVotes>> visibleViews(
+      const mapping::VisibleViewsQuery& query) override;
+  std::optional<mapping::Keyframe> keyframe(mapping::ViewId id) override;
+  Status fuse(const TrackedFrame& frame) override;
+
+ private:
+  mapping::TsdfVolume* volume_;
+  mapping::KeyframeStore* keyframes_;
+  double max_depth_m_;
+};
+
+struct VisualOdometryConfig {
+  std::vector<BodyRig> rigs;  // at least one; estimated jointly as one rigid body
+  std::string run = "run";    // recorded in keyframes
+  std::string sensor = "vehicle";
+  mapping::ViewId first_view_id = 1;  // views are numbered consecutively from here
+  Eigen::Isometry3d T_W_B_start = Eigen::Isometry3d::Identity();  // the survey's origin
+  StereoMatchingOptions stereo;
+  StereoNoise noise;
+  double max_depth_m = 10.0;                // features and fused depth beyond are dropped
+  double reference_min_inlier_ratio = 0.7;  // 002 Sect. V: switch the reference below this
+  std::size_t min_inliers = 12;             // fewer: the frame is kLost
+  RansacOptions ransac;
+  // Motion model (constant velocity): the predicted relative pose's covariance grows by this
+  // much per second (acceleration noise), per translation axis (m^2/s) and rotation axis
+  // (rad^2/s); search windows shrink while motion is smooth.
+  double process_noise_translation_m2_per_s = 0.01;
+  double process_noise_rotation_rad2_per_s = 0.0005;
+
+  // Names the bad field ("rigs[1].rig.left.fx_px", "reference_min_inlier_ratio", ...).
+  Status validate() const;
+};
+
+class VisualOdometry {
+ public:
+  static StatusOr<std::unique_ptr<VisualOdometry>> create(const VisualOdometryConfig& config,
+                                                          TrackingMap* map);
+  virtual ~VisualOdometry() = default;
+
+  // Tracks one frame set and hands it to the map. Errors (kInvalidArgument) name the bad
+  // input ("left[1]": wrong size or type, "stamp_ns": not increasing); the tracker's state is
+  // unchanged by a rejected frame set. A frame that cannot be registered is not an error: it
+  // comes back kLost.
+  virtual StatusOr<TrackedFrame> process(const StereoFrameSet& frames) = 0;
+
+  virtual const DriftStatistics& drift() const = 0;
+  // Scoring only: the true body pose of the frame just processed, so drift() can report the
+  // measured error (never read by the tracker itself).
+  virtual void setGroundTruth(const Eigen::Isometry3d& T_W_B_true) = 0;
+};
+
+}  // namespace adit::tracking
