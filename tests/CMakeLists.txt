@@ -62,6 +62,8 @@ adit_add_test(tracking_tests
           unit/tracking/test_laser_line.cpp
           unit/tracking/test_markers.cpp
           unit/tracking/test_absolute_orientation.cpp
+          unit/tracking/test_features.cpp
+          unit/tracking/test_visual_odometry.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
 
 # The api facade (maps, runs, WAL, recovery); test_wal.cpp also tests api/src internals.
@@ -76,6 +78,11 @@ target_include_directories(api_tests PRIVATE ${PROJECT_SOURCE_DIR}/api/src)
 adit_add_test(sim_tests
   SOURCES unit/tracking/test_simulator.cpp
   LIBS adit_tracking opencv_imgproc opencv_calib3d opencv_imgcodecs)
+
+# Issue 5: 10 m of the simulated tunnel tracked by the stereo visual odometry from images alone.
+adit_add_test(tunnel_vo_tests
+  SOURCES integration/test_tunnel_vo.cpp
+  LIBS adit_tracking adit_mapping)
 
 # Live Aravis cameras against arv-fake-gv-camera-0.8 processes on 127.0.0.1. Serial: only one
 # fake GigE Vision camera can serve UDP 127.0.0.1:3956 at a time.

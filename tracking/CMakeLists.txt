@@ -7,6 +7,8 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/markers.cpp
   src/stereo_depth.cpp
   src/absolute_orientation.cpp
+  src/features.cpp
+  src/visual_odometry.cpp
 )
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES

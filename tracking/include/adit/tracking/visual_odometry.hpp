@@ -37,6 +37,7 @@
 #include "adit/mapping/view_bank.hpp"
 #include "adit/tracking/absolute_orientation.hpp"
 #include "adit/tracking/camera.hpp"
+#include "adit/tracking/features.hpp"
 #include "adit/tracking/stereo_depth.hpp"
 
 namespace adit::tracking {
@@ -86,6 +87,13 @@ struct TrackedFrame {
   std::size_t features_matched = 0;  // correlation matches with depth in both frames
   std::size_t inliers = 0;           // RANSAC inliers among them
   double inlier_ratio = 0;
+  // Diagnostics of the accepted registration (additions): features detected in this frame
+  // (all rigs), reference features predicted inside a new image, those that passed the
+  // correlation tests, and the mean search-window radius.
+  std::size_t features_detected = 0;
+  std::size_t features_predicted = 0;
+  std::size_t features_correlated = 0;
+  double mean_search_window_px = 0;
   std::vector<RigDepth> depth;  // one per rig (empty when kLost)
   // The keyframe the map should store under `view` (payload = features, see features.hpp).
   std::optional<mapping::Keyframe> keyframe;
@@ -136,6 +144,42 @@ class LocalTrackingMap : public TrackingMap {
   double max_depth_m_;
 };
 
+// Reference-view choice (002 Sect. IV-A): the views recorded in the surface voxels that the
+// predicted rectified cameras should see (one query per rig, votes summed over the rigs), those
+// with at least min_votes voxels, and among them the keyframe whose pose (T_W_B, see
+// TrackedFrame::keyframe) is closest to the predicted body pose (mapping::poseDistance).
+struct ReferenceSelectionOptions {
+  std::size_t min_votes = 20;
+  double rotation_weight_m_per_rad = 0.5;
+};
+
+// The reference view for a frame predicted at T_W_B_predicted; `queries` holds one query per
+// rig (its predicted rectified camera). Views in `exclude` are skipped, and so are views the
+// map has no keyframe for. nullopt when no view qualifies. Errors: those of the map's query.
+StatusOr<std::optional<mapping::ViewId>> selectReferenceView(
+    TrackingMap& map, const std::vector<mapping::VisibleViewsQuery>& queries,
+    const Eigen::Isometry3d& T_W_B_predicted, const ReferenceSelectionOptions& options = {},
+    const std::vector<mapping::ViewId>& exclude = {});
+
+// Maximum-likelihood refinement of an absolute-orientation pose (a_i ~ T_A_B b_i) for
+// anisotropic point noise: Gauss-Newton on sum_i r_i^T (C_a,i + R C_b,i R^T)^-1 r_i over the
+// inliers, then a chi-square re-test of every point (threshold, 3 dof) and again, at most
+// `rounds` times. covariance = H^-1 with H = sum_i M_i^T C_y,i^-1 M_i, which is 002 Eq. (5),
+// C_d = M+ C_y M+^T, with the weighted pseudo-inverse M+ = H^-1 M^T C_y^-1 (absoluteOrientation
+// convention). Stereo points are far more uncertain in depth than across, so this weights
+// each point's components as its noise deserves where Horn's method (002 [13]) weighs all
+// alike. `inliers` empty = all. Errors name "points_b", "cov_a", "cov_b", "inliers", "T_init".
+struct PoseRefinement {
+  Eigen::Isometry3d T_A_B = Eigen::Isometry3d::Identity();
+  PoseCovariance6d covariance = PoseCovariance6d::Zero();
+  std::vector<bool> inliers;
+  std::size_t num_inliers = 0;
+};
+StatusOr<PoseRefinement> refinePoseMahalanobis(
+    const PointList3d& points_a, const PointList3d& points_b, const PointCovList3d& cov_a,
+    const PointCovList3d& cov_b, const Eigen::Isometry3d& T_init, std::vector<bool> inliers = {},
+    double mahalanobis_threshold_sq = 7.815, int rounds = 3);
+
 struct VisualOdometryConfig {
   std::vector<BodyRig> rigs;  // at least one; estimated jointly as one rigid body
   std::string run = "run";    // recorded in keyframes
@@ -150,9 +194,42 @@ struct VisualOdometryConfig {
   RansacOptions ransac;
   // Motion model (constant velocity): the predicted relative pose's covariance grows by this
   // much per second (acceleration noise), per translation axis (m^2/s) and rotation axis
-  // (rad^2/s); search windows shrink while motion is smooth.
-  double process_noise_translation_m2_per_s = 0.01;
-  double process_noise_rotation_rad2_per_s = 0.0005;
+  // (rad^2/s); search windows shrink while motion is smooth. Defaults: 3.8 mm and 0.03 degree
+  // (1-sigma) per step at 7 frames/s, a vehicle's smooth motion; an exponential average of the
+  // model's observed innovations is added on top, so the windows widen after a jolt.
+  double process_noise_translation_m2_per_s = 1e-4;
+  double process_noise_rotation_rad2_per_s = 2e-6;
+
+  // --- Additions to the lead's interface (all with defaults) ---
+  FeatureOptions features;  // max_depth_m is taken from max_depth_m above
+  MatchOptions matching;    // max_depth_m is taken from max_depth_m above
+  ReferenceSelectionOptions reference_selection;
+  // A reference is also given up when its inliers fall below this (few features left in view).
+  std::size_t reference_min_inliers = 40;
+  // A registration whose inlier ratio is below this is not accepted at all (002 Sect. V
+  // assumes an inlier ratio above 50 %).
+  double min_inlier_ratio = 0.5;
+  // Surface voxels for the view-bank query need at least this weight (the kStereoNoise weight
+  // of one measurement at a few metres is well below 1).
+  float reference_query_min_weight = 0.05f;
+  // Motion model at the start and after a lost frame: 1-sigma of the unknown step per axis.
+  double unknown_motion_sigma_m = 0.15;
+  double unknown_motion_sigma_rad = 0.05;
+  // Refine the RANSAC pose by Gauss-Newton on the inliers' full 3x3 Mahalanobis residuals (the
+  // maximum-likelihood pose for anisotropic stereo noise; 002 uses the unweighted Horn pose).
+  bool mahalanobis_refinement = true;
+  // 1-sigma of each rig's disparity offset error from calibration (the difference of the
+  // errors of the two rectified principal points' columns; the simulator's default
+  // calibration error, 0.3 px per principal point coordinate, gives sqrt(2) x 0.3 = 0.42 px).
+  // It biases every depth of a rig alike (dZ / Z = offset / (d + doffs)), so it scales the
+  // estimated translation: an error shared by all frames that 002 Eq. (5), with independent
+  // point errors, leaves out. It is reported as a scale uncertainty s (from the inliers'
+  // disparities, rigs weighted by their inlier shares, averaged over the run) applied to the
+  // displacement since the start, TrackedFrame::covariance += s^2 dp dp^T (translation block);
+  // the chain of Eq. (7) itself stays free of it so it is not counted once per link.
+  double sigma_disparity_offset_px = 0.42;
+  // World up axis, for DriftStatistics::sigma_heading_deg (the simulator's W is z up).
+  Eigen::Vector3d up_W = Eigen::Vector3d::UnitZ();
 
   // Names the bad field ("rigs[1].rig.left.fx_px", "reference_min_inlier_ratio", ...).
   Status validate() const;

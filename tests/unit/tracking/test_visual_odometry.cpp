@@ -1,0 +1,522 @@
+// Stereo visual odometry (adit/tracking/visual_odometry.hpp, 002 Sect. IV-V): view-bank
+// reference selection on a canned and on a real synthetic map, the Mahalanobis pose refinement
+// and its covariance (002 Eq. (5)) against Monte Carlo, config and input validation, and
+// tracking a rig through an analytic textured corridor (tracked, lost on a blank frame and
+// recovered, a corrupt reference keyframe handled without error).
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <map>
+#include <opencv2/core.hpp>
+#include <random>
+
+#include "adit/mapping/keyframes.hpp"
+#include "adit/mapping/tsdf_volume.hpp"
+#include "adit/tracking/visual_odometry.hpp"
+
+namespace adit::tracking {
+namespace {
+
+TEST(TrackingState, HasNames) {
+  EXPECT_STREQ(trackingStateName(TrackingState::kInitialised), "initialised");
+  EXPECT_STREQ(trackingStateName(TrackingState::kTracked), "tracked");
+  EXPECT_STREQ(trackingStateName(TrackingState::kLost), "lost");
+}
+
+// ----- selectReferenceView on a canned map ------------------------------------------------
+
+class CannedMap : public TrackingMap {
+ public:
+  std::vector<std::vector<mapping::ViewVotes>> votes_per_query;  // answered in turn
+  std::map<mapping::ViewId, mapping::Keyframe> frames;
+  std::size_t queries = 0;
+
+  StatusOr<std::vector<mapping::ViewVotes>> visibleViews(
+      const mapping::VisibleViewsQuery&) override {
+    const std::size_t k = queries++;
+    return k < votes_per_query.size() ? votes_per_query[k] : std::vector<mapping::ViewVotes>{};
+  }
+  std::optional<mapping::Keyframe> keyframe(mapping::ViewId id) override {
+    const auto it = frames.find(id);
+    if (it == frames.end()) return std::nullopt;
+    return it->second;
+  }
+  Status fuse(const TrackedFrame&) override { return Status::ok(); }
+
+  void add(mapping::ViewId id, double x_m, double yaw_rad = 0) {
+    mapping::Keyframe kf;
+    kf.id = id;
+    kf.T_W_S.translation() = Eigen::Vector3d(x_m, 0, 0);
+    kf.T_W_S.linear() = Eigen::AngleAxisd(yaw_rad, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+    frames[id] = kf;
+  }
+};
+
+Eigen::Isometry3d atX(double x_m) {
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.translation().x() = x_m;
+  return T;
+}
+
+TEST(SelectReferenceView, TakesTheClosestPoseAmongViewsWithEnoughVotes) {
+  CannedMap map;
+  map.add(1, 0.0);
+  map.add(2, 1.0);
+  map.add(3, 2.0);
+  map.add(4, 2.2);
+  map.add(5, 1.9, 2.0);  // close in position, turned away by 115 degrees
+  // Two rigs: votes are summed over the queries. View 4 is closest but has 5 + 10 < 20 votes;
+  // view 6 has votes but no keyframe; view 5 is near but turned.
+  map.votes_per_query = {{{1, 500}, {2, 300}, {3, 40}, {4, 5}, {6, 900}, {5, 50}},
+                         {{3, 10}, {4, 10}}};
+  const std::vector<mapping::VisibleViewsQuery> two(2);
+  auto best = selectReferenceView(map, two, atX(2.15));
+  ASSERT_TRUE(best.isOk());
+  ASSERT_TRUE(best->has_value());
+  EXPECT_EQ(**best, 3u);
+  EXPECT_EQ(map.queries, 2u);
+  // Excluding 3: the next closest qualifying pose is view 2 (view 5's turn costs 1.0 m).
+  map.queries = 0;
+  best = selectReferenceView(map, two, atX(2.15), {}, {3});
+  ASSERT_TRUE(best.isOk() && best->has_value());
+  EXPECT_EQ(**best, 2u);
+  // A lower vote threshold admits view 4.
+  map.queries = 0;
+  ReferenceSelectionOptions loose;
+  loose.min_votes = 15;
+  best = selectReferenceView(map, two, atX(2.15), loose);
+  ASSERT_TRUE(best.isOk() && best->has_value());
+  EXPECT_EQ(**best, 4u);
+  // Nothing visible: no reference.
+  map.queries = 0;
+  map.votes_per_query = {};
+  best = selectReferenceView(map, two, atX(2.15));
+  ASSERT_TRUE(best.isOk());
+  EXPECT_FALSE(best->has_value());
+}
+
+// ----- Mahalanobis refinement and its covariance against Monte Carlo ----------------------
+
+TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
+  std::mt19937_64 rng(3);
+  std::normal_distribution<double> n01(0, 1);
+  std::uniform_real_distribution<double> u(-1, 1);
+  // Stereo-like points 2-8 m ahead with depth-elongated covariances.
+  const int n = 40;
+  PointList3d b;
+  PointCovList3d ca, cb;
+  for (int i = 0; i < n; ++i) {
+    const Eigen::Vector3d p(2 * u(rng), u(rng), 5 + 3 * u(rng));
+    b.push_back(p);
+    const Eigen::Vector3d dir = p.normalized();
+    const double sz = 0.002 * p.z() * p.z(), sx = 0.002;
+    const Eigen::Matrix3d C =
+        sx * sx * Eigen::Matrix3d::Identity() + (sz * sz - sx * sx) * dir * dir.transpose();
+    ca.push_back(C);
+    cb.push_back(0.5 * C);
+  }
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = Eigen::AngleAxisd(0.1, Eigen::Vector3d(0.2, 1, 0.1).normalized()).toRotationMatrix();
+  T.translation() = Eigen::Vector3d(0.3, -0.1, 0.8);
+  const auto sample = [&](const Eigen::Matrix3d& C) {
+    const Eigen::Matrix3d L = C.llt().matrixL();
+    return Eigen::Vector3d(L * Eigen::Vector3d(n01(rng), n01(rng), n01(rng)));
+  };
+  const int trials = 1500;
+  PoseCovariance6d mc = PoseCovariance6d::Zero();
+  PoseCovariance6d predicted = PoseCovariance6d::Zero();
+  for (int t = 0; t < trials; ++t) {
+    PointList3d a_noisy, b_noisy;
+    for (int i = 0; i < n; ++i) {
+      a_noisy.push_back(T * b[static_cast<std::size_t>(i)] +
+                        sample(ca[static_cast<std::size_t>(i)]));
+      b_noisy.push_back(b[static_cast<std::size_t>(i)] + sample(cb[static_cast<std::size_t>(i)]));
+    }
+    // Start from the unweighted Horn solution, as after RANSAC.
+    auto horn = absoluteOrientation(a_noisy, b_noisy);
+    ASSERT_TRUE(horn.isOk());
+    auto r = refinePoseMahalanobis(a_noisy, b_noisy, ca, cb, horn->T_A_B, {}, 1e9, 1);
+    ASSERT_TRUE(r.isOk()) << r.status().toString();
+    const Eigen::Matrix<double, 6, 1> e = poseDifference(r->T_A_B, T);
+    mc += e * e.transpose();
+    predicted += r->covariance;
+  }
+  mc /= trials;
+  predicted /= trials;
+  for (int k = 0; k < 6; ++k) {
+    const double ratio = mc(k, k) / predicted(k, k);
+    EXPECT_GT(ratio, 0.85) << k;
+    EXPECT_LT(ratio, 1.18) << k;  // 1500 trials: the variance estimate is good to ~7 %
+  }
+  // And the ML estimate beats the unweighted one (the point of the refinement).
+  PoseCovariance6d horn_mc = PoseCovariance6d::Zero();
+  for (int t = 0; t < 300; ++t) {
+    PointList3d a_noisy, b_noisy;
+    for (int i = 0; i < n; ++i) {
+      a_noisy.push_back(T * b[static_cast<std::size_t>(i)] +
+                        sample(ca[static_cast<std::size_t>(i)]));
+      b_noisy.push_back(b[static_cast<std::size_t>(i)] + sample(cb[static_cast<std::size_t>(i)]));
+    }
+    auto horn = absoluteOrientation(a_noisy, b_noisy);
+    ASSERT_TRUE(horn.isOk());
+    const Eigen::Matrix<double, 6, 1> e = poseDifference(horn->T_A_B, T);
+    horn_mc += e * e.transpose() / 300.0;
+  }
+  const double ml_var = mc.topLeftCorner<3, 3>().trace();
+  const double horn_var = horn_mc.topLeftCorner<3, 3>().trace();
+  EXPECT_LT(ml_var, horn_var);
+}
+
+TEST(RefinePoseMahalanobis, RejectsOutliersAndNamesBadInput) {
+  std::mt19937_64 rng(4);
+  std::uniform_real_distribution<double> u(-1, 1);
+  PointList3d a, b;
+  PointCovList3d c;
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.translation() = Eigen::Vector3d(0.1, 0.2, 0.3);
+  for (int i = 0; i < 30; ++i) {
+    b.push_back(Eigen::Vector3d(u(rng), u(rng), 4 + u(rng)));
+    a.push_back(T * b.back());
+    c.push_back(9e-6 * Eigen::Matrix3d::Identity());  // 3 mm
+  }
+  // An outlier that the first solve (all points in) absorbs only partly; the chi-square
+  // re-test then drops it and the second solve is exact.
+  a[3] += Eigen::Vector3d(0.02, 0, 0);
+  auto r = refinePoseMahalanobis(a, b, c, c, Eigen::Isometry3d::Identity());
+  ASSERT_TRUE(r.isOk()) << r.status().toString();
+  EXPECT_FALSE(r->inliers[3]);
+  EXPECT_EQ(r->num_inliers, 29u);
+  EXPECT_LT((r->T_A_B.translation() - T.translation()).norm(), 1e-6);
+  EXPECT_EQ(refinePoseMahalanobis(a, {}, c, c, T).status().field(), "points_b");
+  EXPECT_EQ(refinePoseMahalanobis(a, b, {}, c, T).status().field(), "cov_a");
+  EXPECT_EQ(refinePoseMahalanobis(a, b, c, c, T, {true}).status().field(), "inliers");
+}
+
+// ----- An analytic textured corridor -------------------------------------------------------
+
+class Texture {
+ public:
+  explicit Texture(std::uint64_t seed) {
+    std::mt19937_64 rng(seed);
+    std::uniform_real_distribution<double> u01(0, 1);
+    for (int i = 0; i < 24; ++i) {
+      const double wl = 0.06 * std::pow(5.0, u01(rng));  // 6 to 30 cm
+      const double th = 2 * M_PI * u01(rng);
+      waves_.push_back({2 * M_PI / wl * std::cos(th), 2 * M_PI / wl * std::sin(th),
+                        2 * M_PI * u01(rng), wl / 2.5});
+    }
+  }
+  double operator()(double x, double y) const {
+    double v = 0;
+    for (const auto& w : waves_) v += w.amp * std::sin(w.kx * x + w.ky * y + w.phase);
+    return v;
+  }
+
+ private:
+  struct Wave {
+    double kx, ky, phase, amp;
+  };
+  std::vector<Wave> waves_;
+};
+
+// A box corridor along +x in W (z up): floor z = 0, roof z = 3, walls y = +-2, end x = 40.
+struct Corridor {
+  Texture tex{21};
+  double intensity(const Eigen::Vector3d& o, const Eigen::Vector3d& d) const {
+    double best = 1e30;
+    double value = 0;
+    const auto plane = [&](int axis, double at, int u_axis, int v_axis) {
+      if (std::abs(d[axis]) < 1e-12) return;
+      const double t = (at - o[axis]) / d[axis];
+      if (t <= 0 || t >= best) return;
+      const Eigen::Vector3d X = o + t * d;
+      best = t;
+      value = 128 + 250 * tex(X[u_axis] + 7 * axis, X[v_axis] + 3 * at);
+    };
+    plane(2, 0.0, 0, 1);
+    plane(2, 3.0, 0, 1);
+    plane(1, 2.0, 0, 2);
+    plane(1, -2.0, 0, 2);
+    plane(0, 40.0, 1, 2);
+    return value;
+  }
+};
+
+CameraModel camera(const std::string& name) {
+  CameraModel c;
+  c.name = name;
+  c.width_px = 320;
+  c.height_px = 240;
+  c.fx_px = c.fy_px = 260;
+  c.cx_px = 159.5;
+  c.cy_px = 119.5;
+  return c;
+}
+
+BodyRig corridorRig() {
+  BodyRig br;
+  br.rig.name = "rig";
+  br.rig.left = camera("left");
+  br.rig.right = camera("right");
+  br.rig.T_L_R.translation() = Eigen::Vector3d(0.25, 0, 0);
+  // B: x forward, y left, z up; L: z forward, x right, y down; 1.5 m above the floor, slightly
+  // pitched down.
+  Eigen::Matrix3d R_B_L;
+  R_B_L << 0, 0, 1, -1, 0, 0, 0, -1, 0;
+  br.T_B_L.linear() = R_B_L * Eigen::AngleAxisd(0.1, Eigen::Vector3d::UnitX()).toRotationMatrix();
+  br.T_B_L.translation() = Eigen::Vector3d(0, 0, 1.5);
+  return br;
+}
+
+cv::Mat renderCamera(const Corridor& scene, const CameraModel& cam,
+                     const Eigen::Isometry3d& T_W_C) {
+  cv::Mat img(cam.height_px, cam.width_px, CV_8UC1);
+  for (int y = 0; y < cam.height_px; ++y) {
+    for (int x = 0; x < cam.width_px; ++x) {
+      const Eigen::Vector3d ray((x - cam.cx_px) / cam.fx_px, (y - cam.cy_px) / cam.fy_px, 1);
+      img.at<std::uint8_t>(y, x) = cv::saturate_cast<std::uint8_t>(
+          scene.intensity(T_W_C.translation(), T_W_C.linear() * ray));
+    }
+  }
+  return img;
+}
+
+Eigen::Isometry3d bodyPose(int k) {
+  // 5 cm per frame forward, a gentle weave in y and yaw.
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.translation() = Eigen::Vector3d(0.05 * k, 0.1 * std::sin(0.15 * k), 0);
+  T.linear() =
+      Eigen::AngleAxisd(0.02 * std::sin(0.2 * k), Eigen::Vector3d::UnitZ()).toRotationMatrix();
+  return T;
+}
+
+StereoFrameSet renderSet(const Corridor& scene, const BodyRig& br, const Eigen::Isometry3d& T_W_B,
+                         std::int64_t stamp_ns) {
+  StereoFrameSet s;
+  s.stamp_ns = stamp_ns;
+  const Eigen::Isometry3d T_W_L = T_W_B * br.T_B_L;
+  s.left.push_back(renderCamera(scene, br.rig.left, T_W_L));
+  s.right.push_back(renderCamera(scene, br.rig.right, T_W_L * br.rig.T_L_R));
+  return s;
+}
+
+VisualOdometryConfig corridorConfig() {
+  VisualOdometryConfig c;
+  c.rigs = {corridorRig()};
+  c.T_W_B_start = bodyPose(0);
+  c.stereo.max_disparity_px = 63;
+  c.stereo.fill_holes = false;
+  c.sigma_disparity_offset_px = 0;  // exact calibration here
+  return c;
+}
+
+mapping::VolumeConfig volumeConfig() {
+  mapping::VolumeConfig v;
+  v.voxel_size_m = 0.1;
+  v.truncation_m = 0.3;
+  return v;
+}
+
+constexpr std::int64_t kPeriod_ns = 100'000'000;
+
+TEST(VisualOdometry, TracksACorridorAndChoosesReferencesThroughTheViewBank) {
+  const Corridor scene;
+  const VisualOdometryConfig config = corridorConfig();
+  mapping::TsdfVolume volume(volumeConfig());
+  mapping::KeyframeStore keyframes;
+  LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
+  auto vo = VisualOdometry::create(config, &map);
+  ASSERT_TRUE(vo.isOk()) << vo.status().toString();
+  const int frames = 14;
+  for (int k = 0; k < frames; ++k) {
+    auto f = (*vo)->process(renderSet(scene, config.rigs[0], bodyPose(k), (k + 1) * kPeriod_ns));
+    ASSERT_TRUE(f.isOk()) << f.status().toString();
+    (*vo)->setGroundTruth(bodyPose(k));
+    EXPECT_EQ(f->state, k == 0 ? TrackingState::kInitialised : TrackingState::kTracked) << k;
+    EXPECT_EQ(f->view, config.first_view_id + static_cast<mapping::ViewId>(k));
+    ASSERT_TRUE(f->keyframe.has_value());
+    EXPECT_EQ(f->keyframe->id, f->view);
+    ASSERT_EQ(f->depth.size(), 1u);
+    const double err = (f->T_W_B.translation() - bodyPose(k).translation()).norm();
+    EXPECT_LT(err, 0.01) << k;
+    if (k > 0) {
+      EXPECT_GE(f->inlier_ratio, 0.7) << k;
+      EXPECT_GE(f->inliers, config.min_inliers);
+      // The covariance is positive definite and grows away from the start.
+      EXPECT_GT(f->covariance.llt().matrixL().toDenseMatrix().diagonal().minCoeff(), 0) << k;
+    }
+    if (k == 1) {
+      EXPECT_EQ(f->reference, config.first_view_id);
+    }
+  }
+  const DriftStatistics& d = (*vo)->drift();
+  EXPECT_EQ(d.frames, static_cast<std::size_t>(frames));
+  EXPECT_EQ(d.tracked, static_cast<std::size_t>(frames - 1));
+  EXPECT_EQ(d.lost, 0u);
+  EXPECT_NEAR(d.distance_m, 0.05 * (frames - 1), 0.03);
+  ASSERT_TRUE(d.position_error_m.has_value());
+  EXPECT_LT(*d.position_error_m, 0.01);
+  EXPECT_GT(d.sigma_position_m, 0);
+  EXPECT_EQ(keyframes.size(), static_cast<std::size_t>(frames));
+
+  // The map now answers reference queries (002 Sect. IV-A): from frame 6's pose the closest
+  // view is frame 6's own; without it, a neighbour; looking back down the corridor at nothing
+  // that was fused, none.
+  const BodyRig& br = config.rigs[0];
+  auto rect = StereoRectifier::create(br.rig);
+  ASSERT_TRUE(rect.isOk());
+  Eigen::Isometry3d T_L_Cr = Eigen::Isometry3d::Identity();
+  T_L_Cr.linear() = rect->rectification().R1.transpose();
+  const auto query = [&](const Eigen::Isometry3d& T_W_B) {
+    mapping::VisibleViewsQuery q;
+    q.T_W_C = T_W_B * br.T_B_L * T_L_Cr;
+    q.intrinsics = {320,
+                    240,
+                    rect->geometry().fx_px,
+                    rect->geometry().fy_px,
+                    rect->geometry().cx_px,
+                    rect->geometry().cy_px};
+    q.max_range_m = 10;
+    q.min_weight = config.reference_query_min_weight;
+    return std::vector<mapping::VisibleViewsQuery>{q};
+  };
+  const mapping::ViewId v6 = config.first_view_id + 6;
+  const Eigen::Isometry3d T6 = keyframes.get(v6)->T_W_S;
+  auto ref = selectReferenceView(map, query(T6), T6);
+  ASSERT_TRUE(ref.isOk() && ref->has_value());
+  EXPECT_EQ(**ref, v6);
+  ref = selectReferenceView(map, query(T6), T6, {}, {v6});
+  ASSERT_TRUE(ref.isOk() && ref->has_value());
+  EXPECT_TRUE(**ref == v6 - 1 || **ref == v6 + 1) << **ref;
+  Eigen::Isometry3d back = T6;
+  back.linear() =
+      T6.linear() * Eigen::AngleAxisd(M_PI, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+  back.translation().x() -= 1.0;  // behind the start, looking at the unseen end of the corridor
+  ref = selectReferenceView(map, query(back), back);
+  ASSERT_TRUE(ref.isOk());
+  EXPECT_FALSE(ref->has_value());
+}
+
+TEST(VisualOdometry, ABlankFrameIsLostNotFusedAndTrackingResumes) {
+  const Corridor scene;
+  const VisualOdometryConfig config = corridorConfig();
+  mapping::TsdfVolume volume(volumeConfig());
+  mapping::KeyframeStore keyframes;
+  LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
+  auto vo = VisualOdometry::create(config, &map);
+  ASSERT_TRUE(vo.isOk());
+  for (int k = 0; k < 6; ++k) {
+    StereoFrameSet set = renderSet(scene, config.rigs[0], bodyPose(k), (k + 1) * kPeriod_ns);
+    if (k == 3) {  // the light failed
+      set.left[0].setTo(0);
+      set.right[0].setTo(0);
+    }
+    auto f = (*vo)->process(set);
+    ASSERT_TRUE(f.isOk()) << f.status().toString();
+    if (k == 3) {
+      EXPECT_EQ(f->state, TrackingState::kLost);
+      EXPECT_EQ(f->view, mapping::kNoView);
+      EXPECT_TRUE(f->depth.empty());
+      EXPECT_FALSE(f->keyframe.has_value());
+      // The motion model carries the pose.
+      EXPECT_LT((f->T_W_B.translation() - bodyPose(3).translation()).norm(), 0.02);
+    } else if (k > 0) {
+      EXPECT_EQ(f->state, TrackingState::kTracked) << k;
+      EXPECT_LT((f->T_W_B.translation() - bodyPose(k).translation()).norm(), 0.01) << k;
+    }
+  }
+  EXPECT_EQ((*vo)->drift().lost, 1u);
+  EXPECT_EQ(keyframes.size(), 5u);
+}
+
+// A map whose keyframes come back with corrupted payloads (a damaged store).
+class CorruptingMap : public TrackingMap {
+ public:
+  explicit CorruptingMap(TrackingMap* inner) : inner_(inner) {}
+  StatusOr<std::vector<mapping::ViewVotes>> visibleViews(
+      const mapping::VisibleViewsQuery& q) override {
+    return inner_->visibleViews(q);
+  }
+  std::optional<mapping::Keyframe> keyframe(mapping::ViewId id) override {
+    auto kf = inner_->keyframe(id);
+    if (kf && kf->payload) {
+      auto bytes = *kf->payload;
+      bytes[bytes.size() / 2] ^= 0x5a;
+      kf->payload = std::make_shared<const std::vector<std::uint8_t>>(std::move(bytes));
+    }
+    return kf;
+  }
+  Status fuse(const TrackedFrame& f) override { return inner_->fuse(f); }
+
+ private:
+  TrackingMap* inner_;
+};
+
+TEST(VisualOdometry, ACorruptReferenceKeyframeIsNotUsedAndNotAnError) {
+  const Corridor scene;
+  const VisualOdometryConfig config = corridorConfig();
+  mapping::TsdfVolume volume(volumeConfig());
+  mapping::KeyframeStore keyframes;
+  LocalTrackingMap local(&volume, &keyframes, config.max_depth_m);
+  CorruptingMap map(&local);
+  auto vo = VisualOdometry::create(config, &map);
+  ASSERT_TRUE(vo.isOk());
+  for (int k = 0; k < 2; ++k) {
+    auto f = (*vo)->process(renderSet(scene, config.rigs[0], bodyPose(k), (k + 1) * kPeriod_ns));
+    ASSERT_TRUE(f.isOk()) << f.status().toString();
+    EXPECT_EQ(f->state, k == 0 ? TrackingState::kInitialised : TrackingState::kLost);
+  }
+}
+
+TEST(VisualOdometry, ValidatesConfigAndInputAndKeepsItsStateOnRejection) {
+  VisualOdometryConfig c = corridorConfig();
+  EXPECT_TRUE(c.validate().isOk());
+  VisualOdometryConfig bad = c;
+  bad.rigs.clear();
+  EXPECT_EQ(bad.validate().field(), "rigs");
+  bad = c;
+  bad.rigs[0].rig.left.fx_px = -1;
+  EXPECT_EQ(bad.validate().field(), "rigs[0].rig.left.fx_px");
+  bad = c;
+  bad.reference_min_inlier_ratio = 1.5;
+  EXPECT_EQ(bad.validate().field(), "reference_min_inlier_ratio");
+  bad = c;
+  bad.min_inliers = 2;
+  EXPECT_EQ(bad.validate().field(), "min_inliers");
+  bad = c;
+  bad.matching.template_radius_px = 9;
+  EXPECT_EQ(bad.validate().field(), "matching.template_radius_px");
+  bad = c;
+  bad.first_view_id = mapping::kNoView;
+  EXPECT_EQ(bad.validate().field(), "first_view_id");
+
+  mapping::TsdfVolume volume(volumeConfig());
+  mapping::KeyframeStore keyframes;
+  LocalTrackingMap map(&volume, &keyframes);
+  EXPECT_EQ(VisualOdometry::create(c, nullptr).status().field(), "map");
+  EXPECT_EQ(VisualOdometry::create(bad, &map).status().field(), "first_view_id");
+  auto vo = VisualOdometry::create(c, &map);
+  ASSERT_TRUE(vo.isOk());
+  const Corridor scene;
+  const StereoFrameSet good = renderSet(scene, c.rigs[0], bodyPose(0), kPeriod_ns);
+  StereoFrameSet s = good;
+  s.left.push_back(s.left[0]);
+  EXPECT_EQ((*vo)->process(s).status().field(), "left");
+  s = good;
+  s.right.clear();
+  EXPECT_EQ((*vo)->process(s).status().field(), "right");
+  s = good;
+  s.left[0] = cv::Mat(100, 100, CV_8UC1, cv::Scalar(0));
+  EXPECT_EQ((*vo)->process(s).status().field(), "left[0]");
+  s = good;
+  s.right[0] = cv::Mat(240, 320, CV_16UC1, cv::Scalar(0));
+  EXPECT_EQ((*vo)->process(s).status().field(), "right[0]");
+  EXPECT_EQ((*vo)->drift().frames, 0u);
+  ASSERT_TRUE((*vo)->process(good).isOk());
+  EXPECT_EQ((*vo)->process(good).status().field(), "stamp_ns");  // not increasing
+  EXPECT_EQ((*vo)->drift().frames, 1u);
+  EXPECT_EQ(keyframes.size(), 1u);
+}
+
+}  // namespace
+}  // namespace adit::tracking
