@@ -76,8 +76,9 @@ struct Options {
   double duration_s = 60;
   double fps = 30;
   int pollers = 32;
-  int ingest_clients = 4;  // frames in flight at most
-  int http_threads = 0;    // aditd's http_threads; 0: one per client connection + 8
+  int ingest_clients = 4;     // frames in flight at most
+  int http_threads = 0;       // aditd's http_threads; 0: aditd's default
+  int mesh_interval_ms = -1;  // aditd's mesh_interval_ms; -1: aditd's default
   double poll_period_s = 0.2;
   int throughput_clients = 8;
   double throughput_s = 10;  // per server, split into two alternating rounds
@@ -92,7 +93,8 @@ void usage() {
       "  --fps F        depth frames per second offered (default 30)\n"
       "  --pollers N    concurrent mesh?since= pollers, one every 200 ms each (default 32)\n"
       "  --ingest-clients N  ingest connections, frames in flight at most (default 4)\n"
-      "  --http-threads N    aditd http_threads (default: one per client connection + 8)\n"
+      "  --http-threads N    aditd http_threads (default: aditd's own default)\n"
+      "  --mesh-interval-ms N  aditd mesh_interval_ms (default: aditd's own default)\n"
       "  --throughput-s S  full-mesh throughput time per server (default 10 s)\n"
       "  --quick        a 10 s smoke run with 3 s throughput rounds (not figures to quote)\n"
       "  --binary-deltas  pollers ask for the protobuf delta (Accept: application/x-protobuf)\n"
@@ -116,6 +118,8 @@ Options parseOptions(int argc, char** argv) {
       o.fps = std::stod(next());
     } else if (a == "--http-threads") {
       o.http_threads = std::stoi(next());
+    } else if (a == "--mesh-interval-ms") {
+      o.mesh_interval_ms = std::stoi(next());
     } else if (a == "--ingest-clients") {
       o.ingest_clients = std::stoi(next());
     } else if (a == "--pollers") {
@@ -389,15 +393,15 @@ Throughput hammer(int port, const std::string& path, std::size_t expected_bytes,
 int run(const Options& opt) {
   Report report;
   const double load_start = loadAverage();
-  // cpp-httplib holds a worker thread per keep-alive connection while it is open, so aditd gets
-  // one per client connection of the bench plus a few.
-  const int http_threads = opt.http_threads > 0
-                               ? opt.http_threads
-                               : opt.pollers + opt.ingest_clients + opt.throughput_clients + 8;
+  // cpp-httplib holds a worker thread per keep-alive connection while it is open; aditd's
+  // default pool (64) is sized for that, so the bench runs aditd's defaults unless
+  // --http-threads is given.
+  const int http_threads = opt.http_threads;
   note(
       "server_load: duration %.0f s, %.1f frames/s offered (640x480 uint16 depth, protobuf, "
       "one frame per POST, %d ingest clients), %d pollers every %.0f ms (%s deltas), throughput "
-      "%d clients x %.1f s per server; aditd http_threads %d; load average %.2f; %u cores",
+      "%d clients x %.1f s per server; aditd http_threads %d (0: its default); load average "
+      "%.2f; %u cores",
       opt.duration_s, opt.fps, opt.ingest_clients, opt.pollers, opt.poll_period_s * 1e3,
       opt.binary_deltas ? "protobuf" : "JSON", opt.throughput_clients, opt.throughput_s,
       http_threads, load_start, std::thread::hardware_concurrency());
@@ -412,7 +416,10 @@ int run(const Options& opt) {
   const auto log_path = tmp.path() / "aditd.log";
   {
     std::ofstream cfg(tmp.path() / "aditd.json");
-    cfg << Json{{"http_threads", http_threads}, {"log_level", "warn"}}.dump();
+    Json c = {{"log_level", "warn"}};
+    if (http_threads > 0) c["http_threads"] = http_threads;
+    if (opt.mesh_interval_ms >= 0) c["mesh_interval_ms"] = opt.mesh_interval_ms;
+    cfg << c.dump();
   }
   test::AditdProcess aditd;
   if (auto e = aditd.start(tmp.path() / "data", {"--config", (tmp.path() / "aditd.json").string()},

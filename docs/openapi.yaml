@@ -113,6 +113,14 @@ paths:
       responses:
         '200': {description: The run, content: {application/json: {schema: {$ref: '#/components/schemas/RunInfo'}}}}
         '404': {$ref: '#/components/responses/Error'}
+  /v1/maps/{map}/runs/{run}/stop:
+    parameters: [{$ref: '#/components/parameters/map'}, {$ref: '#/components/parameters/run'}]
+    post:
+      tags: [runs]
+      summary: Stop the run's server-side source (write scope; a no-op for pushed runs)
+      responses:
+        '200': {description: The run, content: {application/json: {schema: {$ref: '#/components/schemas/RunInfo'}}}}
+        '404': {$ref: '#/components/responses/Error'}
   /v1/maps/{map}/runs/{run}/measurements:
     parameters: [{$ref: '#/components/parameters/map'}, {$ref: '#/components/parameters/run'}]
     post:
@@ -335,6 +343,7 @@ components:
             runs: {type: array, items: {type: string}}
             acked_seq: {type: integer, format: int64}
             fused_seq: {type: integer, format: int64}
+            meshed_seq: {type: integer, format: int64, description: last batch in the published mesh (meshing is coalesced)}
             acked_measurements: {type: integer, format: int64}
             fused_measurements: {type: integer, format: int64}
             queue_depth: {type: integer}
@@ -353,8 +362,43 @@ components:
       required: [name]
       properties:
         name: {type: string}
-        source: {type: string, enum: [pushed, replay, simulator, aravis], default: pushed}
+        source:
+          oneOf:
+            - {type: string, enum: [pushed, replay, simulator, aravis], default: pushed}
+            - {$ref: '#/components/schemas/SourceConfig'}
         source_uri: {type: string}
+    SourceConfig:
+      type: object
+      description: A server-side source (docs/api.md "Server-side sources"); errors name source.<key>
+      required: [kind]
+      additionalProperties: false
+      properties:
+        kind: {type: string, enum: [simulator, replay, aravis], description: aravis answers 412 for now}
+        scene: {type: string, default: edgar}
+        motion: {type: string, enum: [out-and-back, out], default: out-and-back}
+        speed_m_per_s: {type: number, default: 0.4, exclusiveMinimum: 0, maximum: 5}
+        frame_rate_hz: {type: number, default: 7, exclusiveMinimum: 0, maximum: 100}
+        width_px: {type: integer, default: 640, minimum: 64, maximum: 4096}
+        height_px: {type: integer, default: 512, minimum: 64, maximum: 4096}
+        seed: {type: integer, default: 1}
+        data_dir: {type: string}
+        dataset: {type: string}
+        sensors: {type: array, items: {type: string}}
+        max_frames: {type: integer, default: -1}
+        real_time: {type: boolean, default: false}
+        max_disparity_px: {type: integer, default: 0}
+        max_depth_m: {type: number, default: 10}
+    SourceProgress:
+      type: object
+      properties:
+        state: {type: string, enum: [starting, running, finished, stopped, failed]}
+        frames_total: {type: integer}
+        frames_processed: {type: integer}
+        frames_tracked: {type: integer}
+        frames_lost: {type: integer}
+        seconds: {type: number}
+        frames_per_s: {type: number}
+        error: {type: string}
     RunInfo:
       type: object
       properties:
@@ -369,6 +413,8 @@ components:
         fused_batches: {type: integer, format: int64}
         fused_measurements: {type: integer, format: int64}
         fused_seq: {type: integer, format: int64}
+        source_config: {$ref: '#/components/schemas/SourceConfig'}
+        progress: {$ref: '#/components/schemas/SourceProgress'}
     Measurement:
       type: object
       required: [T_W_S]
@@ -411,6 +457,14 @@ components:
         view_id: {type: integer}
         T_W_S: {$ref: '#/components/schemas/Matrix4'}
         covariance: {allOf: [{$ref: '#/components/schemas/Matrix6'}], nullable: true}
+        tracking:
+          type: object
+          description: batches with a tracked body pose (server-side sources)
+          properties:
+            reference: {type: integer}
+            reference_switched: {type: boolean}
+            inlier_ratio: {type: number}
+            position_error_m: {type: number, nullable: true}
     Trajectory:
       type: object
       properties:
@@ -431,8 +485,19 @@ components:
         sigma_position_percent: {type: number, nullable: true}
         reference_switches: {type: integer, nullable: true}
         mean_inlier_ratio: {type: number, nullable: true}
+        last_inlier_ratio: {type: number, nullable: true}
         measured_error_m: {type: number, nullable: true}
         measured_error_percent: {type: number, nullable: true}
+        points:
+          type: array
+          items:
+            type: object
+            properties:
+              stamp_ns: {type: integer, format: int64}
+              distance_m: {type: number}
+              sigma_position_m: {type: number}
+              error_m: {type: number, nullable: true}
+        progress: {$ref: '#/components/schemas/SourceProgress'}
     View:
       type: object
       properties:

@@ -22,6 +22,9 @@ add_executable(aditd
 target_link_libraries(aditd PRIVATE adit_api adit_proto PkgConfig::HTTPLIB gRPC::grpc++
   nlohmann_json::nlohmann_json spdlog::spdlog CLI11::CLI11 Threads::Threads)
 adit_target(aditd)
+# Simulator run sources find their scenes (mines/) in the shared data beside the source tree.
+target_compile_definitions(aditd PRIVATE
+  ADIT_SCENES_DIR_DEFAULT="${PROJECT_SOURCE_DIR}/../shared/data")
 if(ADIT_WEB_DIR)
   target_compile_definitions(aditd PRIVATE ADIT_WEB_DIR_DEFAULT="${ADIT_WEB_DIR}")
 endif()

@@ -107,6 +107,14 @@ target_include_directories(server_tests PRIVATE ${PROJECT_SOURCE_DIR}/server/src
 target_compile_definitions(server_tests PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>")
 add_dependencies(server_tests aditd)
 
+# Server-side survey sources (simulator runs tracked inside a real aditd).
+adit_add_test(server_source_tests
+  SOURCES integration/server/process.cpp
+          integration/server/test_sources.cpp
+  LIBS adit_api PkgConfig::HTTPLIB nlohmann_json::nlohmann_json)
+target_compile_definitions(server_source_tests PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>")
+add_dependencies(server_source_tests aditd)
+
 # The gRPC API from Node (@grpc/grpc-js + @grpc/proto-loader on proto/adit/v1/*.proto): the
 # client starts its own aditd. `npm ci` runs first as a fixture (needs the npm registry).
 find_program(NODE_PROGRAM node)

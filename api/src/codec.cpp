@@ -1,5 +1,8 @@
 #include "codec.hpp"
 
+#include <zlib.h>
+
+#include <algorithm>
 #include <array>
 
 namespace adit::api::internal {
@@ -22,6 +25,18 @@ constexpr std::uint32_t kFileVersion = 1;
 }  // namespace
 
 std::uint32_t crc32(std::string_view bytes, std::uint32_t crc) {
+  // zlib's crc32 computes the same CRC several bytes per step (a table lookup per byte costs
+  // about 1.5 ms per 600 KB depth frame, on the ack path); the table is the reference for
+  // tiny inputs and for the unit test.
+  if (bytes.size() >= 64) {
+    while (!bytes.empty()) {
+      const auto n = static_cast<uInt>(std::min<std::size_t>(bytes.size(), 1u << 30));
+      crc =
+          static_cast<std::uint32_t>(::crc32(crc, reinterpret_cast<const Bytef*>(bytes.data()), n));
+      bytes.remove_prefix(n);
+    }
+    return crc;
+  }
   crc = ~crc;
   for (char ch : bytes) crc = kCrcTable[(crc ^ static_cast<std::uint8_t>(ch)) & 0xFFu] ^ (crc >> 8);
   return ~crc;
@@ -75,6 +90,31 @@ void encodeBatch(const Batch& b, Writer& w) {
       w.f64(d.max_depth_m);
     }
   }
+  if (!b.pose && !b.keyframe) return;
+  w.u8(static_cast<std::uint8_t>((b.pose ? 1 : 0) | (b.keyframe ? 2 : 0)));
+  if (b.pose) {
+    const TrackedPose& p = *b.pose;
+    w.i64(p.stamp_ns);
+    encodeMatrix4(p.T_W_B, w);
+    w.boolean(p.covariance.has_value());
+    if (p.covariance) encodeMatrix6(*p.covariance, w);
+    w.u32(p.view_id);
+    w.u32(p.reference);
+    w.boolean(p.reference_switched);
+    w.f64(p.inlier_ratio);
+    w.boolean(p.position_error_m.has_value());
+    w.f64(p.position_error_m.value_or(0.0));
+  }
+  if (b.keyframe) {
+    const mapping::Keyframe& k = *b.keyframe;
+    w.u32(k.id);
+    w.str(k.sensor);
+    encodeMatrix4(k.T_W_S.matrix(), w);
+    encodeMatrix6(k.covariance, w);
+    w.i64(k.stamp_ns);
+    static const std::vector<std::uint8_t> kNone;
+    w.array(k.payload ? *k.payload : kNone);
+  }
 }
 
 bool decodeBatch(std::string_view payload, Batch& b) {
@@ -114,6 +154,38 @@ bool decodeBatch(std::string_view payload, Batch& b) {
       d.max_depth_m = r.f64();
     }
     b.measurements.push_back(std::move(m));
+  }
+  b.pose.reset();
+  b.keyframe.reset();
+  if (r.failed()) return false;
+  if (r.atEnd()) return true;
+  const std::uint8_t flags = r.u8();
+  if (flags == 0 || flags > 3) return false;
+  if (flags & 1) {
+    TrackedPose p;
+    p.stamp_ns = r.i64();
+    p.T_W_B = decodeMatrix4(r);
+    if (r.boolean()) p.covariance = decodeMatrix6(r);
+    p.view_id = r.u32();
+    p.reference = r.u32();
+    p.reference_switched = r.boolean();
+    p.inlier_ratio = r.f64();
+    const bool has_error = r.boolean();
+    const double error = r.f64();
+    if (has_error) p.position_error_m = error;
+    b.pose = p;
+  }
+  if (flags & 2) {
+    mapping::Keyframe k;
+    k.id = r.u32();
+    k.sensor = r.str();
+    k.T_W_S.matrix() = decodeMatrix4(r);
+    k.covariance = decodeMatrix6(r);
+    k.stamp_ns = r.i64();
+    auto payload = r.array<std::uint8_t>();
+    if (!payload.empty())
+      k.payload = std::make_shared<const std::vector<std::uint8_t>>(std::move(payload));
+    b.keyframe = std::move(k);
   }
   return !r.failed() && r.atEnd();
 }

@@ -133,8 +133,12 @@ struct Batch {
   std::uint64_t seq = 0;
   std::string run;
   std::vector<Measurement> measurements;
+  std::optional<TrackedPose> pose;            // IngestRequest::pose
+  std::optional<mapping::Keyframe> keyframe;  // IngestRequest::keyframe (run set on fusion)
 };
 
+// Records written before poses and keyframes existed end after the measurements; a trailing
+// section (flags, then the pose and the keyframe) follows them when either is present.
 void encodeBatch(const Batch& batch, Writer& w);
 // false for a payload that does not decode (kDataLoss for the caller).
 bool decodeBatch(std::string_view payload, Batch& batch);

@@ -26,6 +26,7 @@
 #include "codec.hpp"
 #include "durable_file.hpp"
 #include "internal.hpp"
+#include "survey_source.hpp"
 #include "wal.hpp"
 
 namespace adit::api {
@@ -186,15 +187,35 @@ struct MapState {
   const ServiceConfig* service = nullptr;
 
   // Ack side: WAL appends and seq assignment, in this order of locking:
-  // ingest_mutex -> state_mutex -> queue_mutex.
+  // sync_mutex -> ingest_mutex -> state_mutex -> queue_mutex.
   std::mutex ingest_mutex;
   internal::WalWriter wal;
-  std::uint64_t acked_seq = 0;  // guarded by ingest_mutex (copy in state)
+  std::uint64_t acked_seq = 0;  // last seq written to the WAL; guarded by ingest_mutex
+  // Group commit (ingestValidated): batches written but not yet fdatasync'ed, ascending seq
+  // (guarded by ingest_mutex), and the last seq known durable (guarded by sync_mutex, held by
+  // the one thread that syncs).
+  std::deque<BatchTask> unsynced;
+  std::mutex sync_mutex;
+  std::uint64_t durable_seq = 0;
   std::unordered_set<ViewId> used_views;
+  ViewId reserved_views_top = 0;  // view ids handed to server-side sources (nextFreeView)
   bool deleted = false;
 
   // Metadata writes (createRun) are serialised by this.
   std::mutex meta_mutex;
+
+  // Server-side sources of runs (survey_source.hpp), by run; stopped before the map goes.
+  std::mutex sources_mutex;
+  std::map<std::string, std::unique_ptr<internal::SurveySource>> sources;
+
+  void stopSources() {
+    std::map<std::string, std::unique_ptr<internal::SurveySource>> all;
+    {
+      std::lock_guard lock(sources_mutex);
+      all.swap(sources);
+    }
+    for (auto& [n, src] : all) src->stop();
+  }
 
   // Counters, runs, trajectories.
   mutable std::mutex state_mutex;
@@ -202,6 +223,7 @@ struct MapState {
   std::map<std::string, RunState> runs;
   std::uint64_t state_acked_seq = 0;
   std::uint64_t fused_seq = 0;
+  std::uint64_t meshed_seq = 0;  // last batch whose effect is in the published mesh
   std::uint64_t acked_measurements = 0;
   std::uint64_t fused_measurements = 0;
   std::uint64_t snapshot_count = 0;
@@ -226,6 +248,12 @@ struct MapState {
   std::unique_ptr<IncrementalMesher> mesher;
   std::uint64_t batches_since_snapshot = 0;
   std::uint64_t wal_bytes_since_snapshot = 0;
+  // Fused into the volume, not yet meshed and published (flushPublish): the changed blocks and
+  // the last such batch (0: none).
+  mapping::ChangedBlocks pending_changed;
+  std::uint64_t pending_seq = 0;
+  std::chrono::steady_clock::time_point last_publish{};
+  int fused_waiters = 0;  // guarded by queue_mutex
 
   // Published mesh: an immutable snapshot swapped under a mutex that is held only to copy or
   // replace the pointer (libstdc++ 12's std::atomic<shared_ptr> is a spin lock as well, and
@@ -262,6 +290,26 @@ struct MapState {
     }
     // Fields added later follow the runs, so older files still read.
     w.boolean(config.per_run_meshes);
+    w.u64(run_map.size());
+    for (const auto& [run_name, r] : run_map) {
+      const SourceConfig& c = r.info.source_config;
+      w.str(run_name);
+      w.str(c.scene);
+      w.str(c.motion);
+      w.f64(c.speed_m_per_s);
+      w.f64(c.frame_rate_hz);
+      w.pod(static_cast<std::int32_t>(c.width_px));
+      w.pod(static_cast<std::int32_t>(c.height_px));
+      w.u64(c.seed);
+      w.str(c.data_dir);
+      w.str(c.dataset);
+      w.u64(c.sensors.size());
+      for (const auto& n : c.sensors) w.str(n);
+      w.i64(c.max_frames);
+      w.boolean(c.real_time);
+      w.pod(static_cast<std::int32_t>(c.max_disparity_px));
+      w.f64(c.max_depth_m);
+    }
     return internal::sealFile(kMapMetaMagic, w.bytes());
   }
 
@@ -344,7 +392,7 @@ struct MapState {
         if (StatusOr<mapping::ChangedBlocks> rr = integrateInto(*run_volume, m); !rr)
           note(rr.status(), i);
       }
-      if (m.view_id != mapping::kNoView) {
+      if (m.view_id != mapping::kNoView && !(batch.keyframe && batch.keyframe->id == m.view_id)) {
         mapping::Keyframe kf;
         kf.id = m.view_id;
         kf.run = batch.run;
@@ -354,6 +402,14 @@ struct MapState {
         kf.stamp_ns = m.stamp_ns;
         if (Status s = keyframes.add(std::move(kf)); !s) note(s, i);
       }
+    }
+    if (batch.keyframe) {
+      mapping::Keyframe kf = *batch.keyframe;
+      kf.run = batch.run;
+      if (kf.sensor.empty()) kf.sensor = sensor;
+      if (Status s = keyframes.add(std::move(kf)); !s && first_error.isOk())
+        first_error =
+            internal::withFieldPrefix(s, "seq " + std::to_string(batch.seq) + " keyframe.");
     }
     return first_error;
   }
@@ -385,6 +441,21 @@ struct MapState {
     r.info.acked_batches += 1;
     r.info.acked_measurements += batch.measurements.size();
     r.info.acked_seq = batch.seq;
+    if (batch.pose) {
+      // A tracked body pose stands for the batch (its measurements are the rigs' views).
+      const TrackedPose& tp = *batch.pose;
+      TrajectoryPose p;
+      p.seq = batch.seq;
+      p.index = 0;
+      p.stamp_ns = tp.stamp_ns;
+      p.T_W_S = tp.T_W_B;
+      p.covariance = tp.covariance;
+      p.view_id = tp.view_id;
+      p.tracking =
+          PoseTracking{tp.reference, tp.reference_switched, tp.inlier_ratio, tp.position_error_m};
+      r.trajectory.push_back(p);
+      return;
+    }
     for (std::size_t i = 0; i < batch.measurements.size(); ++i) {
       const Measurement& m = batch.measurements[i];
       TrajectoryPose p;
@@ -421,18 +492,54 @@ struct MapState {
     storePublished(std::shared_ptr<const PublishedMesh>(std::move(next)));
   }
 
+  // Fuses one batch into the volume (it counts as fused now: queries of the volume and
+  // snapshots see it). Meshing and publication are coalesced (flushPublish): the batch's
+  // changed blocks join `pending_changed`.
   void applyBatch(const BatchTask& task) {
     mapping::ChangedBlocks changed;
     Status fusion = integrate(*task.batch, changed);
-    std::sort(changed.begin(), changed.end());
-    changed.erase(std::unique(changed.begin(), changed.end()), changed.end());
-    // The mesher reads the volume; this thread is its only writer, so no lock is needed
-    // (readers of the volume may run concurrently with it).
-    mesher->update(*volume, changed);
-    publish();
+    pending_changed.insert(pending_changed.end(), changed.begin(), changed.end());
+    pending_seq = task.batch->seq;
     markFused(*task.batch, fusion);
     ++batches_since_snapshot;
     wal_bytes_since_snapshot += task.wal_bytes;
+  }
+
+  // Re-meshes the blocks changed since the last publication (once, however many batches
+  // changed them), publishes the new mesh version and then advances meshed_seq, so
+  // waitFused(seq) followed by mesh() always sees batch seq. Versions stay strictly
+  // increasing: one mesher update per publication.
+  void flushPublish() {
+    if (pending_seq == 0) return;
+    Status mesh_status;
+    try {
+      std::sort(pending_changed.begin(), pending_changed.end());
+      pending_changed.erase(std::unique(pending_changed.begin(), pending_changed.end()),
+                            pending_changed.end());
+      // The mesher reads the volume; this thread is its only writer, so no lock is needed
+      // (readers of the volume may run concurrently with it).
+      mesher->update(*volume, pending_changed);
+      publish();
+    } catch (const std::exception& e) {
+      mesh_status = Status(StatusCode::kInternal, std::string("meshing threw: ") + e.what(), "seq");
+    }
+    pending_changed.clear();
+    {
+      std::lock_guard lock(state_mutex);
+      meshed_seq = pending_seq;
+      if (!mesh_status) {
+        ++fusion_errors;
+        last_fusion_error = mesh_status.toString();
+      }
+    }
+    fused_cv.notify_all();
+    pending_seq = 0;
+    last_publish = std::chrono::steady_clock::now();
+  }
+
+  bool publishDue() const {
+    return std::chrono::steady_clock::now() - last_publish >=
+           std::chrono::milliseconds(service->mesh_interval_ms);
   }
 
   // --- snapshots (writer thread) ---
@@ -480,6 +587,24 @@ struct MapState {
         w.boolean(p.covariance.has_value());
         if (p.covariance) internal::encodeMatrix6(*p.covariance, w);
         w.u32(p.view_id);
+      }
+    }
+    // Added later (older state files end above): the tracking figures of tracked poses.
+    w.u64(trajectories.size());
+    for (const auto& [run_name, t] : trajectories) {
+      w.str(run_name);
+      std::uint64_t n = 0;
+      for (const auto& p : t) n += p.tracking ? 1 : 0;
+      w.u64(n);
+      for (std::size_t i = 0; i < t.size(); ++i) {
+        if (!t[i].tracking) continue;
+        const PoseTracking& k = *t[i].tracking;
+        w.u64(i);
+        w.u32(k.reference);
+        w.boolean(k.reference_switched);
+        w.f64(k.inlier_ratio);
+        w.boolean(k.position_error_m.has_value());
+        w.f64(k.position_error_m.value_or(0.0));
       }
     }
     // state.bin last: a snapshot directory without a valid one is incomplete.
@@ -545,16 +670,40 @@ struct MapState {
   }
 
   // --- executor ---
+  // Applies the queued tasks in order. Meshing is coalesced (ServiceConfig::mesh_interval_ms):
+  // after a batch the mesh is published when the interval since the last publication is over,
+  // or at once when the queue is empty and a waitFused() caller is waiting; an idle executor
+  // with unpublished batches publishes at the interval's end. Snapshots and stop publish first.
   void run() {
     for (;;) {
       Task task;
       {
         std::unique_lock lock(queue_mutex);
-        queue_cv.wait(lock, [&] { return !queue.empty(); });
+        bool flush = false;
+        while (queue.empty()) {
+          if (pending_seq == 0) {
+            queue_cv.wait(lock);
+            continue;
+          }
+          if (fused_waiters > 0 || publishDue()) {
+            flush = true;
+            break;
+          }
+          queue_cv.wait_until(lock,
+                              last_publish + std::chrono::milliseconds(service->mesh_interval_ms));
+        }
+        if (flush) {
+          lock.unlock();
+          flushPublish();
+          continue;
+        }
         task = std::move(queue.front());
         queue.pop_front();
       }
-      if (std::holds_alternative<StopTask>(task)) return;
+      if (std::holds_alternative<StopTask>(task)) {
+        flushPublish();
+        return;
+      }
       if (auto* snap = std::get_if<SnapshotTask>(&task)) {
         snap->done->set_value(snapshotNoThrow());
         continue;
@@ -565,9 +714,11 @@ struct MapState {
       } catch (const std::exception& e) {
         // A broken invariant in fusion: record it, keep the map serving (the batch stays in
         // the WAL and is fused again after a restart).
+        pending_seq = batch.batch->seq;
         markFused(*batch.batch,
                   Status(StatusCode::kInternal, std::string("fusion threw: ") + e.what(), "seq"));
       }
+      if (publishDue()) flushPublish();
       const bool by_batches = service->snapshot_every_batches > 0 &&
                               batches_since_snapshot >= service->snapshot_every_batches;
       const bool by_bytes = service->snapshot_every_wal_bytes > 0 &&
@@ -581,6 +732,15 @@ struct MapState {
         }
       }
     }
+  }
+
+  // waitFused() callers announce themselves so that an idle executor publishes at once.
+  void addFusedWaiter(int delta) {
+    {
+      std::lock_guard lock(queue_mutex);
+      fused_waiters += delta;
+    }
+    if (delta > 0) queue_cv.notify_all();
   }
 
   void push(Task task) {
@@ -612,6 +772,7 @@ struct MapState {
       for (const auto& [run_name, r] : runs) out.runs.push_back(run_name);
       out.acked_seq = state_acked_seq;
       out.fused_seq = fused_seq;
+      out.meshed_seq = meshed_seq;
       out.acked_measurements = acked_measurements;
       out.fused_measurements = fused_measurements;
       out.queue_depth = static_cast<std::size_t>(state_acked_seq - fused_seq);
@@ -641,6 +802,59 @@ struct MapState {
     out.wal_bytes = wal_bytes.load();
     return out;
   }
+};
+
+// ---------------------------------------------------------------------------------------------
+// A server-side source's access to its map (survey_source.hpp). The source is stopped before
+// the map state and the service go, so the raw pointers stay valid while it runs.
+class ServiceSourceSink : public internal::SourceSink {
+ public:
+  ServiceSourceSink(MapService* service, MapState* st, std::string run)
+      : service_(service), st_(st), run_(std::move(run)) {}
+
+  StatusOr<std::vector<mapping::ViewVotes>> visibleViews(
+      const mapping::VisibleViewsQuery& query) override {
+    // The reader lock: the writer holds it only while integrating one batch.
+    std::shared_lock lock(st_->volume_mutex);
+    return mapping::visibleViews(*st_->volume, query);
+  }
+  std::optional<mapping::Keyframe> keyframe(ViewId id) override { return st_->keyframes.get(id); }
+  StatusOr<std::uint64_t> ingest(IngestRequest&& request) override {
+    request.map = st_->name;
+    request.run = run_;
+    auto ack = service_->ingest(std::move(request));
+    if (!ack) return ack.status();
+    return ack->acked_seq;
+  }
+  Status waitIntegrated(std::uint64_t seq) override {
+    std::unique_lock lock(st_->state_mutex);
+    if (!st_->fused_cv.wait_for(lock, std::chrono::seconds(120),
+                                [&] { return st_->fused_seq >= seq; }))
+      return Status(StatusCode::kUnavailable,
+                    "timed out waiting for seq " + std::to_string(seq) + " to be fused", "seq");
+    return Status::ok();
+  }
+  // Each source gets a block of kViewBlock ids above every id in use or reserved, so sources
+  // running at once in one map never collide (a block lasts 40 hours at 7 frames/s).
+  ViewId nextFreeView() override {
+    constexpr ViewId kViewBlock = 1u << 20;
+    std::lock_guard lock(st_->ingest_mutex);
+    ViewId top = st_->reserved_views_top;
+    for (ViewId v : st_->used_views) top = std::max(top, v);
+    const ViewId first = top + 1;
+    st_->reserved_views_top = first + kViewBlock - 1;
+    return first;
+  }
+  void progress(const SourceProgress& p) override {
+    std::lock_guard lock(st_->state_mutex);
+    auto it = st_->runs.find(run_);
+    if (it != st_->runs.end()) it->second.info.progress = p;
+  }
+
+ private:
+  MapService* service_;
+  MapState* st_;
+  std::string run_;
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -727,6 +941,38 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
     run_list.push_back(std::move(run));
   }
   if (!r.failed() && !r.atEnd()) cfg.per_run_meshes = r.boolean();
+  if (!r.failed() && !r.atEnd()) {
+    const std::uint64_t n = r.u64();
+    for (std::uint64_t i = 0; i < n && !r.failed(); ++i) {
+      const std::string run_name = r.str();
+      SourceConfig c;
+      c.scene = r.str();
+      c.motion = r.str();
+      c.speed_m_per_s = r.f64();
+      c.frame_rate_hz = r.f64();
+      c.width_px = r.pod<std::int32_t>();
+      c.height_px = r.pod<std::int32_t>();
+      c.seed = r.u64();
+      c.data_dir = r.str();
+      c.dataset = r.str();
+      const std::uint64_t ns = r.u64();
+      for (std::uint64_t k = 0; k < ns && !r.failed() && k < payload->size(); ++k)
+        c.sensors.push_back(r.str());
+      c.max_frames = r.i64();
+      c.real_time = r.boolean();
+      c.max_disparity_px = r.pod<std::int32_t>();
+      c.max_depth_m = r.f64();
+      for (auto& run : run_list) {
+        if (run.info.name != run_name) continue;
+        run.info.source_config = c;
+        // A source interrupted by the restart is not resumed.
+        if (run.info.source != SourceKind::kPushed) {
+          run.info.progress.state = SourceProgress::State::kStopped;
+          run.info.progress.error = "interrupted by a restart of the service";
+        }
+      }
+    }
+  }
   if (r.failed()) return Status(StatusCode::kDataLoss, "map metadata is corrupt", meta_path);
   auto st = newState(name, cfg);
   st->created_ns = created_ns;
@@ -784,6 +1030,26 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
         if (sr.boolean()) p.covariance = internal::decodeMatrix6(sr);
         p.view_id = sr.u32();
         t.push_back(p);
+      }
+    }
+    if (!sr.failed() && !sr.atEnd()) {
+      const std::uint64_t n_runs = sr.u64();
+      for (std::uint64_t i = 0; i < n_runs && !sr.failed(); ++i) {
+        const std::string run_name = sr.str();
+        const std::uint64_t n = sr.u64();
+        if (n > sp->size()) break;
+        auto& t = trajectories[run_name];
+        for (std::uint64_t k = 0; k < n && !sr.failed(); ++k) {
+          const std::uint64_t index = sr.u64();
+          PoseTracking pt;
+          pt.reference = sr.u32();
+          pt.reference_switched = sr.boolean();
+          pt.inlier_ratio = sr.f64();
+          const bool has_error = sr.boolean();
+          const double error = sr.f64();
+          if (has_error) pt.position_error_m = error;
+          if (index < t.size()) t[index].tracking = pt;
+        }
       }
     }
     if (sr.failed() || seq != *it) {
@@ -882,6 +1148,7 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
           }
           for (const auto& m : batch->measurements)
             if (m.view_id != mapping::kNoView) st->used_views.insert(m.view_id);
+          if (batch->keyframe) st->used_views.insert(batch->keyframe->id);
           mapping::ChangedBlocks changed;
           Status fusion = st->integrate(*batch, changed);
           st->markFused(*batch, fusion);
@@ -898,10 +1165,12 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
     wal_bytes += scan->valid_bytes;
   }
   st->acked_seq = last_seq;
+  st->durable_seq = last_seq;
   {
     std::lock_guard lock(st->state_mutex);
     st->state_acked_seq = last_seq;
     st->fused_seq = last_seq;
+    st->meshed_seq = last_seq;
   }
   st->wal_bytes = wal_bytes;
   st->batches_since_snapshot = rep.replayed_batches;
@@ -920,6 +1189,13 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
 MapService::MapService(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 
 MapService::~MapService() {
+  // Sources first: they ingest through this service.
+  std::vector<std::shared_ptr<MapState>> all;
+  {
+    std::shared_lock lock(impl_->maps_mutex);
+    for (auto& [name, st] : impl_->maps) all.push_back(st);
+  }
+  for (auto& st : all) st->stopSources();
   std::unique_lock lock(impl_->maps_mutex);
   for (auto& [name, st] : impl_->maps) st->stop();
 }
@@ -1030,6 +1306,7 @@ Status MapService::deleteMap(const MapRequest& request) {
     st = it->second;
     impl_->maps.erase(it);
   }
+  st->stopSources();
   {
     std::lock_guard ilock(st->ingest_mutex);
     st->deleted = true;
@@ -1070,21 +1347,71 @@ StatusOr<RunInfo> MapService::createRun(const CreateRunRequest& request) {
                     "map '" + request.map + "' has a run named '" + request.name + "'", "name");
     for (const auto& [n, r] : st->runs) runs[n].info = r.info;  // static parts only
   }
+  // A server-side source is checked before the run exists (a bad dataset path or scene is
+  // the client's error, and leaves nothing behind); its thread starts once the run exists.
+  std::unique_ptr<internal::SurveySource> source;
+  if (request.source != SourceKind::kPushed) {
+    auto created = internal::SurveySource::create(
+        request.name, request.source, request.source_config, impl_->config.scenes_dir,
+        std::make_shared<ServiceSourceSink>(this, st.get(), request.name));
+    if (!created) return created.status();
+    source = std::move(*created);
+  }
   RunState run;
   run.info.map = request.map;
   run.info.name = request.name;
   run.info.source = request.source;
   run.info.source_uri = request.source_uri;
+  if (request.source_uri.empty()) {
+    if (request.source == SourceKind::kReplay) run.info.source_uri = request.source_config.dataset;
+    if (request.source == SourceKind::kSimulator)
+      run.info.source_uri = "sim:" + request.source_config.scene;
+  }
+  run.info.source_config = request.source_config;
   run.info.rig = request.rig;
   run.info.created_ns = nowNs();
+  if (source) {
+    run.info.progress.state = SourceProgress::State::kStarting;
+    run.info.progress.frames_total = source->framesTotal();
+  }
   runs[request.name].info = run.info;
   if (Status s = internal::writeFileAtomic((fs::path(st->dir) / kMapMetaFile).string(),
                                            st->encodeMeta(runs));
       !s)
     return s;
+  {
+    std::lock_guard lock(st->state_mutex);
+    // The source reported its first progress into a run that did not exist yet.
+    st->runs[request.name] = run;
+  }
+  if (source) {
+    source->begin();
+    std::lock_guard lock(st->sources_mutex);
+    st->sources[request.name] = std::move(source);
+  }
   std::lock_guard lock(st->state_mutex);
-  st->runs[request.name] = run;
-  return run.info;
+  return st->runs[request.name].info;
+}
+
+StatusOr<RunInfo> MapService::stopRun(const RunRequest& request) {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  {
+    std::lock_guard lock(st->state_mutex);
+    if (!st->runs.count(request.run)) return notFoundRun(request.map, request.run);
+  }
+  std::unique_ptr<internal::SurveySource> source;
+  {
+    std::lock_guard lock(st->sources_mutex);
+    auto it = st->sources.find(request.run);
+    if (it != st->sources.end()) {
+      source = std::move(it->second);
+      st->sources.erase(it);
+    }
+  }
+  if (source) source->stop();
+  return getRun(request);
 }
 
 StatusOr<RunInfo> MapService::getRun(const RunRequest& request) const {
@@ -1134,11 +1461,13 @@ StatusOr<IngestResponse> MapService::ingestValidated(IngestRequest&& request) {
   auto batch = std::make_shared<internal::Batch>();
   batch->run = request.run;
   batch->measurements = std::move(request.measurements);
+  batch->pose = std::move(request.pose);
+  batch->keyframe = std::move(request.keyframe);
   internal::Writer w;
   internal::encodeBatch(*batch, w);
   const std::string& payload = w.bytes();
 
-  std::lock_guard ilock(st->ingest_mutex);
+  std::unique_lock ilock(st->ingest_mutex);
   if (st->deleted) {
     ++impl_->batches_rejected;
     return notFoundMap(request.map);
@@ -1158,6 +1487,13 @@ StatusOr<IngestResponse> MapService::ingestValidated(IngestRequest&& request) {
                     "map");
     }
   }
+  if (batch->keyframe && st->used_views.count(batch->keyframe->id)) {
+    ++impl_->batches_rejected;
+    return Status(StatusCode::kAlreadyExists,
+                  "view " + std::to_string(batch->keyframe->id) + " already exists in map '" +
+                      request.map + "'",
+                  "keyframe.id");
+  }
   for (std::size_t i = 0; i < batch->measurements.size(); ++i) {
     const ViewId id = batch->measurements[i].view_id;
     if (id != mapping::kNoView && st->used_views.count(id)) {
@@ -1168,7 +1504,7 @@ StatusOr<IngestResponse> MapService::ingestValidated(IngestRequest&& request) {
     }
   }
   const std::uint64_t seq = st->acked_seq + 1;
-  if (Status s = st->wal.append(seq, payload); !s) {
+  if (Status s = st->wal.write(seq, payload); !s) {
     ++impl_->batches_rejected;
     return s;
   }
@@ -1176,13 +1512,50 @@ StatusOr<IngestResponse> MapService::ingestValidated(IngestRequest&& request) {
   batch->seq = seq;
   for (const auto& m : batch->measurements)
     if (m.view_id != mapping::kNoView) st->used_views.insert(m.view_id);
+  if (batch->keyframe) st->used_views.insert(batch->keyframe->id);
   const std::uint64_t record_bytes = internal::kWalHeaderBytes + payload.size();
   st->wal_bytes += record_bytes;
+  st->unsynced.push_back(BatchTask{batch, record_bytes});
+  ilock.unlock();
+
+  // Group commit: one thread at a time fdatasyncs everything written so far (outside the
+  // ingest mutex, so other batches are written meanwhile); the batches it made durable are
+  // recorded and queued for fusion in seq order. A batch is acknowledged only once durable.
   {
-    std::lock_guard lock(st->state_mutex);
-    st->recordAcked(*batch);
+    std::lock_guard slock(st->sync_mutex);
+    if (st->durable_seq < seq) {
+      std::uint64_t target = 0;
+      StatusOr<int> fd = Status::ok();
+      {
+        std::lock_guard lock(st->ingest_mutex);
+        target = st->acked_seq;
+        fd = st->wal.syncHandle();
+      }
+      Status synced = fd ? internal::syncWalHandle(*fd, st->walDir()) : fd.status();
+      std::vector<BatchTask> durable;
+      {
+        std::lock_guard lock(st->ingest_mutex);
+        if (!synced) {
+          st->wal.markBroken();
+        } else {
+          st->durable_seq = target;
+          while (!st->unsynced.empty() && st->unsynced.front().batch->seq <= target) {
+            durable.push_back(std::move(st->unsynced.front()));
+            st->unsynced.pop_front();
+          }
+        }
+      }
+      if (!synced) {
+        ++impl_->batches_rejected;
+        return synced;
+      }
+      {
+        std::lock_guard lock(st->state_mutex);
+        for (const BatchTask& t : durable) st->recordAcked(*t.batch);
+      }
+      for (BatchTask& t : durable) st->push(std::move(t));
+    }
   }
-  st->push(BatchTask{batch, record_bytes});
   ++impl_->batches_ingested;
   impl_->measurements_ingested += batch->measurements.size();
   IngestResponse out;
@@ -1207,10 +1580,21 @@ Status MapService::waitFused(const std::string& map, std::uint64_t seq,
                   "seq " + std::to_string(seq) + " is beyond the map's acked_seq " +
                       std::to_string(st->state_acked_seq),
                   "seq");
-  if (!st->fused_cv.wait_for(lock, timeout, [&] { return st->fused_seq >= seq; }))
+  if (st->meshed_seq >= seq) return Status::ok();
+  // Tell the executor someone waits, so it publishes as soon as it is idle instead of at the
+  // end of its meshing interval (lock order: state_mutex is not held while queue_mutex is).
+  lock.unlock();
+  st->addFusedWaiter(1);
+  lock.lock();
+  const bool fused = st->fused_cv.wait_for(lock, timeout, [&] { return st->meshed_seq >= seq; });
+  lock.unlock();
+  st->addFusedWaiter(-1);
+  lock.lock();
+  if (!fused)
     return Status(StatusCode::kUnavailable,
-                  "timed out waiting for seq " + std::to_string(seq) + " to be fused (fused " +
-                      std::to_string(st->fused_seq) + ")",
+                  "timed out waiting for seq " + std::to_string(seq) + " to be fused and meshed (" +
+                      std::to_string(st->fused_seq) + " fused, " + std::to_string(st->meshed_seq) +
+                      " meshed)",
                   "seq");
   return Status::ok();
 }
@@ -1294,6 +1678,13 @@ StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
   return out;
 }
 
+StatusOr<std::uint64_t> MapService::meshVersion(const MapRequest& request) const {
+  if (Status s = request.validate(); !s) return s;
+  auto st = impl_->find(request.map);
+  if (!st) return notFoundMap(request.map);
+  return st->version_base + st->loadPublished()->mesher_version;
+}
+
 StatusOr<TrajectoryResponse> MapService::trajectory(const RunRequest& request) const {
   if (Status s = request.validate(); !s) return s;
   auto st = impl_->find(request.map);
@@ -1314,22 +1705,43 @@ StatusOr<DriftResponse> MapService::drift(const RunRequest& request) const {
   DriftResponse out;
   out.map = request.map;
   out.run = request.run;
+  if (auto info = getRun(request)) out.progress = info->progress;
   const auto& poses = t->poses;
   out.measurements = poses.size();
-  for (std::size_t i = 1; i < poses.size(); ++i)
-    out.distance_travelled_m +=
-        (poses[i].T_W_S.block<3, 1>(0, 3) - poses[i - 1].T_W_S.block<3, 1>(0, 3)).norm();
   if (!poses.empty()) out.duration_ns = poses.back().stamp_ns - poses.front().stamp_ns;
-  for (const auto& p : poses) {
-    if (!p.covariance) continue;
-    const Matrix6d& C = *p.covariance;
-    const double sp = std::sqrt(std::max(0.0, C(0, 0) + C(1, 1) + C(2, 2)));
-    out.sigma_position_m = sp;
-    out.sigma_heading_rad = std::sqrt(std::max(0.0, C(5, 5)));
-    out.max_sigma_position_m = std::max(out.max_sigma_position_m.value_or(0.0), sp);
+  std::uint64_t switches = 0, tracked = 0;
+  double inlier_sum = 0;
+  for (std::size_t i = 0; i < poses.size(); ++i) {
+    const auto& p = poses[i];
+    if (i > 0)
+      out.distance_travelled_m +=
+          (p.T_W_S.block<3, 1>(0, 3) - poses[i - 1].T_W_S.block<3, 1>(0, 3)).norm();
+    double sp = 0;
+    if (p.covariance) {
+      const Matrix6d& C = *p.covariance;
+      sp = std::sqrt(std::max(0.0, C(0, 0) + C(1, 1) + C(2, 2)));
+      out.sigma_position_m = sp;
+      out.sigma_heading_rad = std::sqrt(std::max(0.0, C(5, 5)));
+      out.max_sigma_position_m = std::max(out.max_sigma_position_m.value_or(0.0), sp);
+    }
+    if (p.tracking) {
+      ++tracked;
+      switches += p.tracking->reference_switched ? 1 : 0;
+      inlier_sum += p.tracking->inlier_ratio;
+      out.last_inlier_ratio = p.tracking->inlier_ratio;
+      if (p.tracking->position_error_m) out.measured_error_m = *p.tracking->position_error_m;
+      out.points.push_back(
+          {p.stamp_ns, out.distance_travelled_m, sp, p.tracking->position_error_m});
+    }
   }
   if (out.sigma_position_m && out.distance_travelled_m > 0)
     out.sigma_position_percent = *out.sigma_position_m / out.distance_travelled_m * 100.0;
+  if (tracked > 0) {
+    out.reference_switches = switches;
+    out.mean_inlier_ratio = inlier_sum / static_cast<double>(tracked);
+  }
+  if (out.measured_error_m && out.distance_travelled_m > 0)
+    out.measured_error_percent = *out.measured_error_m / out.distance_travelled_m * 100.0;
   return out;
 }
 

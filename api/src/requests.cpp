@@ -179,14 +179,86 @@ Status CreateMapRequest::validate() const {
 
 Status MapRequest::validate() const { return validateName(map, "map"); }
 
+const char* sourceStateName(SourceProgress::State state) {
+  switch (state) {
+    case SourceProgress::State::kNone:
+      return "none";
+    case SourceProgress::State::kStarting:
+      return "starting";
+    case SourceProgress::State::kRunning:
+      return "running";
+    case SourceProgress::State::kFinished:
+      return "finished";
+    case SourceProgress::State::kStopped:
+      return "stopped";
+    case SourceProgress::State::kFailed:
+      return "failed";
+  }
+  return "none";
+}
+
+namespace {
+
+Status validateSourceConfig(SourceKind kind, const SourceConfig& c) {
+  const auto in = [](double v, double lo, double hi) {
+    return std::isfinite(v) && v > lo && v <= hi;
+  };
+  if (kind == SourceKind::kAravis)
+    return Status(StatusCode::kFailedPrecondition,
+                  "source aravis (live cameras) is not available yet in aditd; record with "
+                  "`adit record` and use a replay source",
+                  "source.kind");
+  if (kind == SourceKind::kSimulator) {
+    if (c.scene.empty()) return Status::invalidArgument("source.scene", "is empty");
+    if (c.motion != "out-and-back" && c.motion != "out")
+      return Status::invalidArgument("source.motion", "must be \"out-and-back\" or \"out\"");
+    if (!in(c.speed_m_per_s, 0, 5))
+      return Status::invalidArgument("source.speed_m_per_s", "must be in (0, 5]");
+    if (!in(c.frame_rate_hz, 0, 100))
+      return Status::invalidArgument("source.frame_rate_hz", "must be in (0, 100]");
+    if (c.width_px < 64 || c.width_px > 4096)
+      return Status::invalidArgument("source.width_px", "must be in [64, 4096]");
+    if (c.height_px < 64 || c.height_px > 4096)
+      return Status::invalidArgument("source.height_px", "must be in [64, 4096]");
+  }
+  if (kind == SourceKind::kReplay) {
+    if (c.dataset.empty())
+      return Status::invalidArgument("source.dataset", "is required for a replay source");
+    for (std::size_t i = 0; i < c.sensors.size(); ++i)
+      if (c.sensors[i].empty())
+        return Status::invalidArgument("source.sensors[" + std::to_string(i) + "]", "is empty");
+  }
+  if (c.max_frames < -1 || c.max_frames == 0)
+    return Status::invalidArgument("source.max_frames", "must be -1 (all) or >= 1");
+  if (c.max_disparity_px != 0 && (c.max_disparity_px < 16 || c.max_disparity_px > 1024))
+    return Status::invalidArgument("source.max_disparity_px",
+                                   "must be 0 (default) or in [16, 1024]");
+  if (!in(c.max_depth_m, 0, 100))
+    return Status::invalidArgument("source.max_depth_m", "must be in (0, 100]");
+  return Status::ok();
+}
+
+Status validateMatrix6(const Matrix6d& c, const std::string& f) {
+  if (!c.allFinite()) return Status::invalidArgument(f, "contains NaN or infinite values");
+  // The keyframe store's rule (mapping/src/keyframes.cpp), so an accepted covariance is
+  // always accepted there too.
+  const double scale = std::max(1.0, c.cwiseAbs().maxCoeff());
+  if ((c - c.transpose()).cwiseAbs().maxCoeff() > 1e-9 * scale)
+    return Status::invalidArgument(f, "is not symmetric");
+  for (int d = 0; d < 6; ++d) {
+    if (c(d, d) < 0) return Status::invalidArgument(f, "has a negative variance");
+  }
+  return Status::ok();
+}
+
+}  // namespace
+
 Status CreateRunRequest::validate() const {
   if (Status s = validateName(map, "map"); !s) return s;
   if (Status s = validateName(name, "name"); !s) return s;
-  if (source != SourceKind::kPushed)
-    return Status(StatusCode::kFailedPrecondition,
-                  std::string("source ") + sourceKindName(source) +
-                      " is not available yet (only pushed measurements are)",
-                  "source");
+  if (source != SourceKind::kPushed) {
+    if (Status s = validateSourceConfig(source, source_config); !s) return s;
+  }
   if (rig) {
     if (Status s = rig->validate(); !s) return internal::withFieldPrefix(s, "rig.");
   }
@@ -232,7 +304,8 @@ Status IngestRequest::validate(const Limits& limits) const {
       }
     }
     if (m.stamp_ns < 0) return Status::invalidArgument(f + ".stamp_ns", "must be >= 0");
-    if (m.view_id != mapping::kNoView && !views.insert(m.view_id).second)
+    const bool shares_keyframe = keyframe && m.view_id == keyframe->id;
+    if (m.view_id != mapping::kNoView && !shares_keyframe && !views.insert(m.view_id).second)
       return Status::invalidArgument(
           f + ".view_id", "view " + std::to_string(m.view_id) + " is used twice in the batch");
     if (m.kind == Measurement::Kind::kPoints) {
@@ -247,6 +320,29 @@ Status IngestRequest::validate(const Limits& limits) const {
                   "batch carries " + std::to_string(bytes) + " bytes, more than the limit of " +
                       std::to_string(limits.max_batch_bytes),
                   "measurements");
+  if (pose) {
+    Eigen::Isometry3d T;
+    T.matrix() = pose->T_W_B;
+    if (!pose->T_W_B.allFinite())
+      return Status::invalidArgument("pose.T_W_B", "contains NaN or infinite values");
+    if (Status s = mapping::validateRigidTransform(T, "pose.T_W_B"); !s) return s;
+    if (pose->covariance) {
+      if (Status s = validateMatrix6(*pose->covariance, "pose.covariance"); !s) return s;
+    }
+    if (pose->stamp_ns < 0) return Status::invalidArgument("pose.stamp_ns", "must be >= 0");
+    if (!(pose->inlier_ratio >= 0 && pose->inlier_ratio <= 1))
+      return Status::invalidArgument("pose.inlier_ratio", "must be in [0, 1]");
+    if (pose->position_error_m &&
+        !(std::isfinite(*pose->position_error_m) && *pose->position_error_m >= 0))
+      return Status::invalidArgument("pose.position_error_m", "must be finite and >= 0");
+  }
+  if (keyframe) {
+    if (keyframe->id == mapping::kNoView)
+      return Status::invalidArgument("keyframe.id", "must be non-zero");
+    if (views.count(keyframe->id))
+      return Status::invalidArgument("keyframe.id", "is also a measurement's own view id");
+    if (Status s = keyframe->validate(); !s) return internal::withFieldPrefix(s, "keyframe.");
+  }
   return Status::ok();
 }
 

@@ -1,6 +1,7 @@
 #include "wal.hpp"
 
 #include <fcntl.h>
+#include <sys/uio.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -29,15 +30,27 @@ std::uint32_t recordCrc(std::uint32_t length, std::uint64_t seq, std::string_vie
   return crc32(payload, crc32(std::string_view(head, 12)));
 }
 
-bool writeAll(int fd, const char* data, std::size_t n) {
-  while (n > 0) {
-    const ssize_t w = ::write(fd, data, n);
+// Writes the header and the payload with as few writev() calls as the kernel allows (no copy
+// of the payload into a record buffer).
+bool writeAll(int fd, std::string_view head, std::string_view payload) {
+  iovec iov[2] = {{const_cast<char*>(head.data()), head.size()},
+                  {const_cast<char*>(payload.data()), payload.size()}};
+  int first = 0;
+  while (first < 2) {
+    const ssize_t w = ::writev(fd, iov + first, 2 - first);
     if (w < 0) {
       if (errno == EINTR) continue;
       return false;
     }
-    data += w;
-    n -= static_cast<std::size_t>(w);
+    auto left = static_cast<std::size_t>(w);
+    while (first < 2 && left >= iov[first].iov_len) {
+      left -= iov[first].iov_len;
+      ++first;
+    }
+    if (first < 2) {
+      iov[first].iov_base = static_cast<char*>(iov[first].iov_base) + left;
+      iov[first].iov_len -= left;
+    }
   }
   return true;
 }
@@ -122,6 +135,12 @@ Status WalWriter::open(const std::string& dir, std::uint64_t next_seq,
 }
 
 Status WalWriter::startSegment(std::uint64_t first_seq) {
+  // Records written but not yet synced by a group commit must be durable before their segment
+  // is closed (a sync handle taken later refers to the new segment).
+  if (fd_ >= 0 && sync_ && segment_bytes_ > 0 && ::fdatasync(fd_) != 0) {
+    broken_ = true;
+    return errnoStatus("cannot fsync WAL segment", walSegmentPath(dir_, first_seq_));
+  }
   close();
   const std::string path = walSegmentPath(dir_, first_seq);
   // A file of that name can only be a segment left with no intact record (its first record
@@ -149,7 +168,7 @@ Status WalWriter::rotate(std::uint64_t next_seq) {
   return startSegment(next_seq);
 }
 
-Status WalWriter::append(std::uint64_t seq, std::string_view payload) {
+Status WalWriter::write(std::uint64_t seq, std::string_view payload) {
   if (broken_ || fd_ < 0)
     return Status(StatusCode::kUnavailable, "the WAL had a write error; restart to recover", dir_);
   if (payload.size() > kWalMaxPayload)
@@ -159,33 +178,51 @@ Status WalWriter::append(std::uint64_t seq, std::string_view payload) {
     if (Status s = rotate(seq); !s) return s;
   }
   const auto length = static_cast<std::uint32_t>(payload.size());
-  std::string rec;
-  rec.reserve(kWalHeaderBytes + payload.size());
   Writer w;
   w.u32(kWalMagic);
   w.u32(length);
   w.u64(seq);
   w.u32(recordCrc(length, seq, payload));
-  rec = std::move(w.bytes());
-  rec.append(payload);
-  const std::string path = walSegmentPath(dir_, first_seq_);
-  const bool wrote = writeAll(fd_, rec.data(), rec.size());
-  const bool synced = wrote && (!sync_ || ::fdatasync(fd_) == 0);
-  if (!synced) {
-    Status s =
-        errnoStatus(wrote ? "cannot fsync WAL segment" : "cannot append to WAL segment", path);
-    if (wrote) {
-      // After a failed fsync the page cache state is unknown (Linux may drop the dirty
-      // pages): refuse further appends; a restart recovers from what is on disk.
-      broken_ = true;
-    } else if (::ftruncate(fd_, static_cast<off_t>(segment_bytes_)) != 0 ||
-               ::lseek(fd_, 0, SEEK_END) < 0) {
+  if (!writeAll(fd_, w.bytes(), payload)) {
+    Status s = errnoStatus("cannot append to WAL segment", walSegmentPath(dir_, first_seq_));
+    if (::ftruncate(fd_, static_cast<off_t>(segment_bytes_)) != 0 ||
+        ::lseek(fd_, 0, SEEK_END) < 0) {
       // Cut the partial record off, so a later acked record is not hidden behind garbage.
       broken_ = true;
     }
     return s;
   }
-  segment_bytes_ += rec.size();
+  segment_bytes_ += kWalHeaderBytes + payload.size();
+  return Status::ok();
+}
+
+StatusOr<int> WalWriter::syncHandle() {
+  if (broken_ || fd_ < 0)
+    return Status(StatusCode::kUnavailable, "the WAL had a write error; restart to recover", dir_);
+  if (!sync_) return -1;
+  const int fd = ::fcntl(fd_, F_DUPFD_CLOEXEC, 0);
+  if (fd < 0) return errnoStatus("cannot duplicate the WAL descriptor", dir_);
+  return fd;
+}
+
+Status syncWalHandle(int fd, const std::string& dir) {
+  if (fd < 0) return Status::ok();
+  const bool ok = ::fdatasync(fd) == 0;
+  Status s = ok ? Status::ok() : errnoStatus("cannot fsync WAL segment", dir);
+  ::close(fd);
+  return s;
+}
+
+Status WalWriter::append(std::uint64_t seq, std::string_view payload) {
+  if (Status s = write(seq, payload); !s) return s;
+  StatusOr<int> fd = syncHandle();
+  if (!fd) return fd.status();
+  if (Status s = syncWalHandle(*fd, dir_); !s) {
+    // After a failed fsync the page cache state is unknown (Linux may drop the dirty
+    // pages): refuse further appends; a restart recovers from what is on disk.
+    broken_ = true;
+    return s;
+  }
   return Status::ok();
 }
 

@@ -13,7 +13,14 @@
 // header or payload, bad magic, bad checksum, absurd length): that tail is cut off
 // (ftruncate + fsync), which is what a crash during a write leaves behind.
 //
-// Thread safety: a WalWriter is used by one thread at a time (the map's ingest mutex).
+// Group commit: write() appends a record without syncing and syncHandle() hands out a
+// duplicate of the current segment's descriptor; a caller fdatasync()s it outside the writer's
+// lock (WalSync), so while one thread waits for the disk the next batches are written, and one
+// fdatasync makes every record written before it durable. Records of a segment closed by
+// rotation are synced before it is closed.
+//
+// Thread safety: a WalWriter is used by one thread at a time (the map's ingest mutex); a
+// WalSync handle may be used by another thread concurrently.
 #pragma once
 
 #include <cstdint>
@@ -38,6 +45,9 @@ struct WalSegment {
 
 // Segments of `dir`, ascending first_seq (files that do not match the naming are ignored).
 std::vector<WalSegment> listWalSegments(const std::string& dir);
+
+// fdatasync()s and closes a handle from WalWriter::syncHandle() (-1: nothing to do).
+Status syncWalHandle(int fd, const std::string& dir);
 std::string walSegmentPath(const std::string& dir, std::uint64_t first_seq);
 
 struct WalScan {
@@ -62,9 +72,17 @@ class WalWriter {
   // Starts a new segment whose first record will be `next_seq` in `dir` (which must exist).
   Status open(const std::string& dir, std::uint64_t next_seq, std::uint64_t segment_limit_bytes,
               bool sync);
-  // Appends one record and makes it durable. Rotates to a new segment first when the current
-  // one is over the limit.
+  // Appends one record and makes it durable (write + fdatasync). Rotates to a new segment
+  // first when the current one is over the limit.
   Status append(std::uint64_t seq, std::string_view payload);
+  // Appends one record without syncing it (group commit: make it durable with syncHandle()).
+  // A failed write cuts the partial record off (or marks the writer broken).
+  Status write(std::uint64_t seq, std::string_view payload);
+  // A descriptor of the current segment (dup'ed, so rotation may close the writer's own) to
+  // fdatasync outside the writer's lock, or -1 when sync is off; kUnavailable when broken.
+  StatusOr<int> syncHandle();
+  // After a failed fdatasync of a handle: the page cache state is unknown, refuse appends.
+  void markBroken() { broken_ = true; }
   // Closes the current segment and starts a new one at `next_seq` (no-op when the current
   // segment is still empty).
   Status rotate(std::uint64_t next_seq);

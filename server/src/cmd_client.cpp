@@ -377,7 +377,11 @@ int runDrift(const RunArgs& a) {
   Client client(a.server);
   const auto body = client.call("GET", runPath(a.map, a.run) + "/drift");
   if (!body) return 1;
-  printJsonFields(Json::parse(*body));
+  Json drift = Json::parse(*body);
+  // One point per tracked frame is for plots; a terminal gets their count.
+  if (drift.contains("points") && drift["points"].is_array())
+    drift["points"] = std::to_string(drift["points"].size()) + " (per tracked pose; GET .../drift)";
+  printJsonFields(drift);
   return 0;
 }
 

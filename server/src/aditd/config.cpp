@@ -61,6 +61,10 @@ Status parseConfigJson(const std::string& text, ServerConfig& config) {
       auto s = want_string();
       if (!s) return s.status();
       config.web_dir = *s;
+    } else if (key == "scenes_dir") {
+      auto s = want_string();
+      if (!s) return s.status();
+      config.scenes_dir = *s;
     } else if (key == "log_level") {
       auto s = want_string();
       if (!s) return s.status();
@@ -84,7 +88,8 @@ Status parseConfigJson(const std::string& text, ServerConfig& config) {
     } else if (key == "max_queue_batches" || key == "snapshot_every_batches" ||
                key == "snapshot_every_wal_bytes" || key == "keep_snapshots" ||
                key == "wal_segment_bytes" || key == "max_measurements_per_batch" ||
-               key == "max_points_per_measurement" || key == "max_batch_bytes") {
+               key == "max_points_per_measurement" || key == "max_batch_bytes" ||
+               key == "mesh_interval_ms") {
       if (!value.is_number_unsigned()) {
         return Status::invalidArgument(key, "must be a non-negative integer");
       }
@@ -98,6 +103,10 @@ Status parseConfigJson(const std::string& text, ServerConfig& config) {
       if (key == "max_measurements_per_batch") sc.limits.max_measurements_per_batch = v;
       if (key == "max_points_per_measurement") sc.limits.max_points_per_measurement = v;
       if (key == "max_batch_bytes") sc.limits.max_batch_bytes = v;
+      if (key == "mesh_interval_ms") {
+        if (v > 60'000) return Status::invalidArgument(key, "must be at most 60000");
+        sc.mesh_interval_ms = static_cast<std::uint32_t>(v);
+      }
     } else if (key == "tokens") {
       if (!value.is_array()) return Status::invalidArgument(key, "must be an array");
       config.tokens.clear();

@@ -36,7 +36,11 @@ struct ServerConfig {
   static constexpr int kDefaultHttpPort = 8080;
   static constexpr int kDefaultGrpcPort = 50051;
   static constexpr std::size_t kDefaultMaxRequestBytes = 64u << 20;  // one large depth batch
-  static constexpr int kDefaultHttpThreads = 8;
+  // cpp-httplib keeps one worker thread per open keep-alive connection (until it has been idle
+  // for 5 s), so this is the number of keep-alive clients served without queueing: the web
+  // viewers, pollers and sensor clients of a site together, with room to spare (an idle
+  // worker costs only its stack).
+  static constexpr int kDefaultHttpThreads = 64;
   static constexpr double kDefaultShutdownGraceS = 10.0;
 
   Endpoint http{"127.0.0.1", kDefaultHttpPort};
@@ -44,6 +48,9 @@ struct ServerConfig {
   bool http_enabled = true;
   bool grpc_enabled = true;
   std::string data_dir = "adit-data";
+  // The simulator's scenes (the shared data directory holding mines/) for simulator sources
+  // that name no data_dir; default: the build's ADIT_SCENES_DIR_DEFAULT.
+  std::string scenes_dir;
   std::size_t max_request_bytes = kDefaultMaxRequestBytes;
   int http_threads = kDefaultHttpThreads;
   // In-flight requests get this long to finish after SIGTERM before the servers close.

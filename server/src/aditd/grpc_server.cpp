@@ -83,6 +83,15 @@ class MapServiceImpl final : public v1::MapService::Service {
       return Status::ok();
     });
   }
+  grpc::Status StopRun(grpc::ServerContext* ctx, const v1::GetRunRequest* req,
+                       v1::RunInfo* out) override {
+    return call(ctx, "StopRun", Scope::kWrite, [&] {
+      auto info = service_.stopRun({req->map(), req->run()});
+      if (!info) return info.status();
+      toProto(*info, out);
+      return Status::ok();
+    });
+  }
   grpc::Status Ingest(grpc::ServerContext* ctx, const v1::IngestRequest* req,
                       v1::IngestAck* out) override {
     return call(ctx, "Ingest", Scope::kWrite, [&] { return ingestOne(*req, out); });
@@ -197,7 +206,7 @@ class MapServiceImpl final : public v1::MapService::Service {
   Status ingestOne(const v1::IngestRequest& req, v1::IngestAck* out) {
     auto r = ingestFromProto(req);
     if (!r) return r.status();
-    auto ack = service_.ingest(*r);
+    auto ack = service_.ingest(std::move(*r));
     if (!ack) return ack.status();
     metrics_.addIngested(ack->measurements, 1);
     out->set_acked_seq(ack->acked_seq);

@@ -4,8 +4,13 @@
 #include <spdlog/spdlog.h>
 
 #include <httplib.h>
+#include <algorithm>
 #include <charconv>
 #include <chrono>
+#include <deque>
+#include <map>
+#include <mutex>
+#include <optional>
 #include <sstream>
 
 #include "json_codec.hpp"
@@ -86,6 +91,116 @@ bool isProtobuf(const Request& req) {
   return ct.rfind(kProtobuf, 0) == 0 || ct.rfind("application/protobuf", 0) == 0;
 }
 
+// An encoded mesh response, immutable once made, shared by every client that asks for the
+// same thing.
+struct MeshBody {
+  std::string bytes;
+  std::string content_type;
+  std::uint64_t version = 0;
+  std::size_t vertex_count = 0, triangle_count = 0;
+};
+
+// Encoded mesh responses per (map, published version, since, format, encoding). Many clients
+// poll the same map (the web viewer, `mesh?since=` pollers): all that hold the previous
+// version ask for the same delta, so it is encoded once per version, and sent from the shared
+// bytes (no per-request copy, allocation or compression). The first request for a key
+// encodes, concurrent ones wait for it. Bounded by kMaxEntries and kMaxBytes, oldest first
+// out; a version never changes once published, so entries never go stale.
+class MeshBodyCache {
+ public:
+  static constexpr std::size_t kMaxEntries = 32;
+  static constexpr std::size_t kMaxBytes = 256u << 20;
+
+  struct Key {
+    std::string map;
+    std::uint64_t version = 0;
+    std::optional<std::uint64_t> since;
+    int format = 0;
+    bool protobuf = false;
+    auto operator<=>(const Key&) const = default;
+  };
+
+  // The cached body for `key`, or make() (cached when its version is the key's: a version
+  // published meanwhile answers this request only).
+  StatusOr<std::shared_ptr<const MeshBody>> get(const Key& key,
+                                                const std::function<StatusOr<MeshBody>()>& make) {
+    std::shared_ptr<Slot> slot;
+    {
+      std::lock_guard lock(mutex_);
+      auto [it, inserted] = slots_.try_emplace(key);
+      if (inserted) {
+        it->second = std::make_shared<Slot>();
+        order_.push_back(key);
+      }
+      slot = it->second;
+    }
+    std::lock_guard slot_lock(slot->mutex);
+    if (slot->body) return slot->body;
+    StatusOr<MeshBody> made = make();
+    if (!made || made->version != key.version) {
+      forget(key);
+      if (!made) return made.status();
+      return std::make_shared<const MeshBody>(std::move(*made));
+    }
+    slot->body = std::make_shared<const MeshBody>(std::move(*made));
+    {
+      std::lock_guard lock(mutex_);
+      bytes_ += slot->body->bytes.size();
+      evict();
+    }
+    return slot->body;
+  }
+
+ private:
+  struct Slot {
+    std::mutex mutex;
+    std::shared_ptr<const MeshBody> body;
+  };
+
+  void forget(const Key& key) {
+    std::lock_guard lock(mutex_);
+    slots_.erase(key);
+    order_.erase(std::remove(order_.begin(), order_.end(), key), order_.end());
+  }
+
+  // mutex_ held. Drops the oldest entries (a request still sending one keeps it alive).
+  void evict() {
+    while (!order_.empty() && (order_.size() > kMaxEntries || bytes_ > kMaxBytes)) {
+      auto it = slots_.find(order_.front());
+      if (it != slots_.end()) {
+        if (it->second->body) bytes_ -= it->second->body->bytes.size();
+        slots_.erase(it);
+      }
+      order_.pop_front();
+    }
+  }
+
+  std::mutex mutex_;
+  std::map<Key, std::shared_ptr<Slot>> slots_;
+  std::deque<Key> order_;
+  std::size_t bytes_ = 0;
+};
+
+// Sends `body` from its shared bytes: httplib writes straight from them (a content provider
+// with a known length is neither copied nor compressed).
+void sendShared(Response& res, std::shared_ptr<const MeshBody> body) {
+  res.status = 200;
+  res.set_header("X-Adit-Mesh-Version", std::to_string(body->version));
+  res.set_header("X-Adit-Vertex-Count", std::to_string(body->vertex_count));
+  res.set_header("X-Adit-Triangle-Count", std::to_string(body->triangle_count));
+  if (body->bytes.empty()) {
+    res.set_content("", body->content_type);
+    return;
+  }
+  const std::size_t n = body->bytes.size();
+  const std::string type = body->content_type;
+  res.set_content_provider(
+      n, type,
+      [body = std::move(body)](std::size_t offset, std::size_t length, httplib::DataSink& sink) {
+        return sink.write(body->bytes.data() + offset, length);
+      });
+}
+
 }  // namespace
 
 struct HttpServer::Impl {
@@ -94,6 +209,7 @@ struct HttpServer::Impl {
   Metrics& metrics;
   const Authorizer& auth;
   httplib::Server svr;
+  MeshBodyCache mesh_cache;
 
   Impl(api::MapService& s, const ServerConfig& c, Metrics& m, const Authorizer& a)
       : service(s), config(c), metrics(m), auth(a) {}
@@ -278,12 +394,19 @@ void HttpServer::Impl::registerRoutes() {
           r = ingestFromJson(pathArg(req, 1), pathArg(req, 2), *body);
         }
         if (!r) return r.status();
-        auto ack = service.ingest(*r);
+        auto ack = service.ingest(std::move(*r));
         if (!ack) return ack.status();
         metrics.addIngested(ack->measurements, 1);
         setJson(res, 200, Json{{"acked_seq", ack->acked_seq}, {"measurements", ack->measurements}});
         return Status::ok();
       });
+  route("POST", kRun + "/stop", "/v1/maps/{map}/runs/{run}/stop", Scope::kWrite,
+        [this](const Request& req, Response& res) {
+          auto info = service.stopRun({pathArg(req, 1), pathArg(req, 2)});
+          if (!info) return info.status();
+          setJson(res, 200, toJson(*info));
+          return Status::ok();
+        });
   route("GET", kRun + "/trajectory", "/v1/maps/{map}/runs/{run}/trajectory", Scope::kRead,
         [this](const Request& req, Response& res) {
           auto t = service.trajectory({pathArg(req, 1), pathArg(req, 2)});
@@ -330,25 +453,43 @@ void HttpServer::Impl::registerRoutes() {
             Status s = service.waitFused(r.map, *w, std::chrono::milliseconds(30'000));
             if (!s) return s;
           }
-          auto m = service.mesh(r);
-          if (!m) return m.status();
-          res.set_header("X-Adit-Mesh-Version", std::to_string(m->version));
-          res.set_header("X-Adit-Vertex-Count", std::to_string(m->vertex_count));
-          res.set_header("X-Adit-Triangle-Count", std::to_string(m->triangle_count));
-          if (m->delta && acceptsProtobuf(req)) {
-            // The compact binary delta: adit.v1.MeshResponse, block bytes as they are (no
-            // base64, no JSON), for clients that poll often.
-            adit::v1::MeshResponse msg;
-            toProto(*m, &msg);
-            res.status = 200;
-            res.set_content(msg.SerializeAsString(), kProtobuf);
-          } else if (m->delta) {
-            res.status = 200;
-            res.set_content(meshDeltaJsonText(*m), kJson);
-          } else {
-            res.status = 200;
-            res.set_content(std::move(m->bytes), m->mime_type.c_str());
+          const bool protobuf = r.since && acceptsProtobuf(req);
+          const auto encode = [&]() -> StatusOr<MeshBody> {
+            auto m = service.mesh(r);
+            if (!m) return m.status();
+            MeshBody body;
+            body.version = m->version;
+            body.vertex_count = m->vertex_count;
+            body.triangle_count = m->triangle_count;
+            if (m->delta && protobuf) {
+              // The compact binary delta: adit.v1.MeshResponse, block bytes as they are (no
+              // base64, no JSON), for clients that poll often.
+              adit::v1::MeshResponse msg;
+              toProto(*m, &msg);
+              body.bytes = msg.SerializeAsString();
+              body.content_type = kProtobuf;
+            } else if (m->delta) {
+              body.bytes = meshDeltaJsonText(*m);
+              body.content_type = kJson;
+            } else {
+              body.bytes = std::move(m->bytes);
+              body.content_type = m->mime_type;
+            }
+            return body;
+          };
+          if (r.bbox) {
+            // A box selects blocks per request: not worth caching.
+            auto body = encode();
+            if (!body) return body.status();
+            sendShared(res, std::make_shared<const MeshBody>(std::move(*body)));
+            return Status::ok();
           }
+          auto version = service.meshVersion({r.map});
+          if (!version) return version.status();
+          auto body = mesh_cache.get(
+              {r.map, *version, r.since, static_cast<int>(r.format), protobuf}, encode);
+          if (!body) return body.status();
+          sendShared(res, std::move(*body));
           return Status::ok();
         });
   route("GET", kMap + "/views", "/v1/maps/{map}/views", Scope::kRead,

@@ -280,13 +280,58 @@ StatusOr<api::CreateRunRequest> createRunFromJson(const std::string& map, const 
   if (!s) return s.status();
   r.name = *s;
   if (auto src = body.find("source"); src != body.end() && !src->is_null()) {
-    auto k = asString(*src, "source");
-    if (!k) return k.status();
-    auto kind = api::parseSourceKind(*k, "source");
-    if (!kind) return kind.status();
-    r.source = *kind;
+    if (src->is_object()) {
+      // {"kind": "simulator", "scene": "edgar", ...}: a server-side source with its settings.
+      static const char* kKeys[] = {
+          "kind",     "scene",      "motion",    "speed_m_per_s",    "frame_rate_hz",
+          "width_px", "height_px",  "seed",      "data_dir",         "dataset",
+          "sensors",  "max_frames", "real_time", "max_disparity_px", "max_depth_m"};
+      for (const auto& [key, value] : src->items()) {
+        if (std::find_if(std::begin(kKeys), std::end(kKeys),
+                         [&](const char* k) { return key == k; }) == std::end(kKeys))
+          return Status::invalidArgument("source." + key, "unknown source setting");
+      }
+      const auto kind_it = src->find("kind");
+      if (kind_it == src->end()) return Status::invalidArgument("source.kind", "is required");
+      auto k = asString(*kind_it, "source.kind");
+      if (!k) return k.status();
+      auto kind = api::parseSourceKind(*k, "source.kind");
+      if (!kind) return kind.status();
+      r.source = *kind;
+      api::SourceConfig& c = r.source_config;
+      const std::string p = "source.";
+      ADIT_RETURN_IF_ERROR(optional(*src, "scene", p, c.scene, asString));
+      ADIT_RETURN_IF_ERROR(optional(*src, "motion", p, c.motion, asString));
+      ADIT_RETURN_IF_ERROR(optional(*src, "speed_m_per_s", p, c.speed_m_per_s, asDouble));
+      ADIT_RETURN_IF_ERROR(optional(*src, "frame_rate_hz", p, c.frame_rate_hz, asDouble));
+      ADIT_RETURN_IF_ERROR(optional(*src, "width_px", p, c.width_px, asInt));
+      ADIT_RETURN_IF_ERROR(optional(*src, "height_px", p, c.height_px, asInt));
+      ADIT_RETURN_IF_ERROR(optional(*src, "seed", p, c.seed, asUint64));
+      ADIT_RETURN_IF_ERROR(optional(*src, "data_dir", p, c.data_dir, asString));
+      ADIT_RETURN_IF_ERROR(optional(*src, "dataset", p, c.dataset, asString));
+      ADIT_RETURN_IF_ERROR(optional(*src, "max_frames", p, c.max_frames, asInt64));
+      ADIT_RETURN_IF_ERROR(optional(*src, "real_time", p, c.real_time, asBool));
+      ADIT_RETURN_IF_ERROR(optional(*src, "max_disparity_px", p, c.max_disparity_px, asInt));
+      ADIT_RETURN_IF_ERROR(optional(*src, "max_depth_m", p, c.max_depth_m, asDouble));
+      if (auto sn = src->find("sensors"); sn != src->end() && !sn->is_null()) {
+        if (!sn->is_array()) return typeError("source.sensors", "an array of strings");
+        for (std::size_t i = 0; i < sn->size(); ++i) {
+          auto name = asString((*sn)[i], "source.sensors[" + std::to_string(i) + "]");
+          if (!name) return name.status();
+          c.sensors.push_back(*name);
+        }
+      }
+    } else {
+      auto k = asString(*src, "source");
+      if (!k) return k.status();
+      auto kind = api::parseSourceKind(*k, "source");
+      if (!kind) return kind.status();
+      r.source = *kind;
+    }
   }
   ADIT_RETURN_IF_ERROR(optional(body, "source_uri", "", r.source_uri, asString));
+  if (r.source == api::SourceKind::kReplay && r.source_config.dataset.empty())
+    r.source_config.dataset = r.source_uri;  // {"source": "replay", "source_uri": DIR}
   return r;
 }
 
@@ -356,6 +401,7 @@ Json toJson(const api::MapInfo& m) {
   j["runs"] = m.runs;
   j["acked_seq"] = m.acked_seq;
   j["fused_seq"] = m.fused_seq;
+  j["meshed_seq"] = m.meshed_seq;
   j["acked_measurements"] = m.acked_measurements;
   j["fused_measurements"] = m.fused_measurements;
   j["queue_depth"] = m.queue_depth;
@@ -372,18 +418,49 @@ Json toJson(const api::MapInfo& m) {
   return j;
 }
 
+Json toJson(const api::SourceProgress& p) {
+  return {{"state", api::sourceStateName(p.state)}, {"frames_total", p.frames_total},
+          {"frames_processed", p.frames_processed}, {"frames_tracked", p.frames_tracked},
+          {"frames_lost", p.frames_lost},           {"seconds", p.seconds},
+          {"frames_per_s", p.frames_per_s},         {"error", p.error}};
+}
+
 Json toJson(const api::RunInfo& r) {
-  return {{"map", r.map},
-          {"name", r.name},
-          {"source", api::sourceKindName(r.source)},
-          {"source_uri", r.source_uri},
-          {"created_ns", r.created_ns},
-          {"acked_batches", r.acked_batches},
-          {"acked_measurements", r.acked_measurements},
-          {"acked_seq", r.acked_seq},
-          {"fused_batches", r.fused_batches},
-          {"fused_measurements", r.fused_measurements},
-          {"fused_seq", r.fused_seq}};
+  Json j = {{"map", r.map},
+            {"name", r.name},
+            {"source", api::sourceKindName(r.source)},
+            {"source_uri", r.source_uri},
+            {"created_ns", r.created_ns},
+            {"acked_batches", r.acked_batches},
+            {"acked_measurements", r.acked_measurements},
+            {"acked_seq", r.acked_seq},
+            {"fused_batches", r.fused_batches},
+            {"fused_measurements", r.fused_measurements},
+            {"fused_seq", r.fused_seq}};
+  if (r.source != api::SourceKind::kPushed) {
+    const api::SourceConfig& c = r.source_config;
+    Json cfg = {{"kind", api::sourceKindName(r.source)},
+                {"max_frames", c.max_frames},
+                {"real_time", c.real_time},
+                {"max_disparity_px", c.max_disparity_px},
+                {"max_depth_m", c.max_depth_m}};
+    if (r.source == api::SourceKind::kSimulator) {
+      cfg["scene"] = c.scene;
+      cfg["motion"] = c.motion;
+      cfg["speed_m_per_s"] = c.speed_m_per_s;
+      cfg["frame_rate_hz"] = c.frame_rate_hz;
+      cfg["width_px"] = c.width_px;
+      cfg["height_px"] = c.height_px;
+      cfg["seed"] = c.seed;
+      cfg["data_dir"] = c.data_dir;
+    } else {
+      cfg["dataset"] = c.dataset;
+      cfg["sensors"] = c.sensors;
+    }
+    j["source_config"] = std::move(cfg);
+    j["progress"] = toJson(r.progress);
+  }
+  return j;
 }
 
 Json toJson(const api::TrajectoryResponse& t) {
@@ -395,11 +472,23 @@ Json toJson(const api::TrajectoryResponse& t) {
                      {"view_id", p.view_id},
                      {"T_W_S", matrixJson(p.T_W_S)},
                      {"covariance", p.covariance ? matrixJson(*p.covariance) : Json(nullptr)}});
+    if (p.tracking) {
+      poses.back()["tracking"] = {{"reference", p.tracking->reference},
+                                  {"reference_switched", p.tracking->reference_switched},
+                                  {"inlier_ratio", p.tracking->inlier_ratio},
+                                  {"position_error_m", opt(p.tracking->position_error_m)}};
+    }
   }
   return {{"map", t.map}, {"run", t.run}, {"poses", std::move(poses)}};
 }
 
 Json toJson(const api::DriftResponse& d) {
+  Json points = Json::array();
+  for (const auto& p : d.points)
+    points.push_back({{"stamp_ns", p.stamp_ns},
+                      {"distance_m", p.distance_m},
+                      {"sigma_position_m", p.sigma_position_m},
+                      {"error_m", opt(p.error_m)}});
   return {{"map", d.map},
           {"run", d.run},
           {"measurements", d.measurements},
@@ -411,8 +500,11 @@ Json toJson(const api::DriftResponse& d) {
           {"sigma_position_percent", opt(d.sigma_position_percent)},
           {"reference_switches", opt(d.reference_switches)},
           {"mean_inlier_ratio", opt(d.mean_inlier_ratio)},
+          {"last_inlier_ratio", opt(d.last_inlier_ratio)},
           {"measured_error_m", opt(d.measured_error_m)},
-          {"measured_error_percent", opt(d.measured_error_percent)}};
+          {"measured_error_percent", opt(d.measured_error_percent)},
+          {"points", points},
+          {"progress", toJson(d.progress)}};
 }
 
 Json toJson(const api::ViewsAtResponse& v) {

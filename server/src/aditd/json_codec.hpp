@@ -32,6 +32,7 @@ StatusOr<api::IngestRequest> ingestFromJson(const std::string& map, const std::s
 
 Json toJson(const api::MapConfig& config);
 Json toJson(const api::MapInfo& info);
+Json toJson(const api::SourceProgress& progress);
 Json toJson(const api::RunInfo& info);
 Json toJson(const api::TrajectoryResponse& trajectory);
 Json toJson(const api::DriftResponse& drift);

@@ -6,6 +6,7 @@
 //   aditd: http 127.0.0.1:PORT grpc 127.0.0.1:PORT
 // goes to stdout (tests and scripts read the ports from it). SIGTERM / SIGINT: stop accepting,
 // let in-flight requests finish, close the facade (which fuses what is queued) and exit 0.
+#include <malloc.h>
 #include <signal.h>
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
@@ -35,8 +36,16 @@ int main(int argc, char** argv) {
   using namespace adit;
   using namespace adit::server;
 
+  // aditd allocates and frees buffers of hundreds of KB to MB per request and per fused frame
+  // (request bodies, depth images, mesh encodings). glibc would return them to the kernel
+  // (mmap'ed chunks, heap trimming) and take them back as fresh pages, which cost about 10 us
+  // per 4 KiB page on first touch (DESIGN.md): keep freed memory in the heap for reuse. The
+  // process's footprint stays at its working set's high-water mark.
+  ::mallopt(M_MMAP_THRESHOLD, 32 << 20);  // glibc's maximum
+  ::mallopt(M_TRIM_THRESHOLD, 512 << 20);
+
   CLI::App app{"aditd: the adit volumetric map server (REST and gRPC)"};
-  std::string config_path, http_text, grpc_text, data_dir, log_level, web_dir;
+  std::string config_path, http_text, grpc_text, data_dir, log_level, web_dir, scenes_dir;
   std::size_t max_request_bytes = 0;
   app.add_option("--config", config_path, "JSON config file (docs/api.md lists the keys)");
   app.add_option("--http", http_text, "HTTP listen address HOST:PORT (port 0: any)");
@@ -44,6 +53,8 @@ int main(int argc, char** argv) {
   app.add_option("--data", data_dir, "data directory (maps, WAL, snapshots)");
   app.add_option("--web", web_dir, "directory served under /viewer/ (the web viewer bundle)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error, critical, off");
+  app.add_option("--scenes", scenes_dir,
+                 "simulator scenes directory (holds mines/) for simulator run sources");
   app.add_option("--max-request-bytes", max_request_bytes, "request body limit");
   CLI11_PARSE(app, argc, argv);
 
@@ -53,6 +64,9 @@ int main(int argc, char** argv) {
   ServerConfig config;
 #ifdef ADIT_WEB_DIR_DEFAULT
   config.web_dir = ADIT_WEB_DIR_DEFAULT;  // the bundle of this build tree
+#endif
+#ifdef ADIT_SCENES_DIR_DEFAULT
+  config.scenes_dir = ADIT_SCENES_DIR_DEFAULT;  // the shared data beside the source tree
 #endif
   if (!config_path.empty()) {
     if (Status s = loadConfigFile(config_path, config); !s) return fail(s);
@@ -72,6 +86,7 @@ int main(int argc, char** argv) {
   if (!data_dir.empty()) config.data_dir = data_dir;
   if (!log_level.empty()) config.log_level = log_level;
   if (!web_dir.empty()) config.web_dir = web_dir;
+  if (!scenes_dir.empty()) config.scenes_dir = scenes_dir;
   if (max_request_bytes > 0) config.max_request_bytes = max_request_bytes;
   const auto level = spdlog::level::from_str(config.log_level);
   if (level == spdlog::level::off && config.log_level != "off") {
@@ -89,6 +104,7 @@ int main(int argc, char** argv) {
   ::signal(SIGPIPE, SIG_IGN);
 
   config.service.storage_dir = config.data_dir;
+  config.service.scenes_dir = config.scenes_dir;
   auto opened = api::MapService::open(config.service);
   if (!opened) return fail(opened.status());
   std::unique_ptr<api::MapService> service = std::move(*opened);

@@ -182,6 +182,27 @@ StatusOr<api::CreateRunRequest> createRunFromProto(const v1::CreateRunRequest& m
     if (!k) return k.status();
     r.source = *k;
   }
+  if (msg.has_source_config()) {
+    const v1::SourceConfig& c = msg.source_config();
+    auto k = api::parseSourceKind(c.kind(), "source.kind");
+    if (!k) return k.status();
+    r.source = *k;
+    api::SourceConfig& o = r.source_config;
+    if (c.has_scene()) o.scene = c.scene();
+    if (c.has_motion()) o.motion = c.motion();
+    if (c.has_speed_m_per_s()) o.speed_m_per_s = c.speed_m_per_s();
+    if (c.has_frame_rate_hz()) o.frame_rate_hz = c.frame_rate_hz();
+    if (c.has_width_px()) o.width_px = c.width_px();
+    if (c.has_height_px()) o.height_px = c.height_px();
+    if (c.has_seed()) o.seed = c.seed();
+    if (c.has_data_dir()) o.data_dir = c.data_dir();
+    if (c.has_dataset()) o.dataset = c.dataset();
+    for (const auto& n : c.sensors()) o.sensors.push_back(n);
+    if (c.has_max_frames()) o.max_frames = c.max_frames();
+    if (c.has_real_time()) o.real_time = c.real_time();
+    if (c.has_max_disparity_px()) o.max_disparity_px = c.max_disparity_px();
+    if (c.has_max_depth_m()) o.max_depth_m = c.max_depth_m();
+  }
   return r;
 }
 
@@ -292,6 +313,38 @@ void toProto(const api::RunInfo& in, v1::RunInfo* out) {
   out->set_fused_batches(in.fused_batches);
   out->set_fused_measurements(in.fused_measurements);
   out->set_fused_seq(in.fused_seq);
+  out->set_source_uri(in.source_uri);
+  if (in.source != api::SourceKind::kPushed) {
+    const api::SourceConfig& c = in.source_config;
+    auto* o = out->mutable_source_config();
+    o->set_kind(api::sourceKindName(in.source));
+    o->set_scene(c.scene);
+    o->set_motion(c.motion);
+    o->set_speed_m_per_s(c.speed_m_per_s);
+    o->set_frame_rate_hz(c.frame_rate_hz);
+    o->set_width_px(c.width_px);
+    o->set_height_px(c.height_px);
+    o->set_seed(c.seed);
+    o->set_data_dir(c.data_dir);
+    o->set_dataset(c.dataset);
+    for (const auto& n : c.sensors) o->add_sensors(n);
+    o->set_max_frames(c.max_frames);
+    o->set_real_time(c.real_time);
+    o->set_max_disparity_px(c.max_disparity_px);
+    o->set_max_depth_m(c.max_depth_m);
+    toProto(in.progress, out->mutable_progress());
+  }
+}
+
+void toProto(const api::SourceProgress& in, v1::SourceProgress* out) {
+  out->set_state(api::sourceStateName(in.state));
+  out->set_frames_total(in.frames_total);
+  out->set_frames_processed(in.frames_processed);
+  out->set_frames_tracked(in.frames_tracked);
+  out->set_frames_lost(in.frames_lost);
+  out->set_seconds(in.seconds);
+  out->set_frames_per_s(in.frames_per_s);
+  out->set_error(in.error);
 }
 
 void toProto(const api::BlockIndex& in, v1::BlockIndex* out) {
@@ -332,6 +385,13 @@ void toProto(const api::TrajectoryResponse& in, v1::Trajectory* out) {
     o->set_view_id(p.view_id);
     matrixToProto(p.T_W_S, o->mutable_t_w_s());
     if (p.covariance) matrixToProto(*p.covariance, o->mutable_covariance());
+    if (p.tracking) {
+      auto* t = o->mutable_tracking();
+      t->set_reference(p.tracking->reference);
+      t->set_reference_switched(p.tracking->reference_switched);
+      t->set_inlier_ratio(p.tracking->inlier_ratio);
+      if (p.tracking->position_error_m) t->set_position_error_m(*p.tracking->position_error_m);
+    }
   }
 }
 
@@ -349,6 +409,15 @@ void toProto(const api::DriftResponse& in, v1::DriftReport* out) {
   if (in.mean_inlier_ratio) out->set_mean_inlier_ratio(*in.mean_inlier_ratio);
   if (in.measured_error_m) out->set_measured_error_m(*in.measured_error_m);
   if (in.measured_error_percent) out->set_measured_error_percent(*in.measured_error_percent);
+  if (in.last_inlier_ratio) out->set_last_inlier_ratio(*in.last_inlier_ratio);
+  for (const auto& p : in.points) {
+    auto* o = out->add_points();
+    o->set_stamp_ns(p.stamp_ns);
+    o->set_distance_m(p.distance_m);
+    o->set_sigma_position_m(p.sigma_position_m);
+    if (p.error_m) o->set_error_m(*p.error_m);
+  }
+  toProto(in.progress, out->mutable_progress());
 }
 
 void toProto(const api::ViewsAtResponse& in, v1::ViewsResponse* out) {

@@ -25,6 +25,7 @@ adit::v1::MeshFormat meshFormatToProto(mapping::MeshFormat format);
 
 void toProto(const api::MapInfo& in, adit::v1::MapInfo* out);
 void toProto(const api::RunInfo& in, adit::v1::RunInfo* out);
+void toProto(const api::SourceProgress& in, adit::v1::SourceProgress* out);
 void toProto(const api::MeshResponse& in, adit::v1::MeshResponse* out);
 void toProto(const api::TrajectoryResponse& in, adit::v1::Trajectory* out);
 void toProto(const api::DriftResponse& in, adit::v1::DriftReport* out);

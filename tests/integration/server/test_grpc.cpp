@@ -152,6 +152,59 @@ TEST_F(AditdGrpcTest, IngestStreamAcksEachBatchAndStopsAtABadOne) {
   EXPECT_EQ(stub_->GetMap(&nctx, nreq, &ninfo).error_code(), grpc::StatusCode::NOT_FOUND);
 }
 
+// Server-side sources over gRPC: a bad setting is INVALID_ARGUMENT naming it; a simulator run
+// starts, reports its settings and progress, and StopRun ends it.
+TEST_F(AditdGrpcTest, CreateRunWithASourceAndStopIt) {
+  startServer({"--scenes", ADIT_SHARED_DATA_DIR});
+  {
+    grpc::ClientContext ctx;
+    v1::CreateMapRequest req;
+    req.set_name("m1");
+    req.mutable_config()->set_voxel_size_m(0.0625);
+    req.mutable_config()->set_truncation_m(0.25);
+    v1::MapInfo info;
+    ASSERT_TRUE(stub_->CreateMap(&ctx, req, &info).ok());
+  }
+  v1::CreateRunRequest req;
+  req.set_map("m1");
+  req.set_name("sim");
+  auto* src = req.mutable_source_config();
+  src->set_kind("simulator");
+  src->set_scene("tunnel");
+  src->set_speed_m_per_s(-0.5);
+  {
+    grpc::ClientContext ctx;
+    v1::RunInfo info;
+    const grpc::Status st = stub_->CreateRun(&ctx, req, &info);
+    EXPECT_EQ(st.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+    EXPECT_NE(st.error_message().find("source.speed_m_per_s"), std::string::npos)
+        << st.error_message();
+  }
+  src->set_speed_m_per_s(0.4);
+  src->set_width_px(320);
+  src->set_height_px(256);
+  src->set_max_frames(1000);
+  {
+    grpc::ClientContext ctx;
+    v1::RunInfo info;
+    const grpc::Status st = stub_->CreateRun(&ctx, req, &info);
+    ASSERT_TRUE(st.ok()) << st.error_message();
+    EXPECT_EQ(info.source(), "simulator");
+    EXPECT_EQ(info.source_config().scene(), "tunnel");
+    EXPECT_EQ(info.source_config().width_px(), 320);
+    EXPECT_DOUBLE_EQ(info.source_config().frame_rate_hz(), 7.0);  // unset -> the default
+    EXPECT_EQ(info.progress().frames_total(), 1000u);
+  }
+  grpc::ClientContext ctx;
+  v1::GetRunRequest stop;
+  stop.set_map("m1");
+  stop.set_run("sim");
+  v1::RunInfo stopped;
+  ASSERT_TRUE(stub_->StopRun(&ctx, stop, &stopped).ok());
+  EXPECT_EQ(stopped.progress().state(), "stopped");
+  EXPECT_LT(stopped.progress().frames_processed(), 1000u);
+}
+
 TEST_F(AditdGrpcTest, TokensInMetadata) {
   const auto cfg = tmp_.path() / "auth.json";
   std::ofstream(cfg) << R"({"tokens": [{"token": "r", "scopes": ["read"]},

@@ -157,6 +157,105 @@ TEST(ApiMapService, UnknownMapsRunsAndTakenNames) {
   EXPECT_EQ(svc->waitFused("m", 99, 1ms).code(), StatusCode::kOutOfRange);
 }
 
+// A tracked frame as a server-side source ingests it: two rigs' measurements sharing the
+// keyframe's view id, the keyframe with its payload, and the tracked body pose. The trajectory
+// holds the body pose with its tracking figures, drift adds them up, and both come back the
+// same after a restart, from the WAL and from a snapshot.
+TEST(ApiMapService, TrackedPosesAndSharedKeyframesSurviveRestarts) {
+  TempDir dir;
+  const ServiceConfig cfg = test::testConfig(dir);
+  const auto frame = [](int k) {
+    IngestRequest req = test::sphereBatch("t", "vo", 2 * k, 2);
+    const ViewId view = static_cast<ViewId>(100 + k);
+    for (auto& m : req.measurements) m.view_id = view;
+    TrackedPose p;
+    p.stamp_ns = 1'000'000'000LL * (k + 1);
+    p.T_W_B.block<3, 1>(0, 3) = Eigen::Vector3d(0.5 * k, 0, 0);
+    p.covariance = Matrix6d::Identity() * 1e-4 * (k + 1);
+    p.view_id = view;
+    p.reference = k == 0 ? 0 : 100;
+    p.reference_switched = k == 2;
+    p.inlier_ratio = 0.5 + 0.1 * k;
+    p.position_error_m = 0.01 * k;
+    req.pose = p;
+    mapping::Keyframe kf;
+    kf.id = view;
+    kf.T_W_S.translation() = Eigen::Vector3d(0.5 * k, 0, 0);
+    kf.stamp_ns = p.stamp_ns;
+    kf.payload = std::make_shared<const std::vector<std::uint8_t>>(
+        std::vector<std::uint8_t>{1, 2, static_cast<std::uint8_t>(k)});
+    req.keyframe = kf;
+    return req;
+  };
+  DriftResponse before;
+  TrajectoryResponse traj_before;
+  {
+    auto svc = test::openService(cfg);
+    createMapAndRun(*svc, "t", "vo");
+    std::uint64_t seq = 0;
+    for (int k = 0; k < 2; ++k) seq = ingestOk(*svc, frame(k));
+    ASSERT_TRUE(svc->waitFused("t", seq, 60s).isOk());
+    ASSERT_TRUE(svc->takeSnapshot({"t"}).isOk());  // frames 0-1 in the snapshot, 2 in the WAL
+    seq = ingestOk(*svc, frame(2));
+    ASSERT_TRUE(svc->waitFused("t", seq, 60s).isOk());
+    // A view id shared without the keyframe that owns it is a duplicate.
+    IngestRequest dup = frame(3);
+    dup.keyframe.reset();
+    EXPECT_EQ(svc->ingest(dup).status().field(), "measurements[1].view_id");
+    // The keyframe's id is taken once per map.
+    EXPECT_EQ(svc->ingest(frame(1)).status().code(), StatusCode::kAlreadyExists);
+    auto t = svc->trajectory({"t", "vo"});
+    ASSERT_TRUE(t.isOk());
+    traj_before = *t;
+    auto d = svc->drift({"t", "vo"});
+    ASSERT_TRUE(d.isOk());
+    before = *d;
+  }
+  ASSERT_EQ(traj_before.poses.size(), 3u);  // one per batch, not per measurement
+  for (int k = 0; k < 3; ++k) {
+    const TrajectoryPose& p = traj_before.poses[static_cast<std::size_t>(k)];
+    EXPECT_EQ(p.view_id, static_cast<ViewId>(100 + k));
+    EXPECT_DOUBLE_EQ(p.T_W_S(0, 3), 0.5 * k);
+    ASSERT_TRUE(p.tracking.has_value());
+    EXPECT_DOUBLE_EQ(p.tracking->inlier_ratio, 0.5 + 0.1 * k);
+  }
+  EXPECT_DOUBLE_EQ(before.distance_travelled_m, 1.0);
+  EXPECT_EQ(before.reference_switches, 1u);
+  EXPECT_NEAR(*before.mean_inlier_ratio, 0.6, 1e-12);
+  EXPECT_NEAR(*before.last_inlier_ratio, 0.7, 1e-12);
+  EXPECT_NEAR(*before.measured_error_m, 0.02, 1e-12);
+  EXPECT_NEAR(*before.measured_error_percent, 2.0, 1e-9);
+  EXPECT_NEAR(*before.sigma_position_m, std::sqrt(3 * 3e-4), 1e-12);
+  ASSERT_EQ(before.points.size(), 3u);
+  EXPECT_DOUBLE_EQ(before.points[2].distance_m, 1.0);
+
+  auto svc = test::openService(cfg);
+  auto t = svc->trajectory({"t", "vo"});
+  ASSERT_TRUE(t.isOk());
+  ASSERT_EQ(t->poses.size(), 3u);
+  for (std::size_t k = 0; k < 3; ++k) {
+    EXPECT_EQ(t->poses[k].T_W_S, traj_before.poses[k].T_W_S);
+    ASSERT_TRUE(t->poses[k].tracking.has_value()) << k;
+    EXPECT_EQ(t->poses[k].tracking->reference_switched,
+              traj_before.poses[k].tracking->reference_switched);
+    EXPECT_EQ(t->poses[k].tracking->position_error_m,
+              traj_before.poses[k].tracking->position_error_m);
+  }
+  auto d = svc->drift({"t", "vo"});
+  ASSERT_TRUE(d.isOk());
+  EXPECT_EQ(d->reference_switches, before.reference_switches);
+  EXPECT_EQ(d->mean_inlier_ratio, before.mean_inlier_ratio);
+  EXPECT_EQ(d->measured_error_m, before.measured_error_m);
+  // The keyframes (with the run) are back, from the snapshot and from the WAL.
+  ViewsAtRequest v;
+  v.map = "t";
+  v.p_W = Eigen::Vector3d(test::kSphereRadius, 0, 0);
+  auto views = svc->viewsAt(v);
+  ASSERT_TRUE(views.isOk());
+  ASSERT_FALSE(views->views.empty());
+  for (const auto& w : views->views) EXPECT_EQ(w.run, "vo");
+}
+
 TEST(ApiMapService, SinceVersionDeltas) {
   TempDir dir;
   auto svc = test::openService(test::testConfig(dir));
@@ -230,7 +329,7 @@ TEST(ApiMapService, DeltasReportRemovedBlocks) {
   m.config.space_carving = true;
   m.config.max_weight = 5;
   ASSERT_TRUE(svc->createMap(m).isOk());
-  ASSERT_TRUE(svc->createRun({"carve", "r", SourceKind::kPushed, "", std::nullopt}).isOk());
+  ASSERT_TRUE(svc->createRun({"carve", "r", SourceKind::kPushed, "", std::nullopt, {}}).isOk());
   // A wall at x = 1 seen from the origin...
   // (The same rays for both walls, so the far wall's rays cross every voxel of the near one.)
   auto wall = [](double x) {
@@ -242,7 +341,7 @@ TEST(ApiMapService, DeltasReportRemovedBlocks) {
                                        step * static_cast<float>(j));
     return w;
   };
-  IngestRequest near_wall{"carve", "r", {wall(1.0)}};
+  IngestRequest near_wall{"carve", "r", {wall(1.0)}, {}, {}};
   ASSERT_TRUE(svc->waitFused("carve", ingestOk(*svc, near_wall), 60s).isOk());
   MeshRequest req{"carve", MeshFormat::kPly, std::nullopt, 0};
   auto before = svc->mesh(req);
@@ -250,7 +349,8 @@ TEST(ApiMapService, DeltasReportRemovedBlocks) {
   ASSERT_FALSE(before->changed.empty());
   // ...then, many times, a wall at x = 2: the rays carve the first wall away.
   std::uint64_t seq = 0;
-  for (int k = 0; k < 12; ++k) seq = ingestOk(*svc, IngestRequest{"carve", "r", {wall(2.0)}});
+  for (int k = 0; k < 12; ++k)
+    seq = ingestOk(*svc, IngestRequest{"carve", "r", {wall(2.0)}, {}, {}});
   ASSERT_TRUE(svc->waitFused("carve", seq, 60s).isOk());
   req.since = before->version;
   auto after = svc->mesh(req);
@@ -537,7 +637,7 @@ TEST(ApiMapService, DepthImagesFloatAndRaw) {
   raw.depth.depth_m.clear();
   raw.depth.depth_raw.assign(static_cast<std::size_t>(w * h), 1000);
   raw.T_W_S.block<3, 1>(0, 3) = Eigen::Vector3d(0.02, 0, 0);
-  const auto seq = ingestOk(*svc, IngestRequest{"depth", "r", {f, raw}});
+  const auto seq = ingestOk(*svc, IngestRequest{"depth", "r", {f, raw}, {}, {}});
   ASSERT_TRUE(svc->waitFused("depth", seq, 60s).isOk());
   const auto mesh = fullMesh(*svc, "depth", dir);
   ASSERT_GT(mesh.triangleCount(), 100u);
@@ -549,7 +649,7 @@ TEST(ApiMapService, TrajectoryAndDrift) {
   auto svc = test::openService(test::testConfig(dir));
   ASSERT_TRUE(svc);
   createMapAndRun(*svc, "traj", "r");
-  IngestRequest req{"traj", "r", {}};
+  IngestRequest req{"traj", "r", {}, {}, {}};
   for (int i = 0; i < 5; ++i) {
     Measurement m = test::sphereMeasurement(0, 200);
     m.T_W_S.block<3, 1>(0, 3) = Eigen::Vector3d(1.5 + 0.5 * i, 0, 0);  // 0.5 m steps
@@ -582,7 +682,7 @@ TEST(ApiMapService, TrajectoryAndDrift) {
   EXPECT_FALSE(d->reference_switches.has_value());
   EXPECT_FALSE(d->measured_error_m.has_value());
   // No covariances: no sigma.
-  ASSERT_TRUE(svc->createRun({"traj", "plain", SourceKind::kPushed, "", std::nullopt}).isOk());
+  ASSERT_TRUE(svc->createRun({"traj", "plain", SourceKind::kPushed, "", std::nullopt, {}}).isOk());
   ingestOk(*svc, test::sphereBatch("traj", "plain", 0, 2));
   d = svc->drift({"traj", "plain"});
   ASSERT_TRUE(d.isOk());
@@ -705,7 +805,7 @@ TEST(ApiMapService, PerRunMeshesCompareAndSurviveRestarts) {
     m.config.per_run_meshes = true;
     ASSERT_TRUE(svc->createMap(m).isOk());
     for (const char* run : {"east", "all"})
-      ASSERT_TRUE(svc->createRun({"pr", run, SourceKind::kPushed, "", std::nullopt}).isOk());
+      ASSERT_TRUE(svc->createRun({"pr", run, SourceKind::kPushed, "", std::nullopt, {}}).isOk());
     EXPECT_EQ(svc->compare(half).status().code(), StatusCode::kFailedPrecondition);
     ingestOk(*svc, test::sphereBatch("pr", "east", 0, 1));
     ASSERT_TRUE(svc->takeSnapshot({"pr"}).isOk());  // east's volume goes into the snapshot
@@ -807,7 +907,7 @@ TEST(ApiMapService, ConcurrentWritersGetUniqueConsecutiveSeqs) {
   ASSERT_TRUE(svc);
   createMapAndRun(*svc, "w", "r0");
   for (const char* run : {"r1", "r2", "r3"})
-    ASSERT_TRUE(svc->createRun({"w", run, SourceKind::kPushed, "", std::nullopt}).isOk());
+    ASSERT_TRUE(svc->createRun({"w", run, SourceKind::kPushed, "", std::nullopt, {}}).isOk());
   constexpr int kThreads = 4, kBatches = 5;
   std::vector<std::vector<std::uint64_t>> seqs(kThreads);
   std::vector<std::thread> threads;
@@ -817,7 +917,7 @@ TEST(ApiMapService, ConcurrentWritersGetUniqueConsecutiveSeqs) {
         Measurement m = test::sphereMeasurement(t, 2000);
         m.stamp_ns = b;
         for (;;) {  // retry on backpressure
-          auto r = svc->ingest(IngestRequest{"w", runName(t), {m}});
+          auto r = svc->ingest(IngestRequest{"w", runName(t), {m}, {}, {}});
           if (r.isOk()) {
             seqs[t].push_back(r->acked_seq);
             break;

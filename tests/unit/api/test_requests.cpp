@@ -204,12 +204,32 @@ TEST(ApiRequests, MapAndRunValidation) {
   CreateRunRequest bad_run = run;
   bad_run.name = "r#1";
   expectField(bad_run.validate(), "name");
-  for (SourceKind k : {SourceKind::kReplay, SourceKind::kSimulator, SourceKind::kAravis}) {
-    bad_run = run;
-    bad_run.source = k;
+  // Server-side sources: their settings name themselves "source.<field>".
+  bad_run = run;
+  bad_run.source = SourceKind::kSimulator;
+  EXPECT_TRUE(bad_run.validate().isOk()) << bad_run.validate().toString();
+  bad_run.source_config.speed_m_per_s = -1;
+  expectField(bad_run.validate(), "source.speed_m_per_s");
+  bad_run.source_config = {};
+  bad_run.source_config.frame_rate_hz = std::nan("");
+  expectField(bad_run.validate(), "source.frame_rate_hz");
+  bad_run.source_config = {};
+  bad_run.source_config.motion = "loop";
+  expectField(bad_run.validate(), "source.motion");
+  bad_run.source_config = {};
+  bad_run.source_config.max_frames = 0;
+  expectField(bad_run.validate(), "source.max_frames");
+  bad_run = run;
+  bad_run.source = SourceKind::kReplay;
+  expectField(bad_run.validate(), "source.dataset");
+  bad_run.source_config.dataset = "/data/survey-1";
+  EXPECT_TRUE(bad_run.validate().isOk());
+  bad_run = run;
+  bad_run.source = SourceKind::kAravis;
+  {
     const Status s = bad_run.validate();
     EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition);
-    EXPECT_EQ(s.field(), "source");
+    EXPECT_EQ(s.field(), "source.kind");
     EXPECT_NE(s.message().find("not available yet"), std::string::npos);
   }
   bad_run = run;

@@ -25,10 +25,13 @@
 //     fsync, fusion lags behind; waitFused() waits for it.
 //   * Backpressure: when a map has ServiceConfig::max_queue_batches batches acked but not fused,
 //     ingest() returns kResourceExhausted at once (nothing is written; retry later).
-//   * Mesh queries never wait for ingest: after every batch the writer publishes an immutable
-//     mesh snapshot (blocks + version) by a shared_ptr swap (under a mutex held only for the
-//     pointer copy); mesh() reads the published snapshot, so every response is one consistent
-//     version.
+//   * Mesh queries never wait for ingest: the writer publishes an immutable mesh snapshot
+//     (blocks + version) by a shared_ptr swap (under a mutex held only for the pointer copy);
+//     mesh() reads the published snapshot, so every response is one consistent version.
+//     Meshing is coalesced: one re-mesh and publication covers every batch fused since the
+//     previous one, at most every ServiceConfig::mesh_interval_ms (sooner when the executor is
+//     idle and someone waits in waitFused()). MapInfo::fused_seq counts batches in the volume,
+//     MapInfo::meshed_seq those in the published mesh; waitFused() waits for the latter.
 //   * Queries that read the volume itself (viewsAt, the voxel counts in getMap / metrics) take
 //     the map's reader lock, which the writer holds only while integrating one batch.
 //   * Trajectories, drift and run counters are updated at ack time (before fusion).
@@ -52,6 +55,9 @@ std::string defaultStorageDir();
 
 struct ServiceConfig {
   std::string storage_dir;  // empty: defaultStorageDir(); created if missing
+  // Where simulator sources find their scenes (the shared data directory with mines/...) when
+  // a run's source.data_dir is empty.
+  std::string scenes_dir;
   Limits limits;
   // Batches acked but not yet fused per map; beyond it ingest() is kResourceExhausted.
   std::size_t max_queue_batches = 256;
@@ -63,6 +69,10 @@ struct ServiceConfig {
   std::size_t keep_snapshots = 2;
   // WAL segments are rotated (a new file) when they exceed this size, and at every snapshot.
   std::uint64_t wal_segment_bytes = 64ull << 20;
+  // Meshing is coalesced: the executor re-meshes the blocks changed by all batches fused since
+  // the last publication and publishes one new mesh version at most this often (sooner when
+  // it is idle and a waitFused() caller waits). 0: after every batch.
+  std::uint32_t mesh_interval_ms = 1000;
   // fdatasync the WAL before acknowledging. Only benchmarks of the fusion path turn it off; with
   // false a crash may lose acknowledged batches.
   bool sync_wal = true;
@@ -113,9 +123,17 @@ class MapService {
   Status deleteMap(const MapRequest& request);
 
   // --- runs -------------------------------------------------------------------------------
-  // kNotFound for an unknown map; kAlreadyExists when the run exists; kFailedPrecondition for a
-  // source other than kPushed ("not available yet").
+  // kNotFound for an unknown map; kAlreadyExists when the run exists. A server-side source
+  // (kReplay, kSimulator) is checked (kInvalidArgument naming "source.<field>": a dataset that
+  // does not open, an unknown scene) and started on its own thread: it tracks its frames
+  // against this map and ingests them like a client (survey_source.hpp); GET run reports its
+  // progress, drift the tracker's figures. It stops at its end, with deleteMap, stopRun or the
+  // service's destruction (SIGTERM); a source interrupted by a restart is not resumed (its run
+  // reports state "stopped"). kAravis is kFailedPrecondition ("not available yet").
   StatusOr<RunInfo> createRun(const CreateRunRequest& request);
+  // Stops a run's server-side source (at once when it has none or it ended) and returns the
+  // run.
+  StatusOr<RunInfo> stopRun(const RunRequest& request);
   StatusOr<RunInfo> getRun(const RunRequest& request) const;
   StatusOr<std::vector<RunInfo>> listRuns(const MapRequest& request) const;  // sorted by name
 
@@ -127,7 +145,8 @@ class MapService {
   StatusOr<IngestResponse> ingest(const IngestRequest& request);
   // The same, taking the measurements over instead of copying them (large depth images).
   StatusOr<IngestResponse> ingest(IngestRequest&& request);
-  // OK once the map has fused every batch <= seq (at once when it has); kUnavailable with
+  // OK once the map has fused every batch <= seq and published the mesh with it (so a mesh()
+  // call after it sees the batch; at once when it has); kUnavailable with
   // "timed out" after the timeout; kOutOfRange when seq > the map's acked_seq; kNotFound.
   Status waitFused(const WaitFusedRequest& request) const;
   Status waitFused(const std::string& map, std::uint64_t seq,
@@ -136,6 +155,9 @@ class MapService {
   // --- queries ----------------------------------------------------------------------------
   // From the published mesh (never waits for ingest); see MeshRequest / MeshResponse.
   StatusOr<MeshResponse> mesh(const MeshRequest& request) const;
+  // The published mesh version (MeshResponse::version) alone: cheap, for transports that
+  // cache encoded responses per version. kNotFound for an unknown map.
+  StatusOr<std::uint64_t> meshVersion(const MapRequest& request) const;
   StatusOr<TrajectoryResponse> trajectory(const RunRequest& request) const;
   StatusOr<DriftResponse> drift(const RunRequest& request) const;
   StatusOr<ViewsAtResponse> viewsAt(const ViewsAtRequest& request) const;

@@ -118,6 +118,9 @@ struct MapInfo {
   // Sequence numbers are per map (see IngestResponse).
   std::uint64_t acked_seq = 0;  // last batch durably in the WAL
   std::uint64_t fused_seq = 0;  // last batch fused into the volume (<= acked_seq)
+  // Last batch whose effect is in the published mesh (<= fused_seq; meshing is coalesced,
+  // ServiceConfig::mesh_interval_ms).
+  std::uint64_t meshed_seq = 0;
   std::uint64_t acked_measurements = 0;
   std::uint64_t fused_measurements = 0;
   std::size_t queue_depth = 0;       // batches acked but not yet fused
@@ -138,25 +141,70 @@ struct MapInfo {
 // ---------------------------------------------------------------------------------------------
 // Runs.
 
-// Where a run's measurements come from. Only kPushed (clients call ingest) works now; the
-// server-side sources are rejected with kFailedPrecondition "not available yet".
+// Where a run's measurements come from: kPushed (clients call ingest), or a server-side source
+// that the service runs on its own thread for the run's lifetime (survey_source.hpp): kReplay
+// (a recorded survey dataset, docs/dataset.md) or kSimulator (the Embree simulator rendering
+// the survey vehicle's stereo rigs in-process), both tracked by tracking::VisualOdometry
+// against the map itself. kAravis (live cameras) is kFailedPrecondition for now.
 enum class SourceKind { kPushed, kReplay, kSimulator, kAravis };
 const char* sourceKindName(SourceKind kind);  // "pushed", "replay", "simulator", "aravis"
 // Parses the names above; kInvalidArgument naming `field` otherwise.
 StatusOr<SourceKind> parseSourceKind(std::string_view name, const std::string& field = "source");
 
+// Settings of a server-side source (CreateRunRequest::source_config). Fields name themselves
+// "source.<field>" in errors.
+struct SourceConfig {
+  // kSimulator: a scene of tracking::sim::makeNamedScene ("edgar", "edgar-section", "tunnel",
+  // ...) or a mesh path, the vehicle driving its route out (and back) at speed_m_per_s,
+  // rendering frame_rate_hz frame sets of width_px x height_px per rig. Scenes are read from
+  // data_dir (empty: the service's ServiceConfig::data_dir).
+  std::string scene = "edgar";
+  std::string motion = "out-and-back";  // or "out"
+  double speed_m_per_s = 0.4;           // (0, 5]
+  double frame_rate_hz = 7.0;           // (0, 100]
+  int width_px = 640, height_px = 512;  // [64, 4096]
+  std::uint64_t seed = 1;               // noise and calibration error draws
+  std::string data_dir;
+  // kReplay: a dataset directory (tracking::DatasetReader) and the stereo_depth sensors of
+  // its body (empty: all of them).
+  std::string dataset;
+  std::vector<std::string> sensors;
+  // Both: stop after this many frame sets (-1: all); the pacing of frames in real time
+  // (false: as fast as tracking allows).
+  std::int64_t max_frames = -1;
+  bool real_time = false;
+  // Tracking (tracking::VisualOdometryConfig): the stereo matcher's largest disparity (0: 127,
+  // the simulated vehicle rigs' setting) and the depth beyond which measurements are dropped.
+  int max_disparity_px = 0;   // 0 or [16, 1024]
+  double max_depth_m = 10.0;  // (0, 100]
+};
+
 struct CreateRunRequest {
   std::string map;
   std::string name;
   SourceKind source = SourceKind::kPushed;
-  // Server-side sources only (later): dataset path, simulator scene, camera id.
+  // Informational (stored and reported): where the data comes from, e.g. the dataset path.
   std::string source_uri;
   // Optional rig calibration, stored with the run (fields "rig.<field>" as StereoRig names them).
   std::optional<tracking::StereoRig> rig;
-  // Fields "map", "name", "rig.*"; a source other than kPushed is kFailedPrecondition
-  // naming "source".
+  SourceConfig source_config;  // server-side sources
+  // Fields "map", "name", "rig.*", "source.<field>" (e.g. "source.speed_m_per_s",
+  // "source.dataset" when empty for kReplay); kAravis is kFailedPrecondition ("not available yet")
+  // naming "source.kind".
   Status validate() const;
 };
+
+// What a server-side source is doing (RunInfo::source_state).
+struct SourceProgress {
+  enum class State { kNone, kStarting, kRunning, kFinished, kStopped, kFailed };
+  State state = State::kNone;      // kNone: a pushed run
+  std::uint64_t frames_total = 0;  // frame sets the source will produce (0: unknown)
+  std::uint64_t frames_processed = 0, frames_tracked = 0, frames_lost = 0;
+  double seconds = 0;       // since the source started
+  double frames_per_s = 0;  // processed / seconds
+  std::string error;        // kFailed: why (a Status string)
+};
+const char* sourceStateName(SourceProgress::State state);
 
 // Selects one run (get, trajectory, drift).
 struct RunRequest {
@@ -179,6 +227,8 @@ struct RunInfo {
   std::uint64_t fused_batches = 0;
   std::uint64_t fused_measurements = 0;
   std::uint64_t fused_seq = 0;  // highest seq of this run's fused batches (0: none)
+  SourceConfig source_config;
+  SourceProgress progress;  // server-side sources
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -223,10 +273,30 @@ struct Measurement {
   DepthData depth;            // kind == kDepth
 };
 
+// The tracked pose of the body that took a batch's measurements (a server-side source's
+// tracker, or a client that tracks): with it, the run's trajectory holds this one pose for the
+// batch instead of the measurements' sensor poses, and drift adds the tracking figures.
+struct TrackedPose {
+  std::int64_t stamp_ns = 0;                            // >= 0
+  Eigen::Matrix4d T_W_B = Eigen::Matrix4d::Identity();  // rigid, finite
+  std::optional<Matrix6d> covariance;                   // accumulated (002 Eq. 7)
+  ViewId view_id = mapping::kNoView;                    // the frame's view
+  ViewId reference = mapping::kNoView;                  // the view it was registered to
+  bool reference_switched = false;
+  double inlier_ratio = 0;  // RANSAC inliers / matches, in [0, 1]
+  // Against a ground truth (scoring only; a simulator knows it): |t_est - t_true| (m).
+  std::optional<double> position_error_m;
+};
+
 struct IngestRequest {
   std::string map;
   std::string run;
   std::vector<Measurement> measurements;  // non-empty
+  std::optional<TrackedPose> pose;        // fields "pose.T_W_B", "pose.covariance", ...
+  // A keyframe with its payload (features for later matching), stored under keyframe->id.
+  // Measurements with view_id == keyframe->id share it (the rigs of one frame); then no
+  // keyframe is made from them. Fields "keyframe.id", "keyframe.T_W_S", ...
+  std::optional<mapping::Keyframe> keyframe;
   // Fields: "map", "run", "measurements" (empty; too many / too many bytes ->
   // kResourceExhausted), "measurements[i].T_W_S", ".covariance", ".stamp_ns", ".view_id"
   // (duplicate within the batch -> kInvalidArgument), ".points.points_S", ".points.origin_S",
@@ -301,13 +371,22 @@ struct MeshResponse {
   std::size_t triangle_count = 0;
 };
 
+// What a tracker reported with a pose (IngestRequest::pose).
+struct PoseTracking {
+  ViewId reference = mapping::kNoView;
+  bool reference_switched = false;
+  double inlier_ratio = 0;
+  std::optional<double> position_error_m;
+};
+
 struct TrajectoryPose {
   std::uint64_t seq = 0;    // batch that carried the measurement
-  std::uint32_t index = 0;  // index of the measurement in its batch
+  std::uint32_t index = 0;  // index of the measurement in its batch (0 for a tracked pose)
   std::int64_t stamp_ns = 0;
-  Eigen::Matrix4d T_W_S = Eigen::Matrix4d::Identity();
+  Eigen::Matrix4d T_W_S = Eigen::Matrix4d::Identity();  // sensor pose, or the body's T_W_B
   std::optional<Matrix6d> covariance;
   ViewId view_id = mapping::kNoView;
+  std::optional<PoseTracking> tracking;  // batches with an IngestRequest::pose
 };
 
 // The poses of a run's acknowledged measurements in acknowledgement order (seq, index).
@@ -334,12 +413,25 @@ struct DriftResponse {
   std::optional<double> max_sigma_position_m;  // over the run
   // sigma_position_m / distance_travelled_m * 100 (002 reports drift in % of distance).
   std::optional<double> sigma_position_percent;
-  // Filled by tracking later (reference-view switches and RANSAC inlier ratios, 002 Sect. IV-B;
-  // error against control points / ground truth); empty now.
+  // From tracked poses (IngestRequest::pose, e.g. a server-side source), empty without:
+  // reference-view switches and the mean RANSAC inlier ratio (002 Sect. IV-B, V), and the
+  // error of the last pose against the ground truth when the source knows it, also as a
+  // percentage of distance travelled (002 reports 4-8 %).
   std::optional<std::uint64_t> reference_switches;
   std::optional<double> mean_inlier_ratio;
+  std::optional<double> last_inlier_ratio;
   std::optional<double> measured_error_m;
   std::optional<double> measured_error_percent;
+  // Per tracked pose (distance travelled so far, predicted 1-sigma position, measured error):
+  // the drift plot's points.
+  struct Point {
+    std::int64_t stamp_ns = 0;
+    double distance_m = 0;
+    double sigma_position_m = 0;
+    std::optional<double> error_m;
+  };
+  std::vector<Point> points;
+  SourceProgress progress;  // of the run's server-side source
 };
 
 // The view bank at a world point: the views recorded in the voxel containing p_W.
