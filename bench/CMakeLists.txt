@@ -12,6 +12,25 @@ target_link_libraries(stereo_middlebury_bench PRIVATE adit_tracking opencv_core 
                                                       opencv_imgcodecs)
 adit_target(stereo_middlebury_bench)
 
+# tunnel_drift: simulated Edgar-mine survey runs tracked by the visual odometry, scored for
+# drift, map RMS and completion against the scene (bench/run tunnel_drift).
+add_executable(tunnel_drift_bench tunnel_drift_bench.cpp)
+target_link_libraries(tunnel_drift_bench PRIVATE adit_tracking adit_mapping opencv_core)
+adit_target(tunnel_drift_bench)
+
+# vo_speed: visual odometry frames/s at 640x480 vs stock OpenCV SGBM alone (bench/run vo_speed).
+add_executable(vo_speed_bench vo_speed_bench.cpp)
+target_link_libraries(vo_speed_bench PRIVATE adit_tracking adit_mapping opencv_core opencv_calib3d
+                                             TBB::tbb)
+adit_target(vo_speed_bench)
+
+# redwood_odometry: correlation feature matching + RANSAC pose between consecutive real RGB-D
+# frames against trajectory.log (bench/run redwood_odometry).
+add_executable(redwood_odometry_bench redwood_odometry_bench.cpp)
+target_link_libraries(redwood_odometry_bench PRIVATE adit_tracking opencv_core opencv_imgproc
+                                                     opencv_imgcodecs)
+adit_target(redwood_odometry_bench)
+
 # server_load: a real aditd (spawned like the integration tests do) under ingest and mesh
 # polling, then full-mesh throughput against nginx (bench/run server_load).
 add_executable(server_load server_load.cpp

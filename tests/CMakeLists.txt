@@ -64,6 +64,8 @@ adit_add_test(tracking_tests
           unit/tracking/test_absolute_orientation.cpp
           unit/tracking/test_features.cpp
           unit/tracking/test_visual_odometry.cpp
+          unit/tracking/test_registration.cpp
+          unit/tracking/test_map_evaluation.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
 
 # The api facade (maps, runs, WAL, recovery); test_wal.cpp also tests api/src internals.

@@ -7,6 +7,7 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/markers.cpp
   src/stereo_depth.cpp
   src/absolute_orientation.cpp
+  src/registration.cpp
   src/features.cpp
   src/visual_odometry.cpp
 )
@@ -29,6 +30,7 @@ set(ADIT_TRACKING_SIM_SOURCES
   src/sources/sim/scene.cpp
   src/sources/sim/simulator.cpp
   src/sources/sim/vehicle.cpp
+  src/map_evaluation.cpp  # scores maps with the simulator's scene ray casting
 )
 # sources/live: Aravis cameras.
 set(ADIT_TRACKING_LIVE_SOURCES
@@ -36,6 +38,12 @@ set(ADIT_TRACKING_LIVE_SOURCES
   src/sources/live/aravis_stereo.cpp
   src/sources/live/live_recorder.cpp
 )
+
+# PCL for ICP (registration.cpp only; its headers stay out of every other translation unit).
+# Its imported targets are linked one by one: PCL_LIBRARIES (and pcl_registration, through
+# pcl_features) would drag in VTK and Qt. registration.cpp compiles PCL's templates itself
+# (PCL_NO_PRECOMPILE), so only pcl_common and pcl_kdtree are linked.
+find_package(PCL 1.13 REQUIRED COMPONENTS common kdtree registration)
 
 add_library(adit_tracking STATIC
   ${ADIT_TRACKING_CORE_SOURCES}
@@ -47,5 +55,6 @@ target_include_directories(adit_tracking PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/incl
 target_link_libraries(adit_tracking
   PUBLIC adit_mapping Eigen3::Eigen opencv_core
   PRIVATE opencv_imgproc opencv_imgcodecs opencv_calib3d opencv_features2d opencv_video
-          embree assimp::assimp PkgConfig::ARAVIS TBB::tbb)
+          embree assimp::assimp PkgConfig::ARAVIS TBB::tbb
+          pcl_common pcl_kdtree FLANN::FLANN)
 adit_target(adit_tracking)
