@@ -62,6 +62,9 @@ struct Options {
   std::vector<double> speeds = {0.3, 0.4, 0.5};
   std::int64_t frames = -1;  // time steps; -1 = the whole out-and-back
   double length_m = 0;       // > 0: stop once this far (true path) -- outbound only if short
+  // The vehicle turns round after this much of the scene's route (sim route_length_m): 25 m
+  // out and 25 m back = the 50 m per run, with a return leg; <= 0 = the whole route.
+  double route_m = 25;
   int width = 1280, height = 1024;
   double fps = 7.0;
   std::uint64_t seed = 1;
@@ -81,8 +84,8 @@ std::string speedTag(double v) {
 // is complete only when the marker file exists, so an interrupted simulation is redone).
 StatusOr<fs::path> simulatedDataset(const Options& o, double speed, std::int64_t max_frames) {
   char key[256];
-  std::snprintf(key, sizeof key, "%s_vehicle_out-and-back_v%.3f_fps%.2f_%dx%d_f%lld_seed%llu",
-                o.scene.c_str(), speed, o.fps, o.width, o.height,
+  std::snprintf(key, sizeof key, "%s_vehicle_out-and-back_r%.1f_v%.3f_fps%.2f_%dx%d_f%lld_seed%llu",
+                o.scene.c_str(), o.route_m, speed, o.fps, o.width, o.height,
                 static_cast<long long>(max_frames), static_cast<unsigned long long>(o.seed));
   const fs::path dir = o.cache / key;
   if (fs::exists(dir / "complete")) {
@@ -101,6 +104,7 @@ StatusOr<fs::path> simulatedDataset(const Options& o, double speed, std::int64_t
   c.seed = o.seed;
   c.max_frames = max_frames;
   c.speed_m_per_s = speed;
+  c.route_length_m = o.route_m;
   c.frame_rate_hz = o.fps;
   c.vehicle.width_px = o.width;
   c.vehicle.height_px = o.height;  // calibration error and noise: the simulator's defaults
@@ -480,6 +484,8 @@ int main(int argc, char** argv) {
       o.frames = std::atoll(argv[++i]);
     else if (arg("--length-m"))
       o.length_m = std::atof(argv[++i]);
+    else if (arg("--route-m"))
+      o.route_m = std::atof(argv[++i]);
     else if (arg("--width"))
       o.width = std::atoi(argv[++i]);
     else if (arg("--height"))
@@ -487,10 +493,11 @@ int main(int argc, char** argv) {
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
     else {
-      std::fprintf(stderr,
-                   "usage: tunnel_drift_bench [--data DIR] [--cache DIR] [--keep DIR] [--scene "
-                   "NAME] [--speeds 0.3,0.4,0.5] [--frames N] [--length-m L] [--width W] "
-                   "[--height H] [--seed S]\n");
+      std::fprintf(
+          stderr,
+          "usage: tunnel_drift_bench [--data DIR] [--cache DIR] [--keep DIR] [--scene "
+          "NAME] [--speeds 0.3,0.4,0.5] [--frames N] [--length-m L] [--route-m M] [--width W] "
+          "[--height H] [--seed S]\n");
       return 2;
     }
   }

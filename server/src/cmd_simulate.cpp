@@ -22,7 +22,8 @@ struct SimulateArgs {
   std::string data;
   std::uint64_t seed = 1;
   std::int64_t frames = -1;
-  double speed_m_per_s = -1;  // < 0: the rig's and motion's default
+  double speed_m_per_s = -1;   // < 0: the rig's and motion's default
+  double route_length_m = -1;  // <= 0: the scene's whole route
   double fps = -1;
   double read_noise_dn = -1;
   bool quiet = false;
@@ -38,6 +39,7 @@ int runSimulate(const SimulateArgs& a) {
   c.data_dir = a.data;
   c.seed = a.seed;
   c.max_frames = a.frames;
+  c.route_length_m = a.route_length_m;
   if (a.speed_m_per_s > 0) {
     c.speed_m_per_s = a.speed_m_per_s;
     c.handheld.motion.speed_m_per_s = a.speed_m_per_s;
@@ -108,6 +110,9 @@ void addSimulateCommand(CLI::App& app, int& exit_code) {
   cmd->add_option("--speed", args->speed_m_per_s,
                   "Speed (m/s); <= 0: vehicle 0.4 (the paper: 0.3/0.4/0.5), sweep 0.1, "
                   "longrange 0.5")
+      ->capture_default_str();
+  cmd->add_option("--route-length", args->route_length_m,
+                  "Vehicle: drive only this much of the route (m), then turn round; <= 0: all")
       ->capture_default_str();
   cmd->add_option("--fps", args->fps, "Frame rate (Hz); <= 0: vehicle 7, handheld 15")
       ->capture_default_str();

@@ -380,6 +380,25 @@ TEST(SimRoute, RouteThroughTheProceduralTunnelKeepsToTheMiddle) {
             StatusCode::kNotFound);
 }
 
+// A route cut to a length keeps its start, ends exactly that far along it, and is unchanged
+// when the cut is not shorter than the route.
+TEST(SimRoute, TruncateRouteCutsByArcLength) {
+  const std::vector<Eigen::Vector3d> route = {
+      {0, 0, 0}, {3, 0, 0}, {3, 4, 0}, {3, 4, 2}};  // 3 + 4 + 2 = 9 m
+  const auto cut = truncateRoute(route, 5.0);
+  ASSERT_EQ(cut.size(), 3u);
+  EXPECT_TRUE(cut[1].isApprox(route[1]));
+  EXPECT_NEAR((cut[2] - Eigen::Vector3d(3, 2, 0)).norm(), 0.0, 1e-12);
+  const auto at_vertex = truncateRoute(route, 7.0);
+  ASSERT_EQ(at_vertex.size(), 3u);
+  EXPECT_NEAR((at_vertex[2] - route[2]).norm(), 0.0, 1e-12);
+  EXPECT_EQ(truncateRoute(route, 9.5).size(), route.size());
+  EXPECT_EQ(truncateRoute(route, -1).size(), route.size());
+  auto traj = makeOutAndBack(truncateRoute(route, 5.0));
+  ASSERT_TRUE(traj) << traj.status().toString();
+  EXPECT_NEAR(traj->path_length_m, 5.0, 0.05);
+}
+
 // Views of the chessboard, calibrated with OpenCV, give back the simulator's intrinsics.
 TEST(SimRender, ChessboardCalibrationRecoversIntrinsics) {
   const ChessboardConfig board;

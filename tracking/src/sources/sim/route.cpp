@@ -184,4 +184,22 @@ StatusOr<std::vector<Eigen::Vector3d>> findRoute(const FloorMap& map,
   return out;
 }
 
+std::vector<Eigen::Vector3d> truncateRoute(const std::vector<Eigen::Vector3d>& route_W,
+                                           double length_m) {
+  if (!(length_m > 0) || route_W.size() < 2) return route_W;
+  std::vector<Eigen::Vector3d> out{route_W.front()};
+  double walked = 0;
+  for (std::size_t k = 1; k < route_W.size(); ++k) {
+    const double step = (route_W[k] - route_W[k - 1]).norm();
+    if (walked + step >= length_m) {
+      const double f = step > 0 ? (length_m - walked) / step : 0;
+      out.push_back(route_W[k - 1] + f * (route_W[k] - route_W[k - 1]));
+      return out;
+    }
+    walked += step;
+    out.push_back(route_W[k]);
+  }
+  return out;  // the route is not longer than length_m
+}
+
 }  // namespace adit::tracking::sim

@@ -240,7 +240,7 @@ Status runSimulation(const SimulationConfig& c,
   mc.speed_m_per_s = c.speed_m_per_s;
   mc.frame_rate_hz = c.frame_rate_hz;
   mc.reverse_back = c.motion == "out-and-back";
-  auto traj = makeOutAndBack(named->route_W, mc);
+  auto traj = makeOutAndBack(truncateRoute(named->route_W, c.route_length_m), mc);
   if (!traj) return traj.status();
 
   // The manifest: perturbed calibration, true calibration and scene as ground truth.

@@ -55,4 +55,10 @@ StatusOr<std::vector<Eigen::Vector3d>> findRoute(const FloorMap& map,
                                                  const std::vector<Eigen::Vector2d>& via_xy,
                                                  const RouteConfig& config = {});
 
+// The first `length_m` of a route (by arc length; the last point is interpolated on its
+// segment). The whole route when length_m <= 0 or not shorter than the route. Lets an
+// out-and-back run turn round early, so a short run still has a return leg.
+std::vector<Eigen::Vector3d> truncateRoute(const std::vector<Eigen::Vector3d>& route_W,
+                                           double length_m);
+
 }  // namespace adit::tracking::sim

@@ -48,6 +48,9 @@ struct SimulationConfig {
   std::uint64_t seed = 1;
   std::int64_t max_frames = -1;  // time steps; -1 = the whole motion
   double speed_m_per_s = 0.4;
+  // Vehicle runs: drive only the first route_length_m of the scene's route (out-and-back then
+  // turns there); <= 0 = the whole route.
+  double route_length_m = -1;
   double frame_rate_hz = 7.0;
   VehicleRigConfig vehicle;
   CalibrationErrorConfig calibration_error;
