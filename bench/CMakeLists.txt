@@ -12,6 +12,12 @@ target_link_libraries(stereo_middlebury_bench PRIVATE adit_tracking opencv_core 
                                                       opencv_imgcodecs)
 adit_target(stereo_middlebury_bench)
 
+# longrange: the LED tracker chain, two trackers vs one over 14 m (000 Sect. 3.2;
+# bench/run longrange).
+add_executable(longrange_bench longrange_bench.cpp)
+target_link_libraries(longrange_bench PRIVATE adit_tracking opencv_core)
+adit_target(longrange_bench)
+
 # tunnel_drift: simulated Edgar-mine survey runs tracked by the visual odometry, scored for
 # drift, map RMS and completion against the scene (bench/run tunnel_drift).
 add_executable(tunnel_drift_bench tunnel_drift_bench.cpp)

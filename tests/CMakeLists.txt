@@ -64,6 +64,8 @@ adit_add_test(tracking_tests
           unit/tracking/test_absolute_orientation.cpp
           unit/tracking/test_features.cpp
           unit/tracking/test_visual_odometry.cpp
+          unit/tracking/test_led_tracking.cpp
+          unit/tracking/test_tracker_chain.cpp
           unit/tracking/test_registration.cpp
           unit/tracking/test_map_evaluation.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
@@ -85,6 +87,11 @@ adit_add_test(sim_tests
 adit_add_test(tunnel_vo_tests
   SOURCES integration/test_tunnel_vo.cpp
   LIBS adit_tracking adit_mapping)
+
+# Issue 4: a simulated handheld sweep through the LED tracker chain from raw tracker frames.
+adit_add_test(handheld_chain_tests
+  SOURCES integration/test_handheld_chain.cpp
+  LIBS adit_tracking opencv_core)
 
 # Live Aravis cameras against arv-fake-gv-camera-0.8 processes on 127.0.0.1. Serial: only one
 # fake GigE Vision camera can serve UDP 127.0.0.1:3956 at a time.

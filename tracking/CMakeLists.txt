@@ -10,6 +10,9 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/registration.cpp
   src/features.cpp
   src/visual_odometry.cpp
+  src/led_tracking.cpp
+  src/tracker_chain.cpp
+  src/line_scanner.cpp
 )
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES

@@ -1,0 +1,289 @@
+// longrange_bench: the long-range tracking experiment of 000_ffe26f2a8e264b69.txt, Sect. 3.2.
+// The simulator's handheld rig, motion "longrange": the scanner moves from 2 m to 16 m from
+// tracker 1; tracker 2 stands 6 m down the line. The LED chain runs twice on the same frames:
+// with both trackers (hand-over by emergence, 000 Sect. 2.2.2) and with tracker 1 alone; the
+// tracking error E_t (mean change of the scanner's marker-graph edge lengths against the
+// reference time) is reported at the distances of the paper's Fig. 8. The simulator runs with
+// its default noise and calibration-error settings (printed). Ground truth is used only to
+// score the poses (pose_error_* figures), never fed into the chain.
+//   longrange_bench --data DIR [--dataset DIR (reuse a rendered run)] [--keep] [--seed N]
+//                   [--scene plate] [--motion longrange] [--frames N] [--tracker-px WxH]
+//                   [--et-min-leds N (E_t reference with N LEDs; default all)]
+//                   [--verbose (a line per step)]
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <filesystem>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "adit/tracking/led_tracking.hpp"
+#include "adit/tracking/sources/dataset.hpp"
+#include "adit/tracking/sources/sim/simulator.hpp"
+#include "adit/tracking/tracker_chain.hpp"
+#include "report.hpp"
+
+namespace {
+
+using namespace adit;
+using namespace adit::tracking;
+using Clock = std::chrono::steady_clock;
+
+struct RunResult {
+  std::vector<ScannerPoseEstimate> poses;
+  std::vector<double> distance_m;  // estimated |t| of T_T1_S (NaN when invalid)
+  std::int64_t handover_stamp_ns = -1;
+  double handover_jump_m = std::numeric_limits<double>::quiet_NaN();
+  double handover_distance_m = std::numeric_limits<double>::quiet_NaN();
+  std::size_t invalid = 0;
+};
+
+// Mean E_t over the valid steps whose distance from tracker 1 is within +-half of d.
+double errorAt(const RunResult& r, double d, double half, int* count) {
+  double sum = 0;
+  int n = 0;
+  for (std::size_t i = 0; i < r.poses.size(); ++i) {
+    if (!r.poses[i].valid || !std::isfinite(r.poses[i].tracking_error_m)) continue;
+    if (std::abs(r.distance_m[i] - d) > half) continue;
+    sum += r.poses[i].tracking_error_m;
+    ++n;
+  }
+  if (count) *count = n;
+  return n > 0 ? sum / n : std::numeric_limits<double>::quiet_NaN();
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string data = "../shared/data", dataset_dir, scene = "plate";
+  bool keep = false, verbose = false;
+  std::uint64_t seed = 1;
+  std::int64_t frames = -1;
+  std::string motion = "longrange";
+  int et_min_leds = 0;  // 0: all (000 Sect. 3.2 assumes every LED seen at t0)
+  // The paper's trackers: 5-megapixel cameras behind 16 mm lenses, 50 deg FOV (000, Sect. 3).
+  int tracker_w = 2592, tracker_h = 1944;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    if (a == "--keep")
+      keep = true;
+    else if (a == "--verbose")
+      verbose = true;
+    else if (i + 1 < argc && a == "--data")
+      data = argv[++i];
+    else if (i + 1 < argc && a == "--dataset")
+      dataset_dir = argv[++i];
+    else if (i + 1 < argc && a == "--scene")
+      scene = argv[++i];
+    else if (i + 1 < argc && a == "--seed")
+      seed = std::stoull(argv[++i]);
+    else if (i + 1 < argc && a == "--et-min-leds")
+      et_min_leds = std::stoi(argv[++i]);
+    else if (i + 1 < argc && a == "--motion")
+      motion = argv[++i];
+    else if (i + 1 < argc && a == "--frames")
+      frames = std::stoll(argv[++i]);
+    else if (i + 1 < argc && a == "--tracker-px") {
+      if (std::sscanf(argv[++i], "%dx%d", &tracker_w, &tracker_h) != 2) {
+        std::fprintf(stderr, "longrange_bench: --tracker-px WxH\n");
+        return 2;
+      }
+    } else {
+      std::fprintf(stderr, "longrange_bench: unknown argument %s\n", a.c_str());
+      return 2;
+    }
+  }
+  sim::SimulationConfig sc;
+  bool rendered = false;
+  if (dataset_dir.empty()) {
+    dataset_dir =
+        (std::filesystem::temp_directory_path() / ("adit-longrange-" + std::to_string(::getpid())))
+            .string();
+    sc.scene = scene;
+    sc.rig = "handheld";
+    sc.motion = motion;
+    sc.out_dir = dataset_dir;
+    sc.data_dir = data;
+    sc.seed = seed;
+    sc.max_frames = frames;
+    sc.handheld.tracker.width_px = tracker_w;
+    sc.handheld.tracker.height_px = tracker_h;
+    bench::note("rendering %s (scene %s, seed %llu) ...", dataset_dir.c_str(), scene.c_str(),
+                static_cast<unsigned long long>(seed));
+    const auto t0 = Clock::now();
+    if (Status s = sim::runSimulation(sc); !s) {
+      std::fprintf(stderr, "longrange_bench: %s\n", s.toString().c_str());
+      return 1;
+    }
+    rendered = true;
+    bench::note("rendered in %.1f s", std::chrono::duration<double>(Clock::now() - t0).count());
+  }
+  auto reader = DatasetReader::open(dataset_dir);
+  if (!reader) {
+    std::fprintf(stderr, "longrange_bench: %s\n", reader.status().toString().c_str());
+    return 1;
+  }
+  const DatasetManifest& m = reader->manifest();
+  bench::note("dataset %s: %s", dataset_dir.c_str(), m.description.c_str());
+  for (const auto& [k, v] : m.metadata) {
+    if (k.rfind("sim.", 0) == 0 && k != "sim.ground_truth")
+      bench::note("  %s = %s", k.c_str(), v.c_str());
+  }
+  const sim::CalibrationErrorConfig ce = sc.calibration_error;
+  bench::note(
+      "  calibration error (simulator defaults): focal_rel_sigma %g, principal_px_sigma %g, "
+      "k1_sigma %g, k2_sigma %g, rig_rotation_deg_sigma %g, rig_translation_m_sigma %g",
+      ce.focal_rel_sigma, ce.principal_px_sigma, ce.k1_sigma, ce.k2_sigma,
+      ce.rig_rotation_deg_sigma, ce.rig_translation_m_sigma);
+  const sim::LedConfig lc;
+  bench::note(
+      "  LED defaults: energy_dn_at_1m %g, psf_sigma_px %g, read_noise_dn %g, diameter %g m",
+      lc.energy_dn_at_1m, lc.psf_sigma_px, lc.read_noise_dn, lc.diameter_m);
+
+  const MarkerBody* scanner_leds = m.findMarkerBody("scanner_leds");
+  const MarkerBody* t2_leds = m.findMarkerBody("tracker2_leds");
+  auto rig1 = m.stereoRig("tracker1_stereo");
+  auto rig2 = m.stereoRig("tracker2_stereo");
+  if (!scanner_leds || !t2_leds || !rig1 || !rig2) {
+    std::fprintf(stderr, "longrange_bench: dataset lacks the handheld rig's bodies or rigs\n");
+    return 1;
+  }
+  const auto* rect1 = m.findRig("tracker1_stereo");
+  const auto* rect2 = m.findRig("tracker2_stereo");
+  auto led1 = LedStereoTracker::create(*rig1, *rect1->rectification);
+  auto led2 = LedStereoTracker::create(*rig2, *rect2->rectification);
+  if (!led1 || !led2) {
+    std::fprintf(stderr, "longrange_bench: %s\n",
+                 (!led1 ? led1.status() : led2.status()).toString().c_str());
+    return 1;
+  }
+  TrackerChainOptions chain_options;
+  chain_options.tracking_error_min_leds = et_min_leds;
+  bench::note("  chain: E_t reference at the first step with %s of the scanner's LEDs identified",
+              et_min_leds > 0 ? std::to_string(et_min_leds).c_str() : "all");
+  auto two = TrackerChain::create(scanner_leds->markers_B, {t2_leds->markers_B}, chain_options);
+  auto one = TrackerChain::create(scanner_leds->markers_B, {}, chain_options);
+  if (!two || !one) {
+    std::fprintf(stderr, "longrange_bench: chain: %s\n", two.status().toString().c_str());
+    return 1;
+  }
+  const std::vector<FrameRecord>* idx = reader->frames("tracker1_left");
+  const std::size_t steps = idx->size();
+  // Ground truth for scoring only.
+  const std::vector<GroundTruthPose> gt_S = reader->groundTruthPoses("scanner");
+  const std::vector<GroundTruthPose> gt_T1 = reader->groundTruthPoses("tracker1");
+
+  RunResult r2, r1;
+  std::size_t t1_leds_total = 0, t2_leds_total = 0;
+  double max_pose_err2 = 0, max_pose_err1 = 0, sum_pose_err2 = 0, sum_pose_err1 = 0;
+  std::size_t n_pose2 = 0, n_pose1 = 0;
+  const auto t_run = Clock::now();
+  double led_seconds = 0, chain_seconds = 0;
+  for (std::size_t k = 0; k < steps; ++k) {
+    auto l1 = reader->readFrame("tracker1_left", k), r1f = reader->readFrame("tracker1_right", k);
+    auto l2 = reader->readFrame("tracker2_left", k), r2f = reader->readFrame("tracker2_right", k);
+    if (!l1 || !r1f || !l2 || !r2f) {
+      std::fprintf(stderr, "longrange_bench: cannot read frame %zu\n", k);
+      return 1;
+    }
+    const auto ta = Clock::now();
+    auto f1 = led1->process(l1->stamp_ns, l1->image, r1f->image);
+    auto f2 = led2->process(l2->stamp_ns, l2->image, r2f->image);
+    const auto tb = Clock::now();
+    if (!f1 || !f2) {
+      std::fprintf(stderr, "longrange_bench: %s\n",
+                   (!f1 ? f1.status() : f2.status()).toString().c_str());
+      return 1;
+    }
+    t1_leds_total += f1->leds.size();
+    t2_leds_total += f2->leds.size();
+    auto p2 = two->update(l1->stamp_ns, {&*f1, &*f2});
+    auto p1 = one->update(l1->stamp_ns, {&*f1});
+    chain_seconds += std::chrono::duration<double>(Clock::now() - tb).count();
+    led_seconds += std::chrono::duration<double>(tb - ta).count();
+    if (!p2 || !p1) {
+      std::fprintf(stderr, "longrange_bench: %s\n",
+                   (!p2 ? p2.status() : p1.status()).toString().c_str());
+      return 1;
+    }
+    // Score against the truth: T_T1_S vs T_W_T1^-1 T_W_S.
+    const Eigen::Isometry3d T_T1_S_true = gt_T1[k].T_W_S.inverse() * gt_S[k].T_W_S;
+    for (int which = 0; which < 2; ++which) {
+      RunResult& rr = which == 0 ? r2 : r1;
+      const ScannerPoseEstimate& p = which == 0 ? *p2 : *p1;
+      rr.poses.push_back(p);
+      rr.distance_m.push_back(p.valid ? p.T_T1_S.T.translation().norm()
+                                      : std::numeric_limits<double>::quiet_NaN());
+      if (!p.valid) {
+        ++rr.invalid;
+        continue;
+      }
+      const double e = (p.T_T1_S.T.translation() - T_T1_S_true.translation()).norm();
+      (which == 0 ? max_pose_err2 : max_pose_err1) =
+          std::max(which == 0 ? max_pose_err2 : max_pose_err1, e);
+      (which == 0 ? sum_pose_err2 : sum_pose_err1) += e;
+      ++(which == 0 ? n_pose2 : n_pose1);
+      if (which == 0 && p.handed_over) {
+        rr.handover_stamp_ns = p.stamp_ns;
+        rr.handover_jump_m = p.handover_jump_m;
+        rr.handover_distance_m = rr.distance_m.back();
+      }
+    }
+    if (k % 30 == 0 || p2->handed_over || verbose) {
+      bench::note(
+          "step %3zu: d %.2f m, t1 %zu leds (id %d), t2 %zu leds (id %d), working %zu, "
+          "E_t two %.3f mm one %.3f mm, pose err two %.2f mm one %.2f mm%s",
+          k, r2.distance_m.back(), f1->leds.size(), p2->identified[0], f2->leds.size(),
+          p2->identified[1], p2->working_tracker, 1e3 * p2->tracking_error_m,
+          1e3 * p1->tracking_error_m,
+          p2->valid ? 1e3 * (p2->T_T1_S.T.translation() - T_T1_S_true.translation()).norm() : NAN,
+          p1->valid ? 1e3 * (p1->T_T1_S.T.translation() - T_T1_S_true.translation()).norm() : NAN,
+          p2->handed_over ? "  <- hand-over" : "");
+    }
+  }
+  const double wall = std::chrono::duration<double>(Clock::now() - t_run).count();
+  bench::note(
+      "processed %zu steps in %.1f s (LED tracking %.2f ms/step for both trackers, chains "
+      "%.2f ms/step)",
+      steps, wall, 1e3 * led_seconds / static_cast<double>(steps),
+      1e3 * chain_seconds / static_cast<double>(steps));
+  bench::note("distance  E_t two trackers (mm)  E_t one tracker (mm)");
+  for (int d = 2; d <= 16; ++d) {
+    int n2 = 0, n1 = 0;
+    const double e2 = errorAt(r2, d, 0.25, &n2), e1 = errorAt(r1, d, 0.25, &n1);
+    bench::note("  %2d m    %8.3f (%2d steps)      %8.3f (%2d steps)", d, 1e3 * e2, n2, 1e3 * e1,
+                n1);
+  }
+  if (rendered && !keep) std::filesystem::remove_all(dataset_dir);
+  if (rendered && keep) bench::note("dataset kept: %s", dataset_dir.c_str());
+
+  int n2 = 0, n1 = 0;
+  const double e2 = 1e3 * errorAt(r2, 14.0, 0.25, &n2);
+  const double e1 = 1e3 * errorAt(r1, 14.0, 0.25, &n1);
+  bench::Report report;
+  report.atMost("tracking_error_mm_at_14m_two_trackers", std::isfinite(e2) ? e2 : 1e9, 0.5);
+  report.info("tracking_error_mm_at_14m_one_tracker", std::isfinite(e1) ? e1 : 1e9);
+  report.atMost("two_over_one", std::isfinite(e2 / e1) ? e2 / e1 : 1e9, 0.5);
+  report.info("tracking_error_mm_at_16m_two_trackers", 1e3 * errorAt(r2, 16.0, 0.25, nullptr));
+  report.info("tracking_error_mm_at_16m_one_tracker", 1e3 * errorAt(r1, 16.0, 0.25, nullptr));
+  report.info("tracking_error_mm_mean_two_trackers", 1e3 * two->trackingError().mean_m);
+  report.info("tracking_error_mm_mean_one_tracker", 1e3 * one->trackingError().mean_m);
+  report.info("handover_distance_m", r2.handover_distance_m, 2);
+  report.info("handover_jump_mm", 1e3 * r2.handover_jump_m);
+  report.info("pose_error_mm_mean_two_trackers",
+              n_pose2 ? 1e3 * sum_pose_err2 / static_cast<double>(n_pose2) : 1e9);
+  report.info("pose_error_mm_max_two_trackers", 1e3 * max_pose_err2);
+  report.info("pose_error_mm_mean_one_tracker",
+              n_pose1 ? 1e3 * sum_pose_err1 / static_cast<double>(n_pose1) : 1e9);
+  report.info("pose_error_mm_max_one_tracker", 1e3 * max_pose_err1);
+  report.info("invalid_steps_two_trackers", static_cast<double>(r2.invalid), 0);
+  report.info("invalid_steps_one_tracker", static_cast<double>(r1.invalid), 0);
+  report.print();
+  return 0;
+}

@@ -1,0 +1,217 @@
+// LED markers seen by one stereo tracker: blobs per frame -> tracks over time -> trajectory
+// descriptors -> left/right matching -> triangulated LEDs with covariance (issue 4, method 3).
+//
+// 000_ffe26f2a8e264b69.txt, Sect. 2.1.1: the tracker lenses are stopped down, so LEDs are
+// featureless bright points and cannot be matched across the stereo pair by appearance. Each
+// LED is tracked over time in each camera; in rectified images the same LED has the same row
+// in both views at every instant, so the sequence of rectified y-coordinates over a time window,
+// D(T) = (y(1), ..., y(T0)), is a descriptor that identifies an LED across the views even when
+// several LEDs share a row at one instant. After matching, the LED is triangulated.
+//
+// Pipeline per stereo frame (LedStereoTracker::process):
+//  1. detectBlobs (markers.hpp) on the raw images; sub-pixel centroids are rectified point by
+//     point (rectifyPoints, laser_line.hpp) instead of remapping whole images.
+//  2. Per camera, blobs are associated with tracks in rectified pixels. The paper uses KLT; the
+//     detected centroids are already sub-pixel and an LED is a blob, not a texture patch, so we
+//     associate the centroids directly: a track with a velocity claims the nearest blob within
+//     gate_px of its constant-velocity prediction; the remaining tracks (new ones, or those that
+//     accelerated) are associated by a common image shift voted among them (the LEDs of one body
+//     move together, so a vote of all new tracks resolves jumps larger than the LED spacing,
+//     which nearest-neighbour association gets wrong; skipped beyond 64 x 64 track-blob pairs,
+//     where its quadratic cost would stall the frame); what is left is only taken when the
+//     nearest blob is within gate_px. Unclaimed blobs start tracks; a track missing more than
+//     max_missed_frames frames ends.
+//  3. Left/right matching by descriptor distance: candidates are right tracks on the same
+//     rectified row now (|y_l - y_r| <= row_tolerance_px) with a disparity in range; the cost is
+//     the RMS of y_l - y_r over the frames of the last window_frames in which both tracks were
+//     seen. A pair is accepted when it is the best for both tracks, its cost is at most
+//     max_descriptor_rms_px, and every competing candidate of either track costs at least
+//     ambiguity_gap_px more (LEDs that move in parallel on one row stay unmatched: no descriptor
+//     can tell them apart). Accepted pairs are kept while both tracks live and stay consistent.
+//     The rows are compared after removing the residual row offset of the two rectified views
+//     (calibration error; estimated online from isolated pairs, see LedTrackingOptions).
+//  4. Triangulation on the rectified geometry, Z = f b / d (StereoGeometry), rotated back into
+//     the tracker frame T (the left camera's frame, as in the dataset format) by R1^T; the 3x3
+//     covariance is first order from the two centroid sigmas (x_l, x_r independent, row from
+//     their mean).
+//
+// Centroid sigma of a blob (used for the covariance): the Cramer-Rao bound of a Gaussian spot's
+// centre, sigma_c = sqrt(8 pi) s^2 n / E (s = the blob's width sigma_px, n = the image noise in
+// DN, E = the background-subtracted blob energy), floored at min_centroid_sigma_px (pixel
+// response and rectification model errors the bound does not see).
+//
+// Units: rectified pixels for tracks and descriptors, metres in frame T, nanoseconds for stamps.
+// Thread safety: LedStereoTracker is stateful and not thread-safe; use one per tracker.
+#pragma once
+
+#include <Eigen/Core>
+#include <cstddef>
+#include <cstdint>
+#include <deque>
+#include <opencv2/core/mat.hpp>
+#include <vector>
+
+#include "adit/mapping/status.hpp"
+#include "adit/tracking/calibration.hpp"
+#include "adit/tracking/camera.hpp"
+#include "adit/tracking/markers.hpp"
+#include "adit/tracking/stereo_depth.hpp"
+
+namespace adit::tracking {
+
+struct LedTrackingOptions {
+  // Blob detection; elongation limited harder than detectBlobs' default, since two LEDs merged
+  // into one blob (far away, or seen edge-on) give a point between them that fits no LED.
+  BlobOptions blobs = [] {
+    BlobOptions b;
+    b.max_elongation = 1.6;
+    return b;
+  }();
+  // --- Tracks (per camera, rectified pixels).
+  // A track with a velocity claims the nearest blob within this of its prediction.
+  double gate_px = 4.0;
+  // Shift vote for the other tracks: hypotheses are blob - track displacements up to this long;
+  // a track agrees with a hypothesis when a blob lies within shift_agreement_px of its
+  // position + shift. A hypothesis needs min_shift_support agreeing tracks.
+  double max_jump_px = 40.0;
+  double shift_agreement_px = 1.5;
+  int min_shift_support = 2;
+  int max_missed_frames = 2;
+  // --- Descriptors and matching.
+  int window_frames = 10;  // T0 of 000, Sect. 2.1.1
+  double row_tolerance_px = 1.0;
+  double max_descriptor_rms_px = 0.25;
+  double ambiguity_gap_px = 0.25;
+  bool keep_matches = true;  // false: every pair is re-matched from its descriptor every frame
+  // Residual row offset y_l - y_r of the rectified views (calibration error), estimated as the
+  // running median over the last row_offset_samples isolated pairs (a left and a right track
+  // that are each other's only row candidate), used once row_offset_min_samples are in, clamped
+  // to +-max_row_offset_px; until then only isolated pairs are matched. 0 samples: no
+  // estimation (offset 0).
+  int row_offset_samples = 200;
+  int row_offset_min_samples = 5;
+  double max_row_offset_px = 2.0;
+  // --- Triangulation.
+  double min_depth_m = 0.2;
+  double max_depth_m = 100.0;
+  // Floor of the centroid sigma: covers what the Cramer-Rao bound does not see (calibration and
+  // rectification model errors of a tenth of a pixel), so chi-square gates downstream are not
+  // tripped by model error.
+  double min_centroid_sigma_px = 0.1;
+  Status validate() const;  // names the bad field
+};
+
+// One blob in rectified pixels with its centroid sigma (input of processBlobs).
+struct RectifiedBlob {
+  Eigen::Vector2d px = Eigen::Vector2d::Zero();
+  double sigma_px = 0.05;
+};
+
+struct LedObservation {
+  Eigen::Vector3d p_T = Eigen::Vector3d::Zero();    // tracker frame (left camera), metres
+  Eigen::Matrix3d cov_T = Eigen::Matrix3d::Zero();  // m^2
+  std::uint64_t left_track = 0;                     // track ids (unique per camera and tracker)
+  std::uint64_t right_track = 0;
+  Eigen::Vector2d left_rect_px = Eigen::Vector2d::Zero();
+  Eigen::Vector2d right_rect_px = Eigen::Vector2d::Zero();
+  int descriptor_frames = 0;        // frames the accepted descriptor distance was computed over
+  double descriptor_rms_px = 0;     // RMS of y_l - y_r over them
+  std::uint64_t matched_since = 0;  // frame index at which the pair was accepted
+};
+
+struct LedFrame {
+  std::int64_t stamp_ns = 0;
+  std::uint64_t frame_index = 0;  // 0, 1, ... per process call
+  std::vector<LedObservation> leds;
+  std::size_t left_blobs = 0, right_blobs = 0;
+  std::size_t left_tracks = 0, right_tracks = 0;  // live tracks after this frame
+  std::size_t ambiguous = 0;       // left tracks with candidates none of which is unambiguous
+  std::size_t rejected_depth = 0;  // accepted pairs whose depth was outside the range
+};
+
+class LedStereoTracker {
+ public:
+  // Rectification computed with computeRectification(rig, alpha 0, zero disparity), or given
+  // (e.g. the dataset's stored one). Errors: the rig's / rectification's validate() status,
+  // option fields.
+  static StatusOr<LedStereoTracker> create(const StereoRig& rig,
+                                           const LedTrackingOptions& options = {});
+  static StatusOr<LedStereoTracker> create(const StereoRig& rig,
+                                           const StereoRectification& rectification,
+                                           const LedTrackingOptions& options = {});
+
+  // One stereo frame (raw images of the rig's size, CV_8UC1 or CV_16UC1). Stamps must increase.
+  // Errors: "left" / "right" (detectBlobs), "stamp_ns" (not increasing).
+  StatusOr<LedFrame> process(std::int64_t stamp_ns, const cv::Mat& left, const cv::Mat& right);
+  // Steps 2-4 on blobs already detected and rectified (tests, other detectors). Errors:
+  // "stamp_ns", "left_blobs[i]" / "right_blobs[i]" (non-finite or negative sigma).
+  StatusOr<LedFrame> processBlobs(std::int64_t stamp_ns, const std::vector<RectifiedBlob>& left,
+                                  const std::vector<RectifiedBlob>& right);
+
+  // Forgets tracks and matches (not the frame counter).
+  void reset();
+
+  const StereoRig& rig() const { return rig_; }
+  const StereoRectification& rectification() const { return rect_; }
+  const StereoGeometry& geometry() const { return geometry_; }
+  const LedTrackingOptions& options() const { return options_; }
+  // The current estimate of the residual row offset y_l - y_r (rectified pixels).
+  double rowOffsetPx() const { return row_offset_px_; }
+
+  // Rectified pixel of a point in T in the left (right = false) or right rectified image.
+  Eigen::Vector2d projectRectified(const Eigen::Vector3d& p_T, bool right) const;
+
+  struct Sample {
+    std::uint64_t frame = 0;
+    Eigen::Vector2d px = Eigen::Vector2d::Zero();
+    double sigma_px = 0;
+  };
+  struct Track {
+    std::uint64_t id = 0;
+    std::deque<Sample> samples;                             // oldest first, at most window_frames
+    Eigen::Vector2d velocity_px = Eigen::Vector2d::Zero();  // per frame
+    bool has_velocity = false;
+    int missed = 0;
+    std::uint64_t partner = 0;  // matched track of the other camera (0 = none)
+    std::uint64_t matched_since = 0;
+    bool seenAt(std::uint64_t frame) const {
+      return !samples.empty() && samples.back().frame == frame;
+    }
+  };
+  const std::vector<Track>& leftTracks() const { return left_; }
+  const std::vector<Track>& rightTracks() const { return right_; }
+
+ private:
+  LedStereoTracker() = default;
+  void associate(std::vector<Track>& tracks, const std::vector<RectifiedBlob>& blobs,
+                 std::uint64_t frame, std::uint64_t& next_id);
+  // RMS of y_l - y_r over the common frames of the window; frames = their count (0: none).
+  double descriptorRms(const Track& l, const Track& r, int& frames) const;
+  bool pairConsistent(const Track& l, const Track& r) const;
+
+  StereoRig rig_;
+  StereoRectification rect_;
+  StereoGeometry geometry_;
+  LedTrackingOptions options_;
+  std::vector<Track> left_, right_;
+  std::uint64_t next_left_id_ = 1, next_right_id_ = 1;
+  std::uint64_t frame_ = 0;
+  double row_offset_px_ = 0;
+  bool row_offset_known_ = false;
+  std::deque<double> row_offset_samples_;
+  bool have_stamp_ = false;
+  std::int64_t last_stamp_ns_ = 0;
+};
+
+// The triangulation of step 4 alone: rectified left/right pixels (same row up to noise) and
+// their centroid sigmas -> point and covariance in T. Returns false when the disparity is not
+// positive. Exposed for tests.
+bool triangulateRectifiedLed(const StereoGeometry& g, const Eigen::Matrix3d& R1,
+                             const Eigen::Vector2d& left_px, const Eigen::Vector2d& right_px,
+                             double left_sigma_px, double right_sigma_px, Eigen::Vector3d& p_T,
+                             Eigen::Matrix3d& cov_T);
+
+// Centroid sigma of a detected blob (see the header comment); floor applied.
+double blobCentroidSigmaPx(const Blob& blob, double noise_dn, double floor_px);
+
+}  // namespace adit::tracking
