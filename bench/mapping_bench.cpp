@@ -43,19 +43,6 @@ double secondsSince(Clock::time_point t0) {
 }
 
 // Process CPU time (all threads), to tell a busy machine from a slow program.
-double cpuSeconds() { return static_cast<double>(std::clock()) / CLOCKS_PER_SEC; }
-
-// The 1-minute load average; above the core count the wall times are inflated (and OpenMP's
-// fork/join, which waits for every thread, suffers more than TBB's work stealing).
-double loadAverage() {
-  double load = -1;
-  if (std::FILE* f = std::fopen("/proc/loadavg", "r")) {
-    if (std::fscanf(f, "%lf", &load) != 1) load = -1;
-    std::fclose(f);
-  }
-  return load;
-}
-
 double median(std::vector<double> v) {
   if (v.empty()) return 0;
   std::sort(v.begin(), v.end());

@@ -2,8 +2,10 @@
 // "met" or "MISSED" in the same line, and progress lines before them (bench/README.md).
 #pragma once
 
+#include <chrono>
 #include <cstdarg>
 #include <cstdio>
+#include <ctime>
 #include <string>
 #include <vector>
 
@@ -56,6 +58,24 @@ __attribute__((format(printf, 1, 2))) inline void note(const char* fmt, ...) {
   va_end(args);
   std::printf("\n");
   std::fflush(stdout);
+}
+
+// Wall seconds between two steady-clock times; CPU seconds of the process so far.
+inline double seconds(std::chrono::steady_clock::time_point a,
+                      std::chrono::steady_clock::time_point b) {
+  return std::chrono::duration<double>(b - a).count();
+}
+inline double cpuSeconds() { return static_cast<double>(std::clock()) / CLOCKS_PER_SEC; }
+
+// The 1-minute load average: how busy the shared machine was (above the core count, wall
+// times are inflated). -1 when /proc/loadavg cannot be read.
+inline double loadAverage() {
+  double load = -1;
+  if (std::FILE* f = std::fopen("/proc/loadavg", "r")) {
+    if (std::fscanf(f, "%lf", &load) != 1) load = -1;
+    std::fclose(f);
+  }
+  return load;
 }
 
 }  // namespace adit::bench

@@ -47,15 +47,6 @@ double secondsBetween(Clock::time_point a, Clock::time_point b) {
   return std::chrono::duration<double>(b - a).count();
 }
 
-double loadAverage() {
-  double load = -1;
-  if (std::FILE* f = std::fopen("/proc/loadavg", "r")) {
-    if (std::fscanf(f, "%lf", &load) != 1) load = -1;
-    std::fclose(f);
-  }
-  return load;
-}
-
 // Nearest-rank percentile (q in [0, 1]) of `v` (sorted in place).
 double percentile(std::vector<double>& v, double q) {
   if (v.empty()) return 0;

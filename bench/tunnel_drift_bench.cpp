@@ -53,6 +53,7 @@ namespace fs = std::filesystem;
 using namespace adit;
 using namespace adit::tracking;
 using Clock = std::chrono::steady_clock;
+using bench::seconds;
 
 struct Options {
   fs::path data = "/work/shared/data";
@@ -69,10 +70,6 @@ struct Options {
   double fps = 7.0;
   std::uint64_t seed = 1;
 };
-
-double seconds(Clock::time_point a, Clock::time_point b) {
-  return std::chrono::duration<double>(b - a).count();
-}
 
 std::string speedTag(double v) {
   char buf[32];

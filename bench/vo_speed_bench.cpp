@@ -39,24 +39,11 @@ namespace fs = std::filesystem;
 using namespace adit;
 using namespace adit::tracking;
 using Clock = std::chrono::steady_clock;
-
-double seconds(Clock::time_point a, Clock::time_point b) {
-  return std::chrono::duration<double>(b - a).count();
-}
-
-// 1-minute load average: how busy the shared machine was (wall times stretch above 2).
-double loadAverage() {
-  double load = -1;
-  if (std::FILE* f = std::fopen("/proc/loadavg", "r")) {
-    if (std::fscanf(f, "%lf", &load) != 1) load = -1;
-    std::fclose(f);
-  }
-  return load;
-}
+using bench::cpuSeconds;
+using bench::loadAverage;
+using bench::seconds;
 
 // Process CPU time (all threads), seconds.
-double cpuSeconds() { return static_cast<double>(std::clock()) / CLOCKS_PER_SEC; }
-
 }  // namespace
 
 int main(int argc, char** argv) {
