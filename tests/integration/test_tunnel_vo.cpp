@@ -12,6 +12,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <functional>
+#include <map>
 #include <random>
 
 #include "adit/mapping/keyframes.hpp"
@@ -42,9 +43,11 @@ struct SegmentResult {
 // cameras keep facing out, 002 Sect. V-C).
 SegmentResult runTunnelSegment(double length_m,
                                const std::function<void(VisualOdometryConfig&)>& tweak,
-                               bool verbose, bool out_and_back = false) {
+                               bool verbose, bool out_and_back = false,
+                               const char* scene_name = "tunnel",
+                               double speed_m_per_s = kSpeed_m_per_s, bool cut_route = true) {
   SegmentResult res;
-  auto named = sim::makeNamedScene("tunnel", ADIT_SHARED_DATA_DIR);
+  auto named = sim::makeNamedScene(scene_name, ADIT_SHARED_DATA_DIR);
   EXPECT_TRUE(named.isOk()) << named.status().toString();
   if (!named) return res;
   auto scene = sim::Scene::create(named->description);
@@ -56,13 +59,17 @@ SegmentResult runTunnelSegment(double length_m,
 
   sim::VehicleRigConfig vehicle_config;
   vehicle_config.width_px = 640;
-  vehicle_config.height_px = 512;  // same 40 degree hfov as the default 1280x1024
+  vehicle_config.height_px = 512;                    // same 40 degree hfov as the default 1280x1024
+  if (verbose && std::getenv("ADIT_VO_FULL_RES")) {  // the simulator's default size
+    vehicle_config.width_px = 1280;
+    vehicle_config.height_px = 1024;
+  }
   const sim::VehicleRig vehicle = sim::makeVehicleRig(vehicle_config);
   sim::MotionConfig motion;  // 7 frames/s
-  motion.speed_m_per_s = kSpeed_m_per_s;
+  motion.speed_m_per_s = speed_m_per_s;
   motion.reverse_back = out_and_back;
   std::vector<Eigen::Vector3d> route = named->route_W;
-  if (out_and_back) {
+  if (out_and_back && cut_route) {
     double along = 0;
     for (std::size_t i = 1; i < route.size(); ++i) {
       along += (route[i] - route[i - 1]).norm();
@@ -127,12 +134,33 @@ SegmentResult runTunnelSegment(double length_m,
     res.max_error_m = std::max(res.max_error_m, err);
     if (verbose) {
       std::printf(
-          "frame %3zu %-11s ref %3u det %3zu pred %3zu corr %3zu matched %3zu inl %3zu ratio "
+          "frame %3zu %-11s view %3u ref %3u%s det %3zu pred %3zu corr %3zu matched %3zu inl %3zu "
+          "ratio "
           "%.2f win %4.1f err %.3f sigma %.3f\n",
-          k, trackingStateName(tracked->state), tracked->reference, tracked->features_detected,
+          k, trackingStateName(tracked->state), tracked->view, tracked->reference,
+          tracked->reference_switched ? "*" : " ", tracked->features_detected,
           tracked->features_predicted, tracked->features_correlated, tracked->features_matched,
           tracked->inliers, tracked->inlier_ratio, tracked->mean_search_window_px, err,
           std::sqrt(tracked->covariance.topLeftCorner<3, 3>().trace()));
+      static std::map<mapping::ViewId, std::pair<Eigen::Isometry3d, Eigen::Isometry3d>> poses;
+      if (tracked->view != mapping::kNoView) poses[tracked->view] = {T_W_V, tracked->T_W_B};
+      if (tracked->state == TrackingState::kTracked && poses.count(tracked->reference)) {
+        const auto& [ref_true, ref_est] = poses[tracked->reference];
+        const Eigen::Isometry3d rel_true = ref_true.inverse() * T_W_V;
+        const Eigen::Isometry3d rel_est = ref_est.inverse() * tracked->T_W_B;
+        const Eigen::Vector3d dt = rel_est.translation() - rel_true.translation();
+        const double dr =
+            Eigen::AngleAxisd(rel_true.linear().transpose() * rel_est.linear()).angle();
+        std::printf("   rel |t| %.3f err %+.4f %+.4f %+.4f rot err %.3f deg\n",
+                    rel_true.translation().norm(), dt.x(), dt.y(), dt.z(), dr * 180 / M_PI);
+      }
+      if (k > 0) {
+        const Eigen::Vector3d e_V = T_W_V.inverse() * tracked->T_W_B.translation();
+        const Eigen::Isometry3d true_step = trajectory->T_W_V[k - 1].inverse() * T_W_V;
+        const double yaw_deg = Eigen::AngleAxisd(true_step.linear()).angle() * 180.0 / M_PI;
+        std::printf("   err_V %+.3f %+.3f %+.3f true step %.3f m %.2f deg\n", e_V.x(), e_V.y(),
+                    e_V.z(), true_step.translation().norm(), yaw_deg);
+      }
     }
   }
   res.drift = (*vo)->drift();
@@ -169,10 +197,22 @@ TEST(TunnelVo, TenMetresOfTunnelTrackedFromImagesEndWithinTwentyCentimetres) {
 }
 
 // Development aid (not run by CTest): ADIT_VO_METRES metres with per-frame output.
+// ADIT_VO_SCENE (e.g. "edgar"): that scene's whole route out and back at 0.4 m/s, as the server
+// runs it (issue 5); ADIT_VO_SMOOTH_STEPS: FeatureOptions::smooth_depth_steps (0 = off);
+// ADIT_VO_FULL_RES: 1280x1024 images (and 256 disparities) instead of 640x512.
 TEST(TunnelVoExperiment, DISABLED_Verbose) {
   const char* m = std::getenv("ADIT_VO_METRES");
-  const SegmentResult r =
-      runTunnelSegment(m ? std::atof(m) : 3.0, {}, true, std::getenv("ADIT_VO_OUT_AND_BACK"));
+  const char* scene = std::getenv("ADIT_VO_SCENE");
+  const bool named_route = scene != nullptr;
+  const auto tweak = [](VisualOdometryConfig& c) {
+    if (const char* v = std::getenv("ADIT_VO_SMOOTH_STEPS")) {
+      c.features.smooth_depth_steps = std::atoi(v);
+    }
+    if (std::getenv("ADIT_VO_FULL_RES")) c.stereo.max_disparity_px = 255;  // 1280 px: 2.1 m
+  };
+  const SegmentResult r = runTunnelSegment(
+      m ? std::atof(m) : 3.0, tweak, true, named_route || std::getenv("ADIT_VO_OUT_AND_BACK"),
+      named_route ? scene : "tunnel", named_route ? 0.4 : kSpeed_m_per_s, !named_route);
   std::printf("final %.4f m, drift %.3f %%, sigma %.4f m, switches %zu, ratio %.3f\n",
               r.drift.position_error_m.value_or(-1), r.drift.error_pct_of_distance.value_or(-1),
               r.drift.sigma_position_m, r.drift.reference_switches, r.drift.mean_inlier_ratio);

@@ -45,6 +45,31 @@ bool measured(const cv::Mat& flags, int x, int y) {
   return flags.at<std::uint8_t>(y, x) == kDisparityMeasured;
 }
 
+// FeatureOptions::smooth_depth_steps: the disparity is measured at +-k normal_step_px along
+// both image axes for k = 1..steps, and its second difference there stays within
+// max_disparity_curvature_px (a plane's disparity is affine in the pixel, so its second
+// difference is zero up to noise; a depth edge or a hole is not).
+bool smoothDepthAround(const DisparityResult& disparity, int x, int y,
+                       const FeatureOptions& options) {
+  const cv::Mat& D = disparity.disparity_px;
+  const double d0 = D.at<float>(y, x);
+  for (int k = 1; k <= options.smooth_depth_steps; ++k) {
+    const int r = k * options.normal_step_px;
+    if (x - r < 0 || x + r >= D.cols || y - r < 0 || y + r >= D.rows) return false;
+    if (!measured(disparity.flags, x - r, y) || !measured(disparity.flags, x + r, y) ||
+        !measured(disparity.flags, x, y - r) || !measured(disparity.flags, x, y + r)) {
+      return false;
+    }
+    const double cxx = D.at<float>(y, x - r) + D.at<float>(y, x + r) - 2 * d0;
+    const double cyy = D.at<float>(y - r, x) + D.at<float>(y + r, x) - 2 * d0;
+    if (std::abs(cxx) > options.max_disparity_curvature_px ||
+        std::abs(cyy) > options.max_disparity_curvature_px) {
+      return false;
+    }
+  }
+  return true;
+}
+
 class Writer {
  public:
   template <class T>
@@ -216,6 +241,12 @@ Status FeatureOptions::validate() const {
   if (refine_disparity_radius_px < 0 || refine_disparity_radius_px > 15) {
     return Status::invalidArgument("refine_disparity_radius_px", "in [0, 15]");
   }
+  if (smooth_depth_steps < 0 || smooth_depth_steps > 4) {
+    return Status::invalidArgument("smooth_depth_steps", "in [0, 4] (0 = off)");
+  }
+  if (!(max_disparity_curvature_px > 0)) {
+    return Status::invalidArgument("max_disparity_curvature_px", "must be positive");
+  }
   return Status::ok();
 }
 
@@ -327,6 +358,7 @@ StatusOr<RigFeatures> detectFeatures(const cv::Mat& image, const DisparityResult
       }
       if (!far) continue;
       double dpx = disparity.disparity_px.at<float>(c.y, c.x);
+      if (!smoothDepthAround(disparity, c.x, c.y, options)) continue;
       if (right != nullptr && options.refine_disparity_radius_px > 0) {
         const auto refined = refineDisparityAt(image, *right, Eigen::Vector2d(c.x, c.y), dpx,
                                                options.refine_disparity_radius_px);

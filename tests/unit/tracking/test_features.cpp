@@ -196,6 +196,77 @@ TEST(DetectFeatures, CoverTheGridWhereDepthIsMeasuredWithTheTrueDepth) {
   EXPECT_EQ(detectFeatures(left, disp, g, {}, bad).status().field(), "patch_radius_px");
 }
 
+// FeatureOptions::smooth_depth_steps (issue 5): corners next to a depth edge or a hole are
+// dropped, corners on a slanted plane (disparity affine in the pixel) are kept.
+TEST(DetectFeatures, DropCornersNextToDepthEdgesAndHolesButKeepSlantedPlanes) {
+  const StereoGeometry g = geometry320();
+  const Texture tex(5, 20, 7);
+  const cv::Mat left = renderShifted(tex, 320, 240, 0, 0);
+  DisparityResult disp;
+  disp.disparity_px = cv::Mat(240, 320, CV_32FC1);
+  disp.flags = cv::Mat(240, 320, CV_8UC1, cv::Scalar(kDisparityMeasured));
+  // A depth edge at x = 160 (3 m left of it, 1.5 m right) and a hole around (240, 120).
+  for (int y = 0; y < 240; ++y) {
+    for (int x = 0; x < 320; ++x) disp.disparity_px.at<float>(y, x) = x < 160 ? 20.0f : 40.0f;
+  }
+  const cv::Rect hole(230, 110, 20, 20);
+  disp.flags(hole).setTo(kDisparityNone);
+  FeatureOptions o;
+  o.features_per_cell = 1000;  // every candidate
+  o.min_distance_px = 3;
+  // Whether the depth samples of the check (+-k normal_step_px along both axes) of a feature
+  // cross the edge or fall into the hole.
+  const auto nearEdgeOrHole = [&](const Feature& f) {
+    const int x = static_cast<int>(f.px.x()), y = static_cast<int>(f.px.y());
+    for (int k = 1; k <= o.smooth_depth_steps; ++k) {
+      const int r = k * o.normal_step_px;
+      if ((x - r < 160) != (x + r < 160)) return true;
+      for (const cv::Point p : {cv::Point(x - r, y), cv::Point(x + r, y), cv::Point(x, y - r),
+                                cv::Point(x, y + r), cv::Point(x, y)}) {
+        if (hole.contains(p)) return true;
+      }
+    }
+    return false;
+  };
+  ASSERT_EQ(o.smooth_depth_steps, 2);  // on by default
+  auto on = detectFeatures(left, disp, g, StereoNoise{}, o);
+  ASSERT_TRUE(on.isOk()) << on.status().toString();
+  std::size_t near_on = 0;
+  for (const Feature& f : on->features) near_on += nearEdgeOrHole(f) ? 1 : 0;
+  EXPECT_EQ(near_on, 0u);
+  EXPECT_GT(on->features.size(), 100u);  // the rest of the image still has features
+  FeatureOptions off = o;
+  off.smooth_depth_steps = 0;
+  auto all = detectFeatures(left, disp, g, StereoNoise{}, off);
+  ASSERT_TRUE(all.isOk()) << all.status().toString();
+  std::size_t near_off = 0;
+  for (const Feature& f : all->features) near_off += nearEdgeOrHole(f) ? 1 : 0;
+  EXPECT_GT(near_off, 5u);  // the test can fail: such corners exist without the check
+  EXPECT_GT(all->features.size(), on->features.size());
+
+  // A slanted plane: disparity affine in the pixel, second differences zero. Every cell keeps
+  // its features.
+  DisparityResult slanted;
+  slanted.disparity_px = cv::Mat(240, 320, CV_32FC1);
+  slanted.flags = cv::Mat(240, 320, CV_8UC1, cv::Scalar(kDisparityMeasured));
+  for (int y = 0; y < 240; ++y) {
+    for (int x = 0; x < 320; ++x) {
+      slanted.disparity_px.at<float>(y, x) = static_cast<float>(10.0 + 0.1 * y + 0.02 * x);
+    }
+  }
+  auto s_on = detectFeatures(left, slanted, g, StereoNoise{}, o);
+  auto s_off = detectFeatures(left, slanted, g, StereoNoise{}, off);
+  ASSERT_TRUE(s_on.isOk() && s_off.isOk());
+  EXPECT_EQ(s_on->features.size(), s_off->features.size());
+
+  FeatureOptions bad = o;
+  bad.smooth_depth_steps = -1;
+  EXPECT_EQ(detectFeatures(left, disp, g, {}, bad).status().field(), "smooth_depth_steps");
+  bad = o;
+  bad.max_disparity_curvature_px = 0;
+  EXPECT_EQ(detectFeatures(left, disp, g, {}, bad).status().field(), "max_disparity_curvature_px");
+}
+
 FrameFeatures sampleFeatures() {
   FrameFeatures ff;
   std::mt19937_64 rng(7);

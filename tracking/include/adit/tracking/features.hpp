@@ -69,6 +69,19 @@ struct FeatureOptions {
   // the right image is given (0 = use the dense map's value). The pose rests on these few
   // hundred points, so they get a better estimate than the dense map needs.
   int refine_disparity_radius_px = 4;
+  // Only corners on smooth measured depth: the disparity must be measured at +-k
+  // normal_step_px along both image axes for k = 1..smooth_depth_steps, with a second
+  // difference within max_disparity_curvature_px there (0 steps = off). A corner next to a
+  // hole or a depth edge (a rib of rock against the dark drive behind it, the edge of a
+  // pillar) is often not a point of one surface, and its disparity comes from whichever side
+  // the block matcher preferred; those points are wrong by centimetres in the same way in
+  // consecutive frames, so RANSAC keeps them as a consensus and every registration is biased.
+  // On the Edgar mine (issue 5, 640x512) they biased each one-frame registration by 1-2.5 cm
+  // and 0.1-0.4 degrees: 10.5 % of distance after 3 m; with the check 2.0 % (tests/integration/
+  // test_tunnel_vo.cpp, TunnelVoExperiment). The price is fewer features: where the disparity
+  // map is mostly holes (Edgar after about 3 m) too few corners qualify and frames are lost.
+  int smooth_depth_steps = 2;
+  double max_disparity_curvature_px = 1.0;
 
   Status validate() const;
 };
