@@ -20,6 +20,7 @@
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <map>
 #include <opencv2/core.hpp>
 #include <string>
@@ -331,6 +332,10 @@ struct RigFrame {
   Status status;
 };
 
+// The id under which the last lost frame serves as a reference: it is never fused, so it has
+// no view id in the map (see VisualOdometryImpl::coast_).
+constexpr mapping::ViewId kCoastedView = std::numeric_limits<mapping::ViewId>::max();
+
 struct Registration {
   bool ok = false;
   mapping::ViewId reference = mapping::kNoView;
@@ -402,6 +407,14 @@ class VisualOdometryImpl final : public VisualOdometry {
   mapping::ViewId cached_id_ = mapping::kNoView;
   mapping::Keyframe cached_keyframe_;
   FrameFeatures cached_features_;
+  // The last lost frame, kept in memory as a reference of last resort (kCoastedView): its
+  // features at the pose the motion model gave it, with that prediction's grown covariance.
+  // Without it a lost frame adds nothing to match against, every later frame is predicted
+  // further from the last fused view, and tracking never comes back. Not fused: its pose is
+  // not measured. Cleared when a frame is tracked.
+  bool have_coast_ = false;
+  mapping::Keyframe coast_keyframe_;
+  FrameFeatures coast_features_;
 
   DriftStatistics drift_;
   Eigen::Vector3d up_W_ = Eigen::Vector3d::UnitZ();
@@ -495,6 +508,11 @@ StatusOr<std::vector<RigFrame>> VisualOdometryImpl::perRig(const StereoFrameSet&
 
 const FrameFeatures* VisualOdometryImpl::referenceFeatures(mapping::ViewId id,
                                                            mapping::Keyframe* keyframe) {
+  if (id == kCoastedView) {
+    if (!have_coast_) return nullptr;
+    *keyframe = coast_keyframe_;
+    return &coast_features_;
+  }
   if (id != cached_id_) {
     auto kf = map_->keyframe(id);
     if (!kf || !kf->payload) return nullptr;
@@ -723,7 +741,16 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
           keepBest(r);
         }
       }
-      // 3. Nothing good: the best acceptable registration (>= min_inliers, ratio >=
+      // 3. The last lost frame, if the previous frame was lost (see coast_).
+      if (!reg.ok && have_coast_) {
+        Registration r = attempt(kCoastedView);
+        if (good(r)) {
+          reg = r;
+        } else {
+          keepBest(r);
+        }
+      }
+      // 4. Nothing good: the best acceptable registration (>= min_inliers, ratio >=
       // min_inlier_ratio); its reference is given up next frame.
       if (!reg.ok) reg = best;
       if (reg.ok && reg.reference != reference_) switched = true;
@@ -742,7 +769,7 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     T_W_B = reg.T_W_Br * reg.T_Br_B;
     // 002 Eq. (6)-(7): the reference's accumulated covariance and this registration's.
     C_W_B = symmetrised(composePoseCovariance(reg.T_W_Br, reg.C_W_Br, reg.T_Br_B, reg.C_Br_B));
-    out.reference = reg.reference;
+    out.reference = reg.reference == kCoastedView ? mapping::kNoView : reg.reference;
     out.reference_switched = switched;
     out.features_matched = reg.matched;
     out.inliers = reg.inliers;
@@ -834,6 +861,10 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     // Keep the reference next frame only if it was good enough this frame.
     switch_reference_ = !(reg.ratio >= config_.reference_min_inlier_ratio &&
                           reg.inliers >= config_.reference_min_inliers);
+    // A coasted frame is not in the map: from here on, register to views of the map again
+    // (this frame is one now).
+    if (reg.reference == kCoastedView) switch_reference_ = true;
+    have_coast_ = false;
     ++drift_.tracked;
     drift_.last_inlier_ratio = reg.ratio;
     inlier_ratio_sum_ += reg.ratio;
@@ -845,6 +876,13 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     switch_reference_ = false;
   } else {
     ++drift_.lost;
+    coast_keyframe_ = mapping::Keyframe{};
+    coast_keyframe_.id = kCoastedView;
+    coast_keyframe_.T_W_S = T_W_B;
+    coast_keyframe_.covariance = C_W_B;
+    coast_features_.rigs.clear();
+    for (RigFrame& rf : rig_frames) coast_features_.rigs.push_back(std::move(rf.features));
+    have_coast_ = true;
     // Lost: the relative pose to the reference is carried by the prediction.
     C_Br_Blast_ = symmetrised(composePoseCovariance(T_Br_Blast_, C_Br_Blast_, T_step, C_step));
     T_Br_Blast_ = T_Br_Blast_ * T_step;

@@ -468,6 +468,41 @@ TEST(VisualOdometry, ACorruptReferenceKeyframeIsNotUsedAndNotAnError) {
   }
 }
 
+// With every map keyframe unreadable, frame 1 is lost; frame 2 registers to frame 1's features
+// kept in memory (reference 0: not a view of the map) at frame 1's predicted pose, so tracking
+// comes back instead of staying lost.
+TEST(VisualOdometry, AfterALostFrameTrackingComesBackThroughIt) {
+  const Corridor scene;
+  const VisualOdometryConfig config = corridorConfig();
+  mapping::TsdfVolume volume(volumeConfig());
+  mapping::KeyframeStore keyframes;
+  LocalTrackingMap local(&volume, &keyframes, config.max_depth_m);
+  CorruptingMap map(&local);
+  auto vo = VisualOdometry::create(config, &map);
+  ASSERT_TRUE(vo.isOk());
+  std::vector<TrackedFrame> out;
+  for (int k = 0; k < 3; ++k) {
+    auto f = (*vo)->process(renderSet(scene, config.rigs[0], bodyPose(k), (k + 1) * kPeriod_ns));
+    ASSERT_TRUE(f.isOk()) << f.status().toString();
+    out.push_back(std::move(*f));
+  }
+  EXPECT_EQ(out[1].state, TrackingState::kLost);
+  ASSERT_EQ(out[2].state, TrackingState::kTracked);
+  EXPECT_EQ(out[2].reference, mapping::kNoView);
+  EXPECT_TRUE(out[2].reference_switched);
+  EXPECT_NE(out[2].view, mapping::kNoView);
+  // Relative to frame 1's predicted pose, frame 2's step is measured: its error is frame 1's.
+  const Eigen::Vector3d e1 = out[1].T_W_B.translation() - bodyPose(1).translation();
+  const Eigen::Vector3d e2 = out[2].T_W_B.translation() - bodyPose(2).translation();
+  EXPECT_LT((e2 - e1).norm(), 0.01);
+  // The lost frame's grown uncertainty carries over.
+  const double var1 = out[1].covariance.topLeftCorner<3, 3>().trace();
+  const double var2 = out[2].covariance.topLeftCorner<3, 3>().trace();
+  EXPECT_GE(var2, var1);
+  EXPECT_EQ((*vo)->drift().lost, 1u);
+  EXPECT_EQ(keyframes.size(), 2u);  // frames 0 and 2; the lost frame is never fused
+}
+
 TEST(VisualOdometry, ValidatesConfigAndInputAndKeepsItsStateOnRejection) {
   VisualOdometryConfig c = corridorConfig();
   EXPECT_TRUE(c.validate().isOk());

@@ -71,7 +71,9 @@ struct RigDepth {
 enum class TrackingState {
   kInitialised,  // first frame: the pose is the configured start pose
   kTracked,      // registered to a reference view
-  kLost,         // not enough inliers: pose from the motion model only, not fused
+  kLost,         // not enough inliers: pose from the motion model only, not fused; the
+                 // frame's features stay in memory as the next frame's reference of last
+                 // resort (after the map's views), so tracking can come back
 };
 const char* trackingStateName(TrackingState state);
 
@@ -79,7 +81,8 @@ struct TrackedFrame {
   std::int64_t stamp_ns = 0;
   TrackingState state = TrackingState::kInitialised;
   mapping::ViewId view = mapping::kNoView;       // this frame's view id (0 when kLost)
-  mapping::ViewId reference = mapping::kNoView;  // the view it was registered to
+  mapping::ViewId reference = mapping::kNoView;  // the view it was registered to (0: the
+                                                 // previous, lost frame)
   bool reference_switched = false;               // a new reference view was chosen this frame
   Eigen::Isometry3d T_W_B = Eigen::Isometry3d::Identity();
   PoseCovariance6d covariance = PoseCovariance6d::Zero();  // accumulated, absoluteOrientation
