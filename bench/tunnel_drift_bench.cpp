@@ -117,28 +117,16 @@ StatusOr<fs::path> simulatedDataset(const Options& o, double speed, std::int64_t
   return dir;
 }
 
-// Depth of one tracked frame into a volume (as LocalTrackingMap::fuse does), at the tracked
-// pose, or at the true one when T_W_B_true is given (the map the same depth would give with
-// perfect tracking: separates the stereo depth's share of the map error from the drift's).
+// Depth of one tracked frame into a volume (fuseRigDepth, as LocalTrackingMap::fuse does), at
+// the tracked pose, or at the true one when T_W_B_true is given (the map the same depth would
+// give with perfect tracking: separates the stereo depth's share of the map error from the
+// drift's).
 Status fuseInto(mapping::TsdfVolume& volume, const TrackedFrame& frame, double max_depth_m,
                 const Eigen::Isometry3d* T_W_B_true = nullptr) {
   for (const RigDepth& d : frame.depth) {
-    if (d.depth_m.empty()) continue;
-    mapping::DepthImageView view;
-    view.depth_m = d.depth_m.ptr<float>();
-    view.width_px = d.depth_m.cols;
-    view.height_px = d.depth_m.rows;
-    mapping::DepthIntegrationOptions o;
-    o.view_id = frame.view;
-    o.max_depth_m = max_depth_m;
-    o.weights.kind = mapping::WeightModel::Kind::kStereoNoise;
-    o.weights.focal_px = d.focal_px;
-    o.weights.baseline_m = d.baseline_m;
-    o.weights.sigma_disparity_px = d.sigma_disparity_px;
     const Eigen::Isometry3d T_W_Cr =
         T_W_B_true ? Eigen::Isometry3d(*T_W_B_true * frame.T_W_B.inverse() * d.T_W_Cr) : d.T_W_Cr;
-    auto changed = mapping::integrateDepth(volume, view, d.intrinsics, T_W_Cr, o);
-    if (!changed) return changed.status();
+    if (Status s = fuseRigDepth(volume, d, frame.view, max_depth_m, &T_W_Cr); !s) return s;
   }
   return Status::ok();
 }

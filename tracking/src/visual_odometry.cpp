@@ -173,31 +173,38 @@ std::optional<mapping::Keyframe> LocalTrackingMap::keyframe(mapping::ViewId id) 
   return keyframes_->get(id);
 }
 
+Status fuseRigDepth(mapping::TsdfVolume& volume, const RigDepth& d, mapping::ViewId view,
+                    double max_depth_m, const Eigen::Isometry3d* T_W_Cr) {
+  if (d.depth_m.empty()) return Status::ok();
+  if (d.depth_m.type() != CV_32FC1 || !d.depth_m.isContinuous()) {
+    return Status::invalidArgument("depth_m", "must be a continuous CV_32FC1 image");
+  }
+  mapping::DepthImageView image;
+  image.depth_m = d.depth_m.ptr<float>();
+  image.width_px = d.depth_m.cols;
+  image.height_px = d.depth_m.rows;
+  mapping::DepthIntegrationOptions o;
+  o.view_id = view;
+  o.max_depth_m = max_depth_m;
+  // 002 Sect. III: measurements weighted by their stereo depth noise.
+  o.weights.kind = mapping::WeightModel::Kind::kStereoNoise;
+  o.weights.focal_px = d.focal_px;
+  o.weights.baseline_m = d.baseline_m;
+  o.weights.sigma_disparity_px = d.sigma_disparity_px;
+  auto changed =
+      mapping::integrateDepth(volume, image, d.intrinsics, T_W_Cr ? *T_W_Cr : d.T_W_Cr, o);
+  return changed ? Status::ok() : changed.status();
+}
+
 Status LocalTrackingMap::fuse(const TrackedFrame& frame) {
   if (frame.state == TrackingState::kLost) {
     return Status(StatusCode::kFailedPrecondition, "lost frames are not fused", "state");
   }
   for (std::size_t k = 0; k < frame.depth.size(); ++k) {
-    const RigDepth& d = frame.depth[k];
-    if (d.depth_m.empty()) continue;
-    if (d.depth_m.type() != CV_32FC1 || !d.depth_m.isContinuous()) {
-      return Status::invalidArgument("depth[" + std::to_string(k) + "].depth_m",
-                                     "must be a continuous CV_32FC1 image");
+    Status s = fuseRigDepth(*volume_, frame.depth[k], frame.view, max_depth_m_);
+    if (!s) {
+      return Status(s.code(), s.message(), "depth[" + std::to_string(k) + "]." + s.field());
     }
-    mapping::DepthImageView view;
-    view.depth_m = d.depth_m.ptr<float>();
-    view.width_px = d.depth_m.cols;
-    view.height_px = d.depth_m.rows;
-    mapping::DepthIntegrationOptions o;
-    o.view_id = frame.view;
-    o.max_depth_m = max_depth_m_;
-    // 002 Sect. III: measurements weighted by their stereo depth noise.
-    o.weights.kind = mapping::WeightModel::Kind::kStereoNoise;
-    o.weights.focal_px = d.focal_px;
-    o.weights.baseline_m = d.baseline_m;
-    o.weights.sigma_disparity_px = d.sigma_disparity_px;
-    auto changed = mapping::integrateDepth(*volume_, view, d.intrinsics, d.T_W_Cr, o);
-    if (!changed) return changed.status();
   }
   if (frame.keyframe) return keyframes_->add(*frame.keyframe);
   return Status::ok();

@@ -183,6 +183,14 @@ StatusOr<PoseRefinement> refinePoseMahalanobis(
     const PointCovList3d& cov_b, const Eigen::Isometry3d& T_init, std::vector<bool> inliers = {},
     double mahalanobis_threshold_sq = 7.815, int rounds = 3);
 
+// One rig's depth of a tracked frame into a volume, as LocalTrackingMap::fuse does it: the
+// frame's view id, depths up to max_depth_m, weighted by the rig's stereo depth noise (002
+// Sect. III). T_W_Cr, when given, replaces depth.T_W_Cr (e.g. the true pose, for scoring).
+// kInvalidArgument naming "depth_m" unless it is a continuous CV_32FC1 image (an empty one
+// fuses nothing); the errors of mapping::integrateDepth.
+Status fuseRigDepth(mapping::TsdfVolume& volume, const RigDepth& depth, mapping::ViewId view,
+                    double max_depth_m, const Eigen::Isometry3d* T_W_Cr = nullptr);
+
 struct VisualOdometryConfig {
   std::vector<BodyRig> rigs;  // at least one; estimated jointly as one rigid body
   std::string run = "run";    // recorded in keyframes
