@@ -122,16 +122,20 @@ TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
     const Eigen::Matrix3d L = C.llt().matrixL();
     return Eigen::Vector3d(L * Eigen::Vector3d(n01(rng), n01(rng), n01(rng)));
   };
+  // Both point sets with their noise drawn from their covariances.
+  const auto noisyPoints = [&] {
+    std::pair<PointList3d, PointList3d> ab;
+    for (std::size_t i = 0; i < b.size(); ++i) {
+      ab.first.push_back(T * b[i] + sample(ca[i]));
+      ab.second.push_back(b[i] + sample(cb[i]));
+    }
+    return ab;
+  };
   const int trials = 1500;
   PoseCovariance6d mc = PoseCovariance6d::Zero();
   PoseCovariance6d predicted = PoseCovariance6d::Zero();
   for (int t = 0; t < trials; ++t) {
-    PointList3d a_noisy, b_noisy;
-    for (int i = 0; i < n; ++i) {
-      a_noisy.push_back(T * b[static_cast<std::size_t>(i)] +
-                        sample(ca[static_cast<std::size_t>(i)]));
-      b_noisy.push_back(b[static_cast<std::size_t>(i)] + sample(cb[static_cast<std::size_t>(i)]));
-    }
+    const auto [a_noisy, b_noisy] = noisyPoints();
     // Start from the unweighted Horn solution, as after RANSAC.
     auto horn = absoluteOrientation(a_noisy, b_noisy);
     ASSERT_TRUE(horn.isOk());
@@ -151,12 +155,7 @@ TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
   // And the ML estimate beats the unweighted one (the point of the refinement).
   PoseCovariance6d horn_mc = PoseCovariance6d::Zero();
   for (int t = 0; t < 300; ++t) {
-    PointList3d a_noisy, b_noisy;
-    for (int i = 0; i < n; ++i) {
-      a_noisy.push_back(T * b[static_cast<std::size_t>(i)] +
-                        sample(ca[static_cast<std::size_t>(i)]));
-      b_noisy.push_back(b[static_cast<std::size_t>(i)] + sample(cb[static_cast<std::size_t>(i)]));
-    }
+    const auto [a_noisy, b_noisy] = noisyPoints();
     auto horn = absoluteOrientation(a_noisy, b_noisy);
     ASSERT_TRUE(horn.isOk());
     const Eigen::Matrix<double, 6, 1> e = poseDifference(horn->T_A_B, T);
