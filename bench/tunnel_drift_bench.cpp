@@ -33,12 +33,16 @@
 #include <string>
 #include <vector>
 
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
 #include "adit/mapping/compare.hpp"
 #include "adit/mapping/integrators.hpp"
 #include "adit/mapping/keyframes.hpp"
 #include "adit/mapping/mesh_io.hpp"
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/tsdf_volume.hpp"
+#include "adit/tracking/features.hpp"
 #include "adit/tracking/map_evaluation.hpp"
 #include "adit/tracking/registration.hpp"
 #include "adit/tracking/sources/dataset.hpp"
@@ -69,7 +73,63 @@ struct Options {
   int width = 1280, height = 1024;
   double fps = 7.0;
   std::uint64_t seed = 1;
+  int progress_every = 20;  // a progress line every N frame sets
+  // --dump K DIR: frame set K's rectified left images, disparity and features per rig as PNGs.
+  std::int64_t dump_frame = -1;
+  fs::path dump_dir;
 };
+
+// What the tracker saw in one frame set, as images (--dump): per rig the rectified left image
+// with the detected features drawn, and the disparity (measured pixels, brighter = nearer).
+void dumpFrameSet(const StereoFrameSet& set, const VisualOdometryConfig& config,
+                  const fs::path& dir, std::size_t k) {
+  std::error_code ec;
+  fs::create_directories(dir, ec);
+  for (std::size_t r = 0; r < config.rigs.size(); ++r) {
+    auto rect = StereoRectifier::create(config.rigs[r].rig);
+    if (!rect) return;
+    cv::Mat left, right;
+    if (!rect->rectify(set.left[r], set.right[r], &left, &right)) return;
+    auto stereo = stereoOptionsForDepthRange(config.stereo, rect->geometry(), config.min_depth_m,
+                                             config.max_depth_m);
+    if (!stereo) return;
+    auto disparity = computeDisparity(left, right, *stereo);
+    if (!disparity) return;
+    FeatureOptions fo = config.features;
+    fo.max_depth_m = config.max_depth_m;
+    auto features = detectFeatures(left, *disparity, rect->geometry(), config.noise, fo,
+                                   static_cast<std::uint32_t>(r), &right);
+    cv::Mat shown;
+    cv::cvtColor(left, shown, cv::COLOR_GRAY2BGR);
+    if (features) {
+      for (const auto& f : features->features) {
+        cv::circle(shown, cv::Point(static_cast<int>(f.px.x()), static_cast<int>(f.px.y())), 3,
+                   cv::Scalar(0, 0, 255), 1);
+      }
+    }
+    cv::Mat disparity_8u(left.size(), CV_8UC1, cv::Scalar(0));
+    const double scale = 255.0 / std::max(1, stereo->max_disparity_px);
+    for (int y = 0; y < left.rows; ++y) {
+      for (int x = 0; x < left.cols; ++x) {
+        const float d = disparity->disparity_px.at<float>(y, x);
+        if (disparity->flags.at<std::uint8_t>(y, x) == kDisparityMeasured && std::isfinite(d)) {
+          disparity_8u.at<std::uint8_t>(y, x) =
+              cv::saturate_cast<std::uint8_t>(std::max(1.0, d * scale));
+        }
+      }
+    }
+    const std::string stem = "frame" + std::to_string(k) + "_rig" + std::to_string(r);
+    cv::imwrite((dir / (stem + "_features.png")).string(), shown);
+    cv::imwrite((dir / (stem + "_disparity.png")).string(), disparity_8u);
+    std::fprintf(
+        stderr,
+        "  dump %s: horopter [%d, %d] px, %.0f %% of pixels measured, %zu features -> "
+        "%s\n",
+        stem.c_str(), stereo->min_disparity_px, stereo->max_disparity_px,
+        100.0 * static_cast<double>(disparity->measured) / static_cast<double>(left.total()),
+        features ? features->features.size() : std::size_t{0}, dir.c_str());
+  }
+}
 
 std::string speedTag(double v) {
   char buf[32];
@@ -81,9 +141,11 @@ std::string speedTag(double v) {
 // is complete only when the marker file exists, so an interrupted simulation is redone).
 StatusOr<fs::path> simulatedDataset(const Options& o, double speed, std::int64_t max_frames) {
   char key[256];
-  std::snprintf(key, sizeof key, "%s_vehicle_out-and-back_r%.1f_v%.3f_fps%.2f_%dx%d_f%lld_seed%llu",
+  std::snprintf(key, sizeof key,
+                "%s_vehicle_out-and-back_r%.1f_v%.3f_fps%.2f_%dx%d_f%lld_seed%llu_render%d",
                 o.scene.c_str(), o.route_m, speed, o.fps, o.width, o.height,
-                static_cast<long long>(max_frames), static_cast<unsigned long long>(o.seed));
+                static_cast<long long>(max_frames), static_cast<unsigned long long>(o.seed),
+                sim::kRenderVersion);
   const fs::path dir = o.cache / key;
   if (fs::exists(dir / "complete")) {
     std::fprintf(stderr, "tunnel_drift: cached dataset %s\n", dir.c_str());
@@ -208,8 +270,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   config.rigs = body->rigs;
   config.run = "tunnel_drift_" + tag;
   config.T_W_B_start = truth.begin()->second;  // the survey's known start point
-  // The horopter scales with the image width (128 disparities at 640 px: 2.1 m nearest depth).
-  config.stereo.max_disparity_px = 128 * std::max(1, o.width / 640) - 1;
+  // The horopter comes from each rig's geometry and [min_depth_m, max_depth_m] (defaults).
   config.stereo.fill_holes = false;  // holes are not measurements
   mapping::TsdfVolume volume(volumeConfig());
   mapping::KeyframeStore keyframes;
@@ -245,6 +306,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
       return 1;
     }
     const Eigen::Isometry3d& T_W_B_true = it->second;
+    if (static_cast<std::int64_t>(k) == o.dump_frame) dumpFrameSet(set, config, o.dump_dir, k);
     auto tracked = (*vo)->process(set);
     if (!tracked) {
       std::fprintf(stderr, "tunnel_drift: frame %zu: %s\n", k, tracked.status().toString().c_str());
@@ -282,14 +344,17 @@ int runOne(const Options& o, double speed, bench::Report& report) {
         views.push_back(v);
       }
     }
-    if (k % 20 == 0) {
+    if (k % static_cast<std::size_t>(o.progress_every) == 0) {
       const double err = (tracked->T_W_B.translation() - T_W_B_true.translation()).norm();
       std::fprintf(stderr,
-                   "  %s frame %zu/%zu %s%s ref %u matched %zu inliers %zu err %.3f m sigma "
-                   "%.3f m (%.1f frames/s)\n",
+                   "  %s frame %zu/%zu %s%s ref %u detected %zu predicted %zu correlated %zu "
+                   "matched %zu inliers %zu window %.1f px err %.3f m sigma %.3f m (%.1f "
+                   "frames/s)\n",
                    tag.c_str(), k, source->size(), trackingStateName(tracked->state),
-                   returning ? " (return)" : "", tracked->reference, tracked->features_matched,
-                   tracked->inliers, err, (*vo)->drift().sigma_position_m,
+                   returning ? " (return)" : "", tracked->reference, tracked->features_detected,
+                   tracked->features_predicted, tracked->features_correlated,
+                   tracked->features_matched, tracked->inliers, tracked->mean_search_window_px, err,
+                   (*vo)->drift().sigma_position_m,
                    static_cast<double>(k + 1) / seconds(t0, Clock::now()));
     }
   }
@@ -475,6 +540,11 @@ int main(int argc, char** argv) {
       o.width = std::atoi(argv[++i]);
     else if (arg("--height"))
       o.height = std::atoi(argv[++i]);
+    else if (std::strcmp(argv[i], "--dump") == 0 && i + 2 < argc) {
+      o.dump_frame = std::atoll(argv[++i]);
+      o.dump_dir = argv[++i];
+    } else if (arg("--progress-every"))
+      o.progress_every = std::max(1, std::atoi(argv[++i]));
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
     else {
@@ -482,7 +552,7 @@ int main(int argc, char** argv) {
           stderr,
           "usage: tunnel_drift_bench [--data DIR] [--cache DIR] [--keep DIR] [--scene "
           "NAME] [--speeds 0.3,0.4,0.5] [--frames N] [--length-m L] [--route-m M] [--width W] "
-          "[--height H] [--seed S]\n");
+          "[--height H] [--seed S] [--progress-every N] [--dump K DIR]\n");
       return 2;
     }
   }

@@ -128,8 +128,7 @@ int main(int argc, char** argv) {
   for (std::size_t r = 0; r < vehicle.rigs.size(); ++r)
     config.rigs.push_back({vehicle.rigs[r], vehicle.T_V_L[r]});
   config.T_W_B_start = trajectory->T_W_V.front();
-  config.stereo.max_disparity_px = 128 * std::max(1, width / 640) - 1;
-  config.stereo.fill_holes = false;
+  config.stereo.fill_holes = false;  // the horopter: from each rig's geometry (defaults)
   mapping::VolumeConfig vc;
   vc.voxel_size_m = 0.0625;  // 002 Sect. III
   vc.truncation_m = 0.25;
@@ -182,10 +181,19 @@ int main(int argc, char** argv) {
       }
       pairs.emplace_back(l, rr);
     }
+  // The peer searches the same horopter as the tracker (rig 0's, from the depth range).
+  auto horopter = stereoOptionsForDepthRange(config.stereo, rectifiers.front().geometry(),
+                                             config.min_depth_m, config.max_depth_m);
+  if (!horopter) {
+    std::fprintf(stderr, "vo_speed: %s\n", horopter.status().toString().c_str());
+    return 1;
+  }
+  const int num_disparities =
+      (horopter->max_disparity_px - horopter->min_disparity_px + 1 + 15) / 16 * 16;
   constexpr int kBlock = 5;
-  cv::Ptr<cv::StereoSGBM> sgbm =
-      cv::StereoSGBM::create(0, 128, kBlock, 8 * kBlock * kBlock, 32 * kBlock * kBlock, 1, 63, 10,
-                             100, 32, cv::StereoSGBM::MODE_SGBM);
+  cv::Ptr<cv::StereoSGBM> sgbm = cv::StereoSGBM::create(
+      horopter->min_disparity_px, num_disparities, kBlock, 8 * kBlock * kBlock,
+      32 * kBlock * kBlock, 1, 63, 10, 100, 32, cv::StereoSGBM::MODE_SGBM);
   cv::Mat d16;
   sgbm->compute(pairs.front().first, pairs.front().second, d16);  // warm-up
   const auto t_peer = Clock::now();
@@ -195,8 +203,10 @@ int main(int argc, char** argv) {
 
   bench::note(
       "vo_speed: %d timed frame sets (after %d warm-up), %zu rigs, %dx%d, %u threads; "
-      "%zu lost; %zu keyframes",
-      timed, warmup, vehicle.rigs.size(), width, height, cores, lost, keyframes.size());
+      "%zu lost; %zu keyframes; horopter [%d, %d] px (depths %.1f-%.0f m)",
+      timed, warmup, vehicle.rigs.size(), width, height, cores, lost, keyframes.size(),
+      horopter->min_disparity_px, horopter->max_disparity_px, config.min_depth_m,
+      config.max_depth_m);
   bench::Report report;
   const double fps = timed / vo_s;
   report.atLeast("frames_per_s", fps, 15.0, 2);

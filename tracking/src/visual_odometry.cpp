@@ -111,6 +111,9 @@ Status VisualOdometryConfig::validate() const {
     return Status::invalidArgument("noise.sigma_pixel_px", "must be >= 0");
   }
   if (!(max_depth_m > 0)) return Status::invalidArgument("max_depth_m", "must be positive");
+  if (horopter_from_depth_range && !(min_depth_m > 0 && min_depth_m < max_depth_m)) {
+    return Status::invalidArgument("min_depth_m", "must be in (0, max_depth_m)");
+  }
   if (!(reference_min_inlier_ratio > 0 && reference_min_inlier_ratio <= 1)) {
     return Status::invalidArgument("reference_min_inlier_ratio", "in (0, 1]");
   }
@@ -330,6 +333,7 @@ struct RigState {
   mapping::PinholeIntrinsics intrinsics;
   cv::Mat left_rect, right_rect;  // reused between frames
   cv::Mat left_f32;               // left_rect as float, for the correlation (reused)
+  StereoMatchingOptions stereo;   // config.stereo with this rig's horopter
 };
 
 struct RigFrame {
@@ -469,7 +473,7 @@ StatusOr<std::vector<RigFrame>> VisualOdometryImpl::perRig(const StereoFrameSet&
       rf.status = s;
       return;
     }
-    auto disp = computeDisparity(rs.left_rect, rs.right_rect, config_.stereo);
+    auto disp = computeDisparity(rs.left_rect, rs.right_rect, rs.stereo);
     if (!disp) {
       rf.status = disp.status();
       return;
@@ -924,6 +928,26 @@ void VisualOdometryImpl::setGroundTruth(const Eigen::Isometry3d& T_W_B_true) {
 
 }  // namespace
 
+StatusOr<StereoMatchingOptions> stereoOptionsForDepthRange(const StereoMatchingOptions& base,
+                                                           const StereoGeometry& geometry,
+                                                           double min_depth_m, double max_depth_m) {
+  if (!(min_depth_m > 0 && min_depth_m < max_depth_m)) {
+    return Status::invalidArgument("min_depth_m", "must be in (0, max_depth_m)");
+  }
+  StereoMatchingOptions o = base;
+  const double fb = geometry.fx_px * geometry.baseline_m;
+  o.min_disparity_px =
+      std::max(0, static_cast<int>(std::floor(fb / max_depth_m - geometry.doffs_px)) - 1);
+  o.max_disparity_px = std::max(o.min_disparity_px + 15,
+                                static_cast<int>(std::ceil(fb / min_depth_m - geometry.doffs_px)));
+  if (auto s = o.validate(); !s) {
+    return Status::invalidArgument(s.field(), "horopter [" + std::to_string(o.min_disparity_px) +
+                                                  ", " + std::to_string(o.max_disparity_px) +
+                                                  "] px: " + s.message());
+  }
+  return o;
+}
+
 StatusOr<std::unique_ptr<VisualOdometry>> VisualOdometry::create(const VisualOdometryConfig& config,
                                                                  TrackingMap* map) {
   if (auto s = config.validate(); !s) return s;
@@ -936,8 +960,17 @@ StatusOr<std::unique_ptr<VisualOdometry>> VisualOdometry::create(const VisualOdo
       return Status(rect.status().code(), rect.status().message(),
                     "rigs[" + std::to_string(k) + "].rig." + rect.status().field());
     }
-    RigState rs{std::move(*rect), {}, {}, {}, {}, {}, {}};
+    RigState rs{std::move(*rect), {}, {}, {}, {}, {}, {}, config.stereo};
     rs.geometry = rs.rectifier.geometry();
+    if (config.horopter_from_depth_range) {
+      auto horopter = stereoOptionsForDepthRange(config.stereo, rs.geometry, config.min_depth_m,
+                                                 config.max_depth_m);
+      if (!horopter) {
+        return Status::invalidArgument(
+            "min_depth_m", "rig " + std::to_string(k) + ": " + horopter.status().message());
+      }
+      rs.stereo = *horopter;
+    }
     // OpenCV's R1 takes points of the unrectified left camera L into the rectified Cr.
     Eigen::Isometry3d T_L_Cr = Eigen::Isometry3d::Identity();
     T_L_Cr.linear() = rs.rectifier.rectification().R1.transpose();

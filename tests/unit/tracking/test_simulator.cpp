@@ -258,6 +258,70 @@ TEST(SimRender, SameSeedSameImageDifferentSeedDifferentImage) {
   EXPECT_EQ(cv::norm(a->image, d->image, cv::NORM_INF), 0.0);
 }
 
+// Both images of a rig are lit by one lamp, so a surface point reads the same in both (a light
+// on each camera would make them differ by the 1 / r^2 and incidence of two light positions:
+// about 10 % here, 20 DN).
+TEST(SimRender, StereoPairIsLitByOneLight) {
+  SceneDescription d = makePlaneScene({0, 0, 0}, {-1, 0, 0});
+  for (auto& p : d.primitives) p.material = Material{Material::Kind::kUniform, 0.6};
+  auto scene = build(std::move(d));
+  ASSERT_TRUE(scene);
+  StereoRig rig;
+  rig.name = "rig";
+  rig.left = smallCamera();
+  rig.left.name = "left";
+  rig.right = smallCamera();
+  rig.right.name = "right";
+  rig.T_L_R.translation() = Eigen::Vector3d(0.3, 0, 0);
+  // The left camera 1 m in front of the wall, looking at it; the rig's x along world -y.
+  const Eigen::Isometry3d T_W_L = lookAt({-1.0, 0.15, 0.0}, {0.0, 0.15, 0.0});
+  RenderConfig cfg = noiselessConfig();
+  cfg.light_dn_at_1m = 300;
+  Renderer r(scene, cfg);
+  auto pair = r.renderStereo(rig, T_W_L, 3);
+  ASSERT_TRUE(pair.isOk()) << pair.status().toString();
+  const Eigen::Isometry3d T_R_W = (T_W_L * rig.T_L_R).inverse();
+  double max_diff = 0;
+  int compared = 0;
+  for (int v = 20; v < rig.left.height_px - 20; v += 7) {
+    for (int u = 20; u < rig.left.width_px - 20; u += 7) {
+      const cv::Vec3f p = pair->first.points_W.at<cv::Vec3f>(v, u);
+      const Eigen::Vector2d q = rig.right.project(T_R_W * Eigen::Vector3d(p[0], p[1], p[2]));
+      const int ur = static_cast<int>(std::lround(q.x())),
+                vr = static_cast<int>(std::lround(q.y()));
+      if (ur < 1 || vr < 1 || ur >= rig.right.width_px - 1 || vr >= rig.right.height_px - 1)
+        continue;
+      max_diff = std::max(max_diff, std::abs(double(pair->first.image.at<std::uint8_t>(v, u)) -
+                                             double(pair->second.image.at<std::uint8_t>(vr, ur))));
+      ++compared;
+    }
+  }
+  EXPECT_GT(compared, 200);
+  EXPECT_LE(max_diff, 2.0);  // rounding and the half-pixel of the nearest right pixel
+}
+
+TEST(SimRender, AutoExposureDrivesThePercentileToItsTarget) {
+  AutoExposureConfig c;  // 98th percentile to 220 DN, at most 4x per frame
+  AutoExposure ae(c, 1.0);
+  cv::Mat dim(100, 100, CV_8UC1, cv::Scalar(110));
+  EXPECT_FALSE(ae.update(dim));
+  EXPECT_NEAR(ae.exposure(), 2.0, 1e-12);  // 110 -> 220
+  cv::Mat right(100, 100, CV_8UC1, cv::Scalar(220));
+  EXPECT_TRUE(ae.update(right));
+  EXPECT_NEAR(ae.exposure(), 2.0, 1e-12);
+  cv::Mat burnt(100, 100, CV_8UC1, cv::Scalar(255));
+  EXPECT_FALSE(ae.update(burnt));
+  EXPECT_NEAR(ae.exposure(), 0.5, 1e-12);  // saturated: the largest step down
+  // 97 % dark, 3 % bright: the 98th percentile is in the bright part.
+  cv::Mat mixed(100, 100, CV_8UC1, cv::Scalar(10));
+  mixed.rowRange(0, 3).setTo(55);
+  ae.update(mixed);
+  EXPECT_NEAR(ae.exposure(), 2.0, 1e-12);  // 55 -> 220 is 4x, the cap
+  c.max_step = 0.5;
+  EXPECT_FALSE(c.validate().isOk());
+  EXPECT_EQ(c.validate().field(), "auto_exposure.max_step");
+}
+
 TEST(SimRender, TunnelViewHasValidDepthAndTexture) {
   TunnelConfig tc;
   auto scene = build(makeTunnelScene(tc));

@@ -199,7 +199,14 @@ struct VisualOdometryConfig {
   Eigen::Isometry3d T_W_B_start = Eigen::Isometry3d::Identity();  // the survey's origin
   StereoMatchingOptions stereo;
   StereoNoise noise;
-  double max_depth_m = 10.0;                // features and fused depth beyond are dropped
+  double max_depth_m = 10.0;  // features and fused depth beyond are dropped
+  // The horopter of 001_5f9b9d9eea81568f.txt, per rig from its geometry: disparities
+  // [f b / max_depth_m - 1, f b / min_depth_m] are searched, replacing
+  // stereo.min/max_disparity_px (which stay in force when horopter_from_depth_range is false).
+  // A fixed 128-disparity range sees nothing nearer than f b / 127: 2.1 m for the simulator's
+  // 0.3 m rigs at 640 px and 4.2 m at 1280 px, most of a 3-5 m mine drive's walls.
+  bool horopter_from_depth_range = true;
+  double min_depth_m = 0.8;
   double reference_min_inlier_ratio = 0.7;  // 002 Sect. V: switch the reference below this
   std::size_t min_inliers = 12;             // fewer: the frame is kLost
   RansacOptions ransac;
@@ -245,6 +252,13 @@ struct VisualOdometryConfig {
   // Names the bad field ("rigs[1].rig.left.fx_px", "reference_min_inlier_ratio", ...).
   Status validate() const;
 };
+
+// The matching options with the horopter of a rig whose depths lie in [min_depth_m,
+// max_depth_m] (see VisualOdometryConfig::horopter_from_depth_range). kInvalidArgument naming
+// "min_depth_m" or the matching field the range cannot satisfy.
+StatusOr<StereoMatchingOptions> stereoOptionsForDepthRange(const StereoMatchingOptions& base,
+                                                           const StereoGeometry& geometry,
+                                                           double min_depth_m, double max_depth_m);
 
 class VisualOdometry {
  public:

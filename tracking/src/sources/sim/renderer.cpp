@@ -4,6 +4,7 @@
 #include <tbb/parallel_for.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstring>
 #include <limits>
@@ -112,9 +113,12 @@ std::shared_ptr<const Renderer::RayTable> Renderer::rayTable(const CameraModel& 
 }
 
 StatusOr<RenderOutput> Renderer::render(const CameraModel& camera, const Eigen::Isometry3d& T_W_C,
-                                        std::uint64_t seed) const {
+                                        std::uint64_t seed, const Eigen::Vector3d* light_W) const {
   if (auto s = camera.validate(); !s) return s;
   if (auto s = validatePose(T_W_C, "T_W_C"); !s) return s;
+  if (light_W && !light_W->allFinite()) {
+    return Status::invalidArgument("light_W", "not finite");
+  }
   const RenderConfig cfg = config_;
   if (cfg.supersampling < 1 || cfg.supersampling > 8) {
     return Status::invalidArgument("supersampling", "must be in [1, 8]");
@@ -132,6 +136,8 @@ StatusOr<RenderOutput> Renderer::render(const CameraModel& camera, const Eigen::
   const Eigen::Matrix3f R = T_W_C.linear().cast<float>();
   const Eigen::Vector3f o = T_W_C.translation().cast<float>();
   const Eigen::Vector3d o_d = T_W_C.translation();
+  const bool light_at_camera = light_W == nullptr;
+  const Eigen::Vector3f lo = light_at_camera ? o : light_W->cast<float>();
   const float gain = static_cast<float>(cfg.exposure * cfg.light_dn_at_1m);
   const float ambient = static_cast<float>(cfg.ambient_dn);
   const float noise_dn = static_cast<float>(cfg.read_noise_dn);
@@ -192,9 +198,15 @@ StatusOr<RenderOutput> Renderer::render(const CameraModel& camera, const Eigen::
             const float t = h ? rh.ray.tfar[l] : 1.f;
             const float d2 = dx * dx + dy * dy + dz * dz;
             const float n2 = nx * nx + ny * ny + nz * nz;
+            // From the hit point to the light (the camera centre o when light_at_camera).
+            const float qx = lo.x() - (o.x() + t * dx), qy = lo.y() - (o.y() + t * dy),
+                        qz = lo.z() - (o.z() + t * dz);
+            const float q2 = light_at_camera ? t * t * d2 : qx * qx + qy * qy + qz * qz;
+            const float ndq =
+                light_at_camera ? t * (nx * dx + ny * dy + nz * dz) : nx * qx + ny * qy + nz * qz;
             hit_[l] = h ? 1.f : 0.f;
-            cos_[l] = std::abs(nx * dx + ny * dy + nz * dz) / std::sqrt(d2 * n2);
-            inv_r2_[l] = 1.f / std::max(t * t * d2, 1e-6f);
+            cos_[l] = std::abs(ndq) / std::sqrt(std::max(q2 * n2, 1e-12f));
+            inv_r2_[l] = 1.f / std::max(q2, 1e-6f);
             dlen_[l] = std::sqrt(d2);
           }
           // Albedo of the whole packet: noise textures in one vectorised call.
@@ -306,11 +318,64 @@ StatusOr<RenderOutput> Renderer::render(const CameraModel& camera, const Eigen::
 StatusOr<std::pair<RenderOutput, RenderOutput>> Renderer::renderStereo(
     const StereoRig& rig, const Eigen::Isometry3d& T_W_L, std::uint64_t seed) const {
   if (auto s = rig.validate(); !s) return s;
-  auto left = render(rig.left, T_W_L, seed);
+  // One light for both images: the rig's lamp midway between the camera centres.
+  const Eigen::Isometry3d T_W_R = T_W_L * rig.T_L_R;
+  const Eigen::Vector3d light_W = 0.5 * (T_W_L.translation() + T_W_R.translation());
+  auto left = render(rig.left, T_W_L, seed, &light_W);
   if (!left) return left.status();
-  auto right = render(rig.right, T_W_L * rig.T_L_R, splitmix64(seed ^ 0x52494748544e4f49ull));
+  auto right = render(rig.right, T_W_R, splitmix64(seed ^ 0x52494748544e4f49ull), &light_W);
   if (!right) return right.status();
   return std::make_pair(std::move(*left), std::move(*right));
+}
+
+// --- Auto exposure ---------------------------------------------------------------------------
+
+Status AutoExposureConfig::validate() const {
+  if (!(percentile > 0 && percentile < 1)) {
+    return Status::invalidArgument("auto_exposure.percentile", "must be in (0, 1)");
+  }
+  if (!(target_dn >= 1 && target_dn < 255)) {
+    return Status::invalidArgument("auto_exposure.target_dn", "must be in [1, 255)");
+  }
+  if (!(max_step > 1 && std::isfinite(max_step))) {
+    return Status::invalidArgument("auto_exposure.max_step", "must be finite and > 1");
+  }
+  if (!(min_exposure > 0 && max_exposure >= min_exposure && std::isfinite(max_exposure))) {
+    return Status::invalidArgument("auto_exposure.min_exposure",
+                                   "need 0 < min_exposure <= max_exposure, finite");
+  }
+  return {};
+}
+
+AutoExposure::AutoExposure(AutoExposureConfig config, double initial_exposure)
+    : config_(config), exposure_(initial_exposure) {}
+
+bool AutoExposure::update(const cv::Mat& image) {
+  if (!config_.enabled || image.empty() || image.type() != CV_8UC1) return true;
+  std::array<std::size_t, 256> histogram{};
+  for (int v = 0; v < image.rows; ++v) {
+    const auto* row = image.ptr<std::uint8_t>(v);
+    for (int u = 0; u < image.cols; ++u) ++histogram[row[u]];
+  }
+  const auto total = static_cast<double>(image.total());
+  const double rank = config_.percentile * total;
+  std::size_t below = 0;
+  int dn = 255;
+  for (int i = 0; i < 256; ++i) {
+    below += histogram[static_cast<std::size_t>(i)];
+    if (static_cast<double>(below) >= rank) {
+      dn = i;
+      break;
+    }
+  }
+  // A burnt-out quantile (254, 255) only says "too bright": take the largest step down.
+  const double ratio = dn >= 254 ? 1.0 / config_.max_step
+                                 : std::clamp(config_.target_dn / std::max(dn, 1),
+                                              1.0 / config_.max_step, config_.max_step);
+  const double next = std::clamp(exposure_ * ratio, config_.min_exposure, config_.max_exposure);
+  const bool settled = std::abs(next / exposure_ - 1.0) < 0.05;
+  exposure_ = next;
+  return settled;
 }
 
 // --- Calibration error injection ----------------------------------------------------------

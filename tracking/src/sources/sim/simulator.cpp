@@ -226,6 +226,7 @@ Status runSimulation(const SimulationConfig& c,
   if (c.motion != "out-and-back" && c.motion != "out") {
     return Status::invalidArgument("motion", "unknown motion (known: out-and-back, out)");
   }
+  if (auto s = c.auto_exposure.validate(); !s) return s;
   auto named = makeNamedScene(c.scene, c.data_dir);
   if (!named) return named.status();
   RenderConfig render = named->render;
@@ -298,6 +299,10 @@ Status runSimulation(const SimulationConfig& c,
   add("sim.route_length_m", str(traj->path_length_m));
   add("sim.light_dn_at_1m", str(render.light_dn_at_1m));
   add("sim.read_noise_dn", str(render.read_noise_dn));
+  add("sim.auto_exposure", c.auto_exposure.enabled
+                               ? "percentile " + str(c.auto_exposure.percentile) + " at " +
+                                     str(c.auto_exposure.target_dn) + " DN, per rig"
+                               : "off");
   add("sim.calibration_error.focal_rel_sigma", str(c.calibration_error.focal_rel_sigma));
   add("sim.calibration_error.principal_px_sigma", str(c.calibration_error.principal_px_sigma));
   add("sim.calibration_error.k1_sigma", str(c.calibration_error.k1_sigma));
@@ -318,6 +323,22 @@ Status runSimulation(const SimulationConfig& c,
   Renderer renderer(*scene, render);
   std::size_t steps = traj->T_W_V.size();
   if (c.max_frames >= 0) steps = std::min(steps, static_cast<std::size_t>(c.max_frames));
+  // Per rig exposure control, settled on the first pose before the run starts (a crew starts
+  // the cameras before driving off).
+  std::vector<AutoExposure> exposure;
+  for (std::size_t r = 0; r < vehicle.rigs.size(); ++r) {
+    exposure.emplace_back(c.auto_exposure, render.exposure);
+    if (!c.auto_exposure.enabled || steps == 0) continue;
+    for (int i = 0; i < 12; ++i) {
+      RenderConfig rc = render;
+      rc.exposure = exposure[r].exposure();
+      renderer.setConfig(rc);
+      auto images = renderer.renderStereo(vehicle.rigs[r], traj->T_W_V[0] * vehicle.T_V_L[r],
+                                          mix(c.seed, 0xE4705E));
+      if (!images) return images.status();
+      if (exposure[r].update(images->first.image)) break;
+    }
+  }
   const auto t0 = Clock::now();
   for (std::size_t k = 0; k < steps; ++k) {
     const Eigen::Isometry3d& T_W_V = traj->T_W_V[k];
@@ -325,8 +346,12 @@ Status runSimulation(const SimulationConfig& c,
     for (std::size_t r = 0; r < vehicle.rigs.size(); ++r) {
       const StereoRig& truth = vehicle.rigs[r];
       const Eigen::Isometry3d T_W_L = T_W_V * vehicle.T_V_L[r];
+      RenderConfig rc = render;
+      rc.exposure = exposure[r].exposure();
+      renderer.setConfig(rc);
       auto images = renderer.renderStereo(truth, T_W_L, mix(mix(c.seed, k), r));
       if (!images) return images.status();
+      exposure[r].update(images->first.image);
       Frame left{truth.left.name, k, stamp, images->first.image};
       Frame right{truth.right.name, k, stamp, images->second.image};
       if (auto s = (*writer)->writeFrame(left); !s) return s;

@@ -4,7 +4,8 @@
 // Image model (per pixel, one ray per sub-sample through the *distorted* pixel grid: the ray of
 // a pixel comes from CameraModel::backproject, so the image is the distorted image):
 //   DN = exposure * light_dn_at_1m * albedo * |cos(incidence)| / r^2 + ambient_dn   (Lambertian,
-//        point light at the camera centre, 1/r^2 falloff, r = range in metres)
+//        point light at the camera centre or a given point, 1/r^2 falloff, r = distance from the
+//        light in metres)
 //   + N(0, read_noise_dn), then clamped to [0, 255] and rounded (8-bit quantisation).
 // The read noise is a counter-based hash of (seed, camera, pixel), so a render is a pure
 // function of (scene, camera, pose, config, seed), independent of thread scheduling.
@@ -21,6 +22,7 @@
 #include <random>
 #include <vector>
 
+#include "adit/mapping/status.hpp"
 #include "adit/tracking/camera.hpp"
 #include "adit/tracking/sources/sim/scene.hpp"
 
@@ -48,10 +50,15 @@ class Renderer {
   explicit Renderer(std::shared_ptr<const Scene> scene, RenderConfig config = {});
 
   // Thread-safe (ray tables are cached per camera under a lock). seed selects the read noise.
-  // kInvalidArgument when the camera model or the pose is unusable (naming it).
+  // light_W: the point light's position in W; nullptr = at the camera centre. kInvalidArgument
+  // when the camera model, the pose or the light is unusable (naming it).
   StatusOr<RenderOutput> render(const CameraModel& camera, const Eigen::Isometry3d& T_W_C,
-                                std::uint64_t seed) const;
-  // Both cameras of a rig, the left at T_W_L, the right at T_W_L * T_L_R (noise seeds differ).
+                                std::uint64_t seed, const Eigen::Vector3d* light_W = nullptr) const;
+  // Both cameras of a rig, the left at T_W_L, the right at T_W_L * T_L_R (noise seeds differ),
+  // lit by ONE light midway between the two camera centres, as a rig's lamp lights both views
+  // alike. (A light on each camera would light the same surface point differently in the two
+  // images: with a 0.3 m baseline and a wall 1 m away, 1 / r^2 differs by up to 1.7x between
+  // them, which no stereo matcher's cost tolerates.)
   StatusOr<std::pair<RenderOutput, RenderOutput>> renderStereo(const StereoRig& rig,
                                                                const Eigen::Isometry3d& T_W_L,
                                                                std::uint64_t seed) const;
@@ -69,6 +76,38 @@ class Renderer {
   RenderConfig config_;
   mutable std::mutex mutex_;
   mutable std::vector<std::shared_ptr<const RayTable>> tables_;
+};
+
+// --- Auto exposure ---------------------------------------------------------------------------
+// The exposure control of a machine-vision camera, run per stereo rig (both cameras take the
+// same exposure, as a rig's master/slave exposure sync does, so the stereo matcher sees equal
+// gains). With the light on the vehicle, brightness falls with 1 / r^2: a fixed exposure either
+// burns out a wall 1 m away (no texture, no disparity, no features) or leaves it dark, and the
+// rock a drive's walls show changes from metre to metre. Real cameras therefore meter every
+// frame. The rule here is a percentile meter: the `percentile` quantile of the previous frame's
+// left image is driven to `target_dn`, by at most a factor `max_step` per frame (a real camera
+// settles over a few frames; a burnt-out percentile says only "too bright", hence the cap), and
+// exposure stays in [min_exposure, max_exposure].
+struct AutoExposureConfig {
+  bool enabled = true;
+  double percentile = 0.98;  // of the pixels of the left image
+  double target_dn = 220;    // what that quantile should read (8-bit)
+  double max_step = 4;       // largest change factor per frame (> 1)
+  double min_exposure = 1.0 / 256, max_exposure = 16;
+  Status validate() const;  // names the bad field
+};
+
+class AutoExposure {
+ public:
+  explicit AutoExposure(AutoExposureConfig config = {}, double initial_exposure = 1.0);
+  double exposure() const { return exposure_; }
+  // Meters `image` (CV_8UC1, taken at exposure()) and sets the exposure for the next frame.
+  // Returns true when the exposure changed by less than 5 % (settled).
+  bool update(const cv::Mat& image);
+
+ private:
+  AutoExposureConfig config_;
+  double exposure_;
 };
 
 // --- Calibration error injection ----------------------------------------------------------

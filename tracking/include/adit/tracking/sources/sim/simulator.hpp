@@ -21,6 +21,10 @@
 
 namespace adit::tracking::sim {
 
+// Bumped whenever one configuration starts to render different images (caches of rendered
+// datasets key on it). 2: one light per stereo rig, per-rig auto exposure.
+inline constexpr int kRenderVersion = 2;
+
 struct SimulatorScene {
   SceneDescription description;
   std::vector<Eigen::Vector3d> route_W;  // ground level, for the vehicle
@@ -54,7 +58,10 @@ struct SimulationConfig {
   double frame_rate_hz = 7.0;
   VehicleRigConfig vehicle;
   CalibrationErrorConfig calibration_error;
-  double read_noise_dn = -1;   // < 0: the scene's default
+  double read_noise_dn = -1;  // < 0: the scene's default
+  // Vehicle runs: each rig meters its own exposure (renderer.hpp); enabled = false keeps the
+  // scene's fixed exposure.
+  AutoExposureConfig auto_exposure;
   HandheldSimConfig handheld;  // rig "handheld" (speed and frame rate: handheld.motion)
 };
 
