@@ -73,7 +73,9 @@ struct Options {
   int width = 1280, height = 1024;
   double fps = 7.0;
   std::uint64_t seed = 1;
-  int progress_every = 20;  // a progress line every N frame sets
+  int progress_every = 20;        // a progress line every N frame sets
+  int downsample = -1;            // dense disparity resolution divisor; < 0 = the tracker's default
+  double max_fused_sigma_m = -1;  // < 0: the tracker's default
   // --dump K DIR: frame set K's rectified left images, disparity and features per rig as PNGs.
   std::int64_t dump_frame = -1;
   fs::path dump_dir;
@@ -272,6 +274,8 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   config.T_W_B_start = truth.begin()->second;  // the survey's known start point
   // The horopter comes from each rig's geometry and [min_depth_m, max_depth_m] (defaults).
   config.stereo.fill_holes = false;  // holes are not measurements
+  if (o.downsample > 0) config.stereo.downsample = o.downsample;
+  if (o.max_fused_sigma_m > 0) config.max_fused_sigma_m = o.max_fused_sigma_m;
   mapping::TsdfVolume volume(volumeConfig());
   mapping::KeyframeStore keyframes;
   LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
@@ -543,7 +547,11 @@ int main(int argc, char** argv) {
     else if (std::strcmp(argv[i], "--dump") == 0 && i + 2 < argc) {
       o.dump_frame = std::atoll(argv[++i]);
       o.dump_dir = argv[++i];
-    } else if (arg("--progress-every"))
+    } else if (arg("--max-fused-sigma"))
+      o.max_fused_sigma_m = std::atof(argv[++i]);
+    else if (arg("--downsample"))
+      o.downsample = std::atoi(argv[++i]);
+    else if (arg("--progress-every"))
       o.progress_every = std::max(1, std::atoi(argv[++i]));
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
@@ -552,7 +560,8 @@ int main(int argc, char** argv) {
           stderr,
           "usage: tunnel_drift_bench [--data DIR] [--cache DIR] [--keep DIR] [--scene "
           "NAME] [--speeds 0.3,0.4,0.5] [--frames N] [--length-m L] [--route-m M] [--width W] "
-          "[--height H] [--seed S] [--progress-every N] [--dump K DIR]\n");
+          "[--height H] [--seed S] [--progress-every N] [--dump K DIR] [--downsample 1|2|4] "
+          "[--max-fused-sigma M]\n");
       return 2;
     }
   }

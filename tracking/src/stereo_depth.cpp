@@ -310,6 +310,8 @@ Status StereoMatchingOptions::validate() const {
     return Status::invalidArgument("sgbm_p2_per_pixel", "must be > sgbm_p1_per_pixel");
   if (sgbm_prefilter_cap < 1 || sgbm_prefilter_cap > 63)
     return Status::invalidArgument("sgbm_prefilter_cap", "must be in [1, 63]");
+  if (downsample != 1 && downsample != 2 && downsample != 4)
+    return Status::invalidArgument("downsample", "must be 1, 2 or 4");
   return Status::ok();
 }
 
@@ -325,9 +327,74 @@ StatusOr<cv::Mat> computeRightDisparity(const cv::Mat& left, const cv::Mat& righ
   return rightOneWay(left, right, options);
 }
 
+namespace {
+
+// computeDisparity at 1/options.downsample of the resolution, brought back to full size.
+StatusOr<DisparityResult> downsampledDisparity(const cv::Mat& left, const cv::Mat& right,
+                                               const StereoMatchingOptions& options) {
+  const int f = options.downsample;
+  cv::Mat l = left, r = right;
+  for (int k = f; k > 1; k /= 2) {
+    cv::Mat l2, r2;
+    cv::pyrDown(l, l2);
+    cv::pyrDown(r, r2);
+    l = l2;
+    r = r2;
+  }
+  StereoMatchingOptions low = options;
+  low.downsample = 1;
+  low.min_disparity_px = options.min_disparity_px / f;
+  low.max_disparity_px = std::max(low.min_disparity_px + 1, (options.max_disparity_px + f - 1) / f);
+  low.speckle_window_px = options.speckle_window_px / (f * f);
+  auto coarse = computeDisparity(l, r, low);
+  if (!coarse) return coarse.status();
+  // pyrDown centres low-resolution pixel x on full-resolution pixel f x, so full pixel X samples
+  // the low-resolution maps at X / f (WARP_INVERSE_MAP: dst(X) = src(M X)).
+  const cv::Mat M = (cv::Mat_<double>(2, 3) << 1.0 / f, 0, 0, 0, 1.0 / f, 0);
+  DisparityResult out;
+  cv::warpAffine(coarse->disparity_px, out.disparity_px, M, left.size(),
+                 cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
+  cv::warpAffine(coarse->flags, out.flags, M, left.size(), cv::INTER_NEAREST | cv::WARP_INVERSE_MAP,
+                 cv::BORDER_CONSTANT, cv::Scalar(kDisparityNone));
+  // Bilinear interpolation next to a hole gives NaN (a NaN neighbour), and next to a filled
+  // pixel mixes measured and filled values: such pixels are holes.
+  const cv::Mat measured_low = coarse->flags == kDisparityMeasured;
+  cv::Mat measured_full;
+  cv::warpAffine(measured_low, measured_full, M, left.size(),
+                 cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(0));
+  // Between the two sides of a depth edge bilinear interpolation invents a surface in between
+  // (flying pixels): where it is more than one low-resolution pixel from the nearest sample,
+  // the pixel is a hole.
+  cv::Mat nearest;
+  cv::warpAffine(coarse->disparity_px, nearest, M, left.size(),
+                 cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
+  out.disparity_px *= static_cast<double>(f);
+  for (int v = 0; v < out.flags.rows; ++v) {
+    float* d = out.disparity_px.ptr<float>(v);
+    std::uint8_t* fl = out.flags.ptr<std::uint8_t>(v);
+    const std::uint8_t* m = measured_full.ptr<std::uint8_t>(v);
+    const float* dn = nearest.ptr<float>(v);
+    for (int u = 0; u < out.flags.cols; ++u) {
+      if (!std::isfinite(d[u]) ||
+          !(std::abs(d[u] - static_cast<float>(f) * dn[u]) <= static_cast<float>(f))) {
+        fl[u] = kDisparityNone;
+      } else if (fl[u] == kDisparityMeasured && m[u] != 255) {
+        fl[u] = options.fill_holes ? kDisparityFilled : kDisparityNone;
+      }
+      if (fl[u] == kDisparityNone) d[u] = kNaN;
+      if (fl[u] == kDisparityMeasured) ++out.measured;
+      if (fl[u] == kDisparityFilled) ++out.filled;
+    }
+  }
+  return out;
+}
+
+}  // namespace
+
 StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& right,
                                            const StereoMatchingOptions& options) {
   if (Status s = checkPair(left, right, options); !s) return s;
+  if (options.downsample > 1) return downsampledDisparity(left, right, options);
   const int w = left.cols;
   const int h = left.rows;
   DisparityResult r;

@@ -111,6 +111,9 @@ Status VisualOdometryConfig::validate() const {
     return Status::invalidArgument("noise.sigma_pixel_px", "must be >= 0");
   }
   if (!(max_depth_m > 0)) return Status::invalidArgument("max_depth_m", "must be positive");
+  if (!(max_fused_sigma_m > 0)) {
+    return Status::invalidArgument("max_fused_sigma_m", "must be positive");
+  }
   if (horopter_from_depth_range && !(min_depth_m > 0 && min_depth_m < max_depth_m)) {
     return Status::invalidArgument("min_depth_m", "must be in (0, max_depth_m)");
   }
@@ -492,7 +495,12 @@ StatusOr<std::vector<RigFrame>> VisualOdometryImpl::perRig(const StereoFrameSet&
     rf.depth_m.create(rf.disparity.disparity_px.size(), CV_32FC1);
     const float fb = static_cast<float>(g.fx_px * g.baseline_m);
     const float doffs = static_cast<float>(g.doffs_px);
-    const float max_depth = static_cast<float>(config_.max_depth_m);
+    // Fused depth: up to max_depth_m and only where the dense map's 1-sigma depth noise,
+    // z^2 s_d / (f b), stays within max_fused_sigma_m.
+    const double sigma_d = config_.noise.sigma_disparity_px * config_.stereo.downsample;
+    const float max_depth = static_cast<float>(
+        std::min(config_.max_depth_m,
+                 std::sqrt(config_.max_fused_sigma_m * g.fx_px * g.baseline_m / sigma_d)));
     for (int y = 0; y < rf.depth_m.rows; ++y) {
       const float* d = rf.disparity.disparity_px.ptr<float>(y);
       const std::uint8_t* f = rf.disparity.flags.ptr<std::uint8_t>(y);
@@ -819,7 +827,8 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
       d.T_W_Cr = T_W_B * rigs_[k].T_B_Cr;
       d.focal_px = rigs_[k].geometry.fx_px;
       d.baseline_m = rigs_[k].geometry.baseline_m;
-      d.sigma_disparity_px = config_.noise.sigma_disparity_px;
+      // The dense map's disparity noise: the matcher's at its own resolution.
+      d.sigma_disparity_px = config_.noise.sigma_disparity_px * config_.stereo.downsample;
       out.depth.push_back(std::move(d));
       ff.rigs.push_back(std::move(rig_frames[k].features));
     }

@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdio>
 #include <opencv2/core.hpp>
 #include <random>
 #include <vector>
@@ -84,6 +85,46 @@ INSTANTIATE_TEST_SUITE_P(Stereo, BothMatchers,
                          [](const ::testing::TestParamInfo<StereoMatcherKind>& info) {
                            return info.param == StereoMatcherKind::kSemiGlobal ? "Sgbm" : "Sad";
                          });
+
+TEST(StereoDepth, DownsampledMatchingComesBackAtFullSize) {
+  // Matching at half resolution: full-size maps, disparities in full-resolution pixels, the
+  // interior measured; a shift of 9.5 px is 4.75 px at half resolution.
+  const Texture tex(5);
+  const int w = 240, h = 120;
+  const double d_true = 9.5;
+  const cv::Mat left = render(tex, w, h, [](int) { return 0.0; });
+  const cv::Mat right = render(tex, w, h, [&](int) { return d_true; });
+  StereoMatchingOptions o = baseOptions(StereoMatcherKind::kSemiGlobal);
+  o.downsample = 2;
+  o.fill_holes = false;
+  auto r = computeDisparity(left, right, o);
+  ASSERT_TRUE(r.isOk()) << r.status().toString();
+  ASSERT_EQ(r->disparity_px.size(), left.size());
+  ASSERT_EQ(r->flags.size(), left.size());
+  int count = 0, measured = 0;
+  double max_err = 0, sum_err = 0;
+  for (int v = 12; v < h - 12; ++v)
+    for (int u = 24; u < w - 12; ++u) {
+      ++count;
+      if (r->flags.at<std::uint8_t>(v, u) != kDisparityMeasured) continue;
+      ++measured;
+      const double err = std::abs(r->disparity_px.at<float>(v, u) - d_true);
+      max_err = std::max(max_err, err);
+      sum_err += err;
+    }
+  std::printf("downsample 2: %d of %d measured, |error| mean %.3f max %.3f px\n", measured, count,
+              sum_err / std::max(measured, 1), max_err);
+  EXPECT_GT(measured, 0.95 * count);
+  // Half-resolution sub-pixel error (about 0.25 px there, pixel-locking towards whole pixels)
+  // doubles in full-resolution pixels; a registration off by one pixel or a wrong scale would
+  // be off by whole pixels.
+  EXPECT_LT(max_err, 0.6);
+  EXPECT_LT(sum_err / std::max(measured, 1), 0.3);
+  EXPECT_EQ(r->measured,
+            static_cast<std::size_t>(cv::countNonZero(r->flags == kDisparityMeasured)));
+  o.downsample = 3;
+  EXPECT_EQ(computeDisparity(left, right, o).status().field(), "downsample");
+}
 
 TEST(StereoDepth, PaddingLetsTheLeftBorderBeMatched) {
   // Without padding SGBM leaves the first columns unmatched; with it every column whose match

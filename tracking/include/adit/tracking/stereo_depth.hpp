@@ -70,6 +70,14 @@ struct StereoMatchingOptions {
   int sgbm_p1_per_pixel = 8;
   int sgbm_p2_per_pixel = 32;
   int sgbm_prefilter_cap = 63;
+  // Dense matching at 1/downsample of the resolution (1, 2 or 4): both images are reduced by
+  // Gaussian pyramid steps (cv::pyrDown), matched over the horopter divided alike (speckle
+  // window by downsample^2), and the result is brought back to full size (disparities times
+  // downsample, bilinear between measured pixels, exact pixel registration: full-resolution
+  // pixel X is low-resolution pixel X / downsample). Matching cost falls by about
+  // downsample^3 (pixels and disparities); depth noise rises by about downsample, which callers
+  // that need precise points at a few pixels recover there (features.hpp refineDisparityAt).
+  int downsample = 1;
 
   // Names the bad field ("max_disparity_px", "block_size_px", ...).
   Status validate() const;
@@ -95,7 +103,8 @@ struct DisparityResult {
 // Hirschmueller's "Stereo Processing by Semiglobal Matching and Mutual Information" fills
 // occlusions); those pixels carry kDisparityFilled. Images: CV_8UC1 or CV_8UC3 (BGR), same
 // size, both at least block_size_px on a side. Errors (kInvalidArgument) name "left", "right"
-// or the option field.
+// or the option field. With downsample > 1 the result is the low-resolution one brought to full
+// size (see StereoMatchingOptions::downsample), holes and fill included.
 StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& right,
                                            const StereoMatchingOptions& options = {});
 

@@ -207,6 +207,12 @@ struct VisualOdometryConfig {
   // 0.3 m rigs at 640 px and 4.2 m at 1280 px, most of a 3-5 m mine drive's walls.
   bool horopter_from_depth_range = true;
   double min_depth_m = 0.8;
+  // Depth is fused into the map only where its 1-sigma, z^2 s_d / (f b) with s_d the dense
+  // map's disparity noise (noise.sigma_disparity_px x stereo.downsample), is at most this:
+  // beyond, a single measurement scatters the surface by decimetres and the kStereoNoise weight
+  // alone does not keep it out where nothing better was seen (002 Sect. III weights, it does
+  // not gate). The vehicle passes those surfaces closer later.
+  double max_fused_sigma_m = 0.05;
   double reference_min_inlier_ratio = 0.7;  // 002 Sect. V: switch the reference below this
   std::size_t min_inliers = 12;             // fewer: the frame is kLost
   RansacOptions ransac;
