@@ -443,6 +443,12 @@ int run(const Options& opt) {
   const double bench_cpu_start = processCpuSeconds(::getpid());
   // Pollers.
   std::vector<std::vector<double>> poll_ms(static_cast<std::size_t>(opt.pollers));
+  // Per poll, for the breakdown lines: seconds since t0, latency (ms), body bytes.
+  struct PollSample {
+    double t_s, ms;
+    std::size_t bytes;
+  };
+  std::vector<std::vector<PollSample>> poll_samples(static_cast<std::size_t>(opt.pollers));
   std::vector<std::thread> pollers;
   for (int i = 0; i < opt.pollers; ++i) {
     pollers.emplace_back([&, i] {
@@ -466,6 +472,8 @@ int run(const Options& opt) {
           load_errors.add("poll: HTTP " + std::to_string(r->status) + " " + r->body.substr(0, 200));
         } else {
           poll_ms[static_cast<std::size_t>(i)].push_back(secondsBetween(a, b) * 1e3);
+          poll_samples[static_cast<std::size_t>(i)].push_back(
+              {secondsBetween(t0, a), secondsBetween(a, b) * 1e3, r->body.size()});
           poll_bytes += static_cast<long>(r->body.size());
           const std::string v = r->get_header_value("X-Adit-Mesh-Version");
           if (!v.empty()) since = std::strtoull(v.c_str(), nullptr, 10);
@@ -633,6 +641,65 @@ int run(const Options& opt) {
     else
       report.atMost("mesh_delta_p99_ms", percentile(v, 0.99), 50, 2);
     report.info("mesh_delta_max_ms", v.empty() ? 0 : v.back(), 2);
+  }
+  {
+    // Where the p99 goes: polls that brought blocks (> 1 KB: a new version's delta) vs empty
+    // ones, and the second half of the window (the map settled) vs the whole.
+    std::vector<double> big, big_late, late;
+    std::size_t late_bytes = 0, late_n = 0;
+    for (const auto& per : poll_samples) {
+      for (const auto& p : per) {
+        const bool is_late = p.t_s >= window_s / 2;
+        if (p.bytes > 1024) big.push_back(p.ms);
+        if (p.bytes > 1024 && is_late) big_late.push_back(p.ms);
+        if (is_late) {
+          late.push_back(p.ms);
+          late_bytes += p.bytes;
+          ++late_n;
+        }
+      }
+    }
+    report.info("mesh_delta_polls_with_blocks", static_cast<double>(big.size()), 0);
+    report.info("mesh_delta_p50_ms_polls_with_blocks", percentile(big, 0.5), 2);
+    report.info("mesh_delta_p99_ms_second_half", percentile(late, 0.99), 2);
+    report.info("mesh_delta_kb_mean_second_half",
+                late_n ? static_cast<double>(late_bytes) / 1e3 / static_cast<double>(late_n) : 0,
+                1);
+    report.info("mesh_delta_polls_with_blocks_second_half", static_cast<double>(big_late.size()),
+                0);
+  }
+  {
+    // Server side: aditd's own handler time for the mesh route (request parsed to response
+    // ready; the body is sent after it), from /metrics histogram buckets: the smallest bucket
+    // bound that 99 % of the mesh requests fit in.
+    auto c = client(port);
+    auto r = c->Get("/metrics");
+    double bound_ms = -1;
+    if (r && r->status == 200) {
+      std::istringstream in(r->body);
+      std::string line;
+      std::vector<std::pair<double, double>> buckets;  // (le, count)
+      const std::string want =
+          "adit_request_duration_seconds_bucket{transport=\"http\",route=\"/v1/maps/{map}/"
+          "mesh\",le=\"";
+      for (; std::getline(in, line);) {
+        if (line.rfind(want, 0) != 0) continue;
+        const std::string rest = line.substr(want.size());
+        const auto q = rest.find('"');
+        const std::string le = rest.substr(0, q);
+        const double count = std::strtod(rest.substr(rest.find(' ') + 1).c_str(), nullptr);
+        buckets.emplace_back(le == "+Inf" ? 1e9 : std::strtod(le.c_str(), nullptr), count);
+      }
+      if (!buckets.empty()) {
+        const double total = buckets.back().second;
+        for (const auto& [le, n] : buckets)
+          if (n >= 0.99 * total) {
+            bound_ms = le * 1e3;
+            break;
+          }
+      }
+    }
+    report.info("mesh_delta_server_handler_p99_ms_at_most", bound_ms, 1);
   }
   report.atMost("errors", static_cast<double>(load_error_count + fusion_errors), 0, 0);
   const double load_mid = loadAverage();

@@ -373,7 +373,7 @@ components:
       required: [kind]
       additionalProperties: false
       properties:
-        kind: {type: string, enum: [simulator, replay, aravis], description: aravis answers 412 for now}
+        kind: {type: string, enum: [simulator, replay, aravis]}
         scene: {type: string, default: edgar}
         motion: {type: string, enum: [out-and-back, out], default: out-and-back}
         speed_m_per_s: {type: number, default: 0.4, exclusiveMinimum: 0, maximum: 5}
@@ -388,10 +388,25 @@ components:
         real_time: {type: boolean, default: false}
         max_disparity_px: {type: integer, default: 0}
         max_depth_m: {type: number, default: 10}
+        cameras:
+          type: array
+          description: aravis, one per rig of the calibration
+          items:
+            type: object
+            required: [left, right]
+            additionalProperties: false
+            properties:
+              left: {type: string, description: IPv4 address or Aravis device id}
+              right: {type: string}
+              left_name: {type: string}
+              right_name: {type: string}
+        calibration: {type: string, description: aravis; a dataset directory or a calibration file}
+        trigger: {type: string, enum: [free-run, software, hardware], default: free-run}
+        pairing_tolerance_ms: {type: number, default: 0, minimum: 0}
     SourceProgress:
       type: object
       properties:
-        state: {type: string, enum: [starting, running, finished, stopped, failed]}
+        state: {type: string, enum: [starting, running, finished, stopped, failed, interrupted]}
         frames_total: {type: integer}
         frames_processed: {type: integer}
         frames_tracked: {type: integer}
@@ -399,6 +414,7 @@ components:
         seconds: {type: number}
         frames_per_s: {type: number}
         error: {type: string}
+        resumes: {type: integer, description: times resumed after a restart of aditd}
     RunInfo:
       type: object
       properties:

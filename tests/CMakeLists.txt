@@ -124,6 +124,16 @@ adit_add_test(server_source_tests
 target_compile_definitions(server_source_tests PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>")
 add_dependencies(server_source_tests aditd)
 
+# The "aravis" source inside a real aditd against an arv-fake-gv-camera-0.8 on 127.0.0.1 and
+# Aravis' in-process fake camera. Serial, as live_camera_tests: one fake GigE Vision camera.
+adit_add_test(server_aravis_tests
+  SOURCES integration/server/process.cpp
+          integration/server/test_aravis_source.cpp
+  LIBS adit_api PkgConfig::HTTPLIB nlohmann_json::nlohmann_json
+  PROPERTIES RUN_SERIAL TRUE)
+target_compile_definitions(server_aravis_tests PRIVATE ADITD_PATH="$<TARGET_FILE:aditd>")
+add_dependencies(server_aravis_tests aditd)
+
 # The gRPC API from Node (@grpc/grpc-js + @grpc/proto-loader on proto/adit/v1/*.proto): the
 # client starts its own aditd. `npm ci` runs first as a fixture (needs the npm registry).
 find_program(NODE_PROGRAM node)

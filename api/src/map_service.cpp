@@ -47,6 +47,8 @@ Status ServiceConfig::validate() const {
     return Status::invalidArgument("wal_segment_bytes", "must be at least 4096");
   if (limits.max_measurements_per_batch == 0)
     return Status::invalidArgument("limits.max_measurements_per_batch", "must be >= 1");
+  if (!(mesh_delta_tolerance_voxels >= 0 && mesh_delta_tolerance_voxels <= 1))
+    return Status::invalidArgument("mesh_delta_tolerance_voxels", "must be in [0, 1]");
   return Status::ok();
 }
 
@@ -109,6 +111,10 @@ struct PublishedBlock {
 struct PublishedMesh {
   std::uint64_t mesher_version = 0;
   std::map<BlockIndex, std::shared_ptr<const PublishedBlock>> blocks;
+  // What deltas send (ServiceConfig::mesh_delta_tolerance_voxels): per block, the copy last
+  // sent in a delta -- the same object as in `blocks` unless the block was re-meshed since
+  // within the tolerance. Same keys as `blocks`.
+  std::map<BlockIndex, std::shared_ptr<const PublishedBlock>> delta_blocks;
   std::map<BlockIndex, std::uint64_t> removed;  // block -> mesher version of its removal
   EncodingCache full;
   mutable std::once_flag full_counts_once;
@@ -118,6 +124,10 @@ struct PublishedMesh {
 struct RunState {
   RunInfo info;  // static part (name, source, rig, created_ns) and counters
   std::vector<TrajectoryPose> trajectory;
+  // A server-side source that ended for good (finished, failed, stopped by stopRun, or
+  // interrupted beyond resuming): persisted with its final state, so a restart does not resume
+  // it. Sources still running when the service stops are resumed at start-up (MapService::open).
+  bool source_ended = false;
 };
 
 struct BatchTask {
@@ -172,6 +182,82 @@ mapping::TriangleMesh weldBlocks(
     if (len > 0) n /= len;
   }
   return out;
+}
+
+// Squared distance from p to triangle (a, b, c) (Ericson, "Real-Time Collision Detection",
+// 5.1.5: the closest point by the Voronoi region of p).
+float pointTriangleDistance2(const Eigen::Vector3f& p, const Eigen::Vector3f& a,
+                             const Eigen::Vector3f& b, const Eigen::Vector3f& c) {
+  const Eigen::Vector3f ab = b - a, ac = c - a, ap = p - a;
+  const float d1 = ab.dot(ap), d2 = ac.dot(ap);
+  if (d1 <= 0 && d2 <= 0) return ap.squaredNorm();
+  const Eigen::Vector3f bp = p - b;
+  const float d3 = ab.dot(bp), d4 = ac.dot(bp);
+  if (d3 >= 0 && d4 <= d3) return bp.squaredNorm();
+  const float vc = d1 * d4 - d3 * d2;
+  if (vc <= 0 && d1 >= 0 && d3 <= 0) return (p - (a + ab * (d1 / (d1 - d3)))).squaredNorm();
+  const Eigen::Vector3f cp = p - c;
+  const float d5 = ab.dot(cp), d6 = ac.dot(cp);
+  if (d6 >= 0 && d5 <= d6) return cp.squaredNorm();
+  const float vb = d5 * d2 - d1 * d6;
+  if (vb <= 0 && d2 >= 0 && d6 <= 0) return (p - (a + ac * (d2 / (d2 - d6)))).squaredNorm();
+  const float va = d3 * d6 - d5 * d4;
+  if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0)
+    return (p - (b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))))).squaredNorm();
+  const float denom = 1.0f / (va + vb + vc);
+  return (p - (a + ab * (vb * denom) + ac * (vc * denom))).squaredNorm();
+}
+
+// Every vertex of `from` whose edge key `to` lacks is within sqrt(tol2) of to's surface.
+bool unmatchedNearSurface(
+    const IncrementalMesher::BlockMesh& from, const IncrementalMesher::BlockMesh& to,
+    const std::unordered_map<mapping::EdgeKey, std::uint32_t, EdgeKeyHash>& to_keys, float tol2) {
+  const auto& tv = to.mesh.vertices_W;
+  for (std::size_t i = 0; i < from.mesh.vertices_W.size(); ++i) {
+    if (to_keys.count(from.edge_keys[i])) continue;
+    const Eigen::Vector3f& p = from.mesh.vertices_W[i];
+    bool near = false;
+    for (const auto& t : to.mesh.triangles) {
+      if (pointTriangleDistance2(p, tv[t[0]], tv[t[1]], tv[t[2]]) <= tol2) {
+        near = true;
+        break;
+      }
+    }
+    if (!near) return false;
+  }
+  return true;
+}
+
+// True when the re-meshed block `now` is within tolerance_m of the copy `sent` last sent in a
+// delta (ServiceConfig::mesh_delta_tolerance_voxels), both ways: a vertex on the same cube edge
+// (edge key) as one of the other copy moved at most tolerance_m; any other vertex (a cube that
+// changed its triangles: the surface grew, shrank or re-triangulated) lies within tolerance_m
+// of the other copy's triangles. tolerance_m <= 0: never (exact deltas).
+bool withinTolerance(const IncrementalMesher::BlockMesh& sent,
+                     const IncrementalMesher::BlockMesh& now, float tolerance_m) {
+  if (!(tolerance_m > 0)) return false;
+  const auto& sm = sent.mesh;
+  const auto& nm = now.mesh;
+  if (sm.triangles.empty() || nm.triangles.empty())
+    return sm.triangles.empty() == nm.triangles.empty();
+  if (sent.edge_keys.size() != sm.vertices_W.size() || now.edge_keys.size() != nm.vertices_W.size())
+    return false;
+  // (Normals are not compared: they follow the surface.)
+  const float tol2 = tolerance_m * tolerance_m;
+  std::unordered_map<mapping::EdgeKey, std::uint32_t, EdgeKeyHash> sent_keys, now_keys;
+  sent_keys.reserve(sent.edge_keys.size());
+  now_keys.reserve(now.edge_keys.size());
+  for (std::size_t i = 0; i < sent.edge_keys.size(); ++i)
+    sent_keys.emplace(sent.edge_keys[i], static_cast<std::uint32_t>(i));
+  for (std::size_t i = 0; i < now.edge_keys.size(); ++i) {
+    now_keys.emplace(now.edge_keys[i], static_cast<std::uint32_t>(i));
+    auto it = sent_keys.find(now.edge_keys[i]);
+    if (it != sent_keys.end() &&
+        (nm.vertices_W[i] - sm.vertices_W[it->second]).squaredNorm() > tol2)
+      return false;
+  }
+  return unmatchedNearSurface(now, sent, sent_keys, tol2) &&
+         unmatchedNearSurface(sent, now, now_keys, tol2);
 }
 
 }  // namespace
@@ -310,7 +396,41 @@ struct MapState {
       w.pod(static_cast<std::int32_t>(c.max_disparity_px));
       w.f64(c.max_depth_m);
     }
+    // Third block: Aravis settings and the sources' persisted end state.
+    w.u64(run_map.size());
+    for (const auto& [run_name, r] : run_map) {
+      const SourceConfig& c = r.info.source_config;
+      w.str(run_name);
+      w.u64(c.cameras.size());
+      for (const auto& cam : c.cameras) {
+        w.str(cam.left);
+        w.str(cam.right);
+        w.str(cam.left_name);
+        w.str(cam.right_name);
+      }
+      w.str(c.calibration);
+      w.str(c.trigger);
+      w.f64(c.pairing_tolerance_ms);
+      w.u8(r.source_ended ? static_cast<std::uint8_t>(r.info.progress.state) : std::uint8_t{0});
+      w.str(r.source_ended ? r.info.progress.error : std::string());
+      w.u64(r.info.progress.resumes);
+      w.u64(r.source_ended ? r.info.progress.frames_processed : 0);
+    }
     return internal::sealFile(kMapMetaMagic, w.bytes());
+  }
+
+  // Rewrites map.meta from the current runs (a source's end state changed).
+  Status persistMeta() {
+    std::lock_guard mlock(meta_mutex);
+    std::map<std::string, RunState> copy;
+    {
+      std::lock_guard lock(state_mutex);
+      for (const auto& [n, r] : runs) {
+        copy[n].info = r.info;
+        copy[n].source_ended = r.source_ended;
+      }
+    }
+    return internal::writeFileAtomic((fs::path(dir) / kMapMetaFile).string(), encodeMeta(copy));
   }
 
   // --- fusion (writer thread, or recovery before the executor starts) ---
@@ -476,17 +596,25 @@ struct MapState {
     IncrementalMesher::Delta d = mesher->changesSince(current->mesher_version);
     auto next = std::make_shared<PublishedMesh>();
     next->blocks = current->blocks;  // unchanged blocks keep their cached encodings
+    next->delta_blocks = current->delta_blocks;
     next->removed = current->removed;
     next->mesher_version = d.version;
+    const float tolerance_m =
+        static_cast<float>(service->mesh_delta_tolerance_voxels * config.voxel_size_m);
     for (auto& b : d.changed) {
       next->removed.erase(b.block);
       const BlockIndex key = b.block;
       auto block = std::make_shared<PublishedBlock>();
       block->mesh = std::make_shared<const IncrementalMesher::BlockMesh>(std::move(b));
+      auto sent = current->delta_blocks.find(key);
+      if (sent == current->delta_blocks.end() ||
+          !withinTolerance(*sent->second->mesh, *block->mesh, tolerance_m))
+        next->delta_blocks[key] = block;
       next->blocks[key] = std::move(block);
     }
     for (const BlockIndex& r : d.removed) {
       next->blocks.erase(r);
+      next->delta_blocks.erase(r);
       next->removed[r] = d.version;
     }
     storePublished(std::shared_ptr<const PublishedMesh>(std::move(next)));
@@ -846,9 +974,18 @@ class ServiceSourceSink : public internal::SourceSink {
     return first;
   }
   void progress(const SourceProgress& p) override {
-    std::lock_guard lock(st_->state_mutex);
-    auto it = st_->runs.find(run_);
-    if (it != st_->runs.end()) it->second.info.progress = p;
+    const bool ended = p.state == SourceProgress::State::kFinished ||
+                       p.state == SourceProgress::State::kFailed ||
+                       p.state == SourceProgress::State::kInterrupted;
+    {
+      std::lock_guard lock(st_->state_mutex);
+      auto it = st_->runs.find(run_);
+      if (it == st_->runs.end()) return;
+      it->second.info.progress = p;
+      if (ended) it->second.source_ended = true;
+    }
+    // Not resumed after a restart (a failure to persist it only means it would be resumed).
+    if (ended) (void)st_->persistMeta();
   }
 
  private:
@@ -963,12 +1100,53 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
       c.max_disparity_px = r.pod<std::int32_t>();
       c.max_depth_m = r.f64();
       for (auto& run : run_list) {
+        if (run.info.name == run_name) run.info.source_config = c;
+      }
+    }
+  }
+  // Files written before the end state was persisted: their sources count as ended (stopped).
+  for (auto& run : run_list) {
+    if (run.info.source == SourceKind::kPushed) continue;
+    run.source_ended = true;
+    run.info.progress.state = SourceProgress::State::kStopped;
+    run.info.progress.error = "interrupted by a restart of the service";
+  }
+  if (!r.failed() && !r.atEnd()) {
+    const std::uint64_t n = r.u64();
+    for (std::uint64_t i = 0; i < n && !r.failed(); ++i) {
+      const std::string run_name = r.str();
+      std::vector<AravisRigCameras> cameras;
+      const std::uint64_t nc = r.u64();
+      for (std::uint64_t k = 0; k < nc && !r.failed() && k < payload->size(); ++k) {
+        AravisRigCameras cam;
+        cam.left = r.str();
+        cam.right = r.str();
+        cam.left_name = r.str();
+        cam.right_name = r.str();
+        cameras.push_back(std::move(cam));
+      }
+      const std::string calibration = r.str();
+      const std::string trigger = r.str();
+      const double tolerance_ms = r.f64();
+      const std::uint8_t end_state = r.u8();
+      const std::string end_error = r.str();
+      const std::uint64_t resumes = r.u64();
+      const std::uint64_t frames = r.u64();
+      for (auto& run : run_list) {
         if (run.info.name != run_name) continue;
-        run.info.source_config = c;
-        // A source interrupted by the restart is not resumed.
-        if (run.info.source != SourceKind::kPushed) {
-          run.info.progress.state = SourceProgress::State::kStopped;
-          run.info.progress.error = "interrupted by a restart of the service";
+        SourceConfig& c = run.info.source_config;
+        c.cameras = cameras;
+        c.calibration = calibration;
+        c.trigger = trigger;
+        c.pairing_tolerance_ms = tolerance_ms;
+        run.info.progress = SourceProgress{};
+        run.info.progress.resumes = resumes;
+        run.source_ended = end_state != 0;
+        if (run.source_ended) {
+          run.info.progress.state = static_cast<SourceProgress::State>(std::min<std::uint8_t>(
+              end_state, static_cast<std::uint8_t>(SourceProgress::State::kInterrupted)));
+          run.info.progress.error = end_error;
+          run.info.progress.frames_processed = frames;
         }
       }
     }
@@ -1188,6 +1366,90 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
 // ---------------------------------------------------------------------------------------------
 MapService::MapService(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 
+// Server-side sources that were running when the service stopped (SIGTERM or a crash): a
+// simulator or replay source resumes after its last acknowledged frame set (survey_source.hpp
+// "Resuming"); live cameras cannot (the frames of the gap are gone), so such a run is marked
+// kInterrupted. Called once by open(), after recovery (trajectories and keyframes are back).
+void MapService::resumeSources() {
+  std::vector<std::shared_ptr<MapState>> all;
+  {
+    std::shared_lock lock(impl_->maps_mutex);
+    for (auto& [name, st] : impl_->maps) all.push_back(st);
+  }
+  for (auto& st : all) {
+    struct Pending {
+      std::string run;
+      SourceKind kind;
+      SourceConfig config;
+      std::optional<tracking::StereoRig> rig;
+      std::optional<internal::ResumePoint> resume;
+      std::uint64_t resumes = 0;
+    };
+    std::vector<Pending> pending;
+    {
+      std::lock_guard lock(st->state_mutex);
+      for (auto& [name, run] : st->runs) {
+        if (run.info.source == SourceKind::kPushed || run.source_ended) continue;
+        Pending p{name,         run.info.source, run.info.source_config,
+                  run.info.rig, std::nullopt,    run.info.progress.resumes + 1};
+        std::uint64_t tracked = 0;
+        const TrajectoryPose* last = nullptr;
+        for (const auto& pose : run.trajectory) {
+          if (!pose.tracking) continue;
+          ++tracked;
+          last = &pose;
+        }
+        if (last != nullptr) {
+          internal::ResumePoint rp;
+          rp.stamp_ns = last->stamp_ns;
+          rp.T_W_B.matrix() = last->T_W_S;
+          rp.covariance = last->covariance.value_or(Matrix6d::Zero());
+          rp.frames_done = tracked;
+          rp.resumes = p.resumes;
+          p.resume = rp;
+        }
+        pending.push_back(std::move(p));
+      }
+    }
+    for (Pending& p : pending) {
+      Status why;
+      if (p.kind == SourceKind::kAravis) {
+        why = Status(StatusCode::kFailedPrecondition,
+                     "interrupted by a restart of the service: a live camera source is not "
+                     "resumed (the frames of the gap are gone); create a new run",
+                     "source");
+      } else {
+        auto created = internal::SurveySource::create(
+            p.run, p.kind, p.config, impl_->config.scenes_dir,
+            std::make_shared<ServiceSourceSink>(this, st.get(), p.run), p.rig, p.resume);
+        if (created) {
+          {
+            std::lock_guard lock(st->state_mutex);
+            st->runs[p.run].info.progress.resumes = p.resumes;
+          }
+          (void)st->persistMeta();  // the resume count
+          (*created)->begin();
+          std::lock_guard lock(st->sources_mutex);
+          st->sources[p.run] = std::move(*created);
+          continue;
+        }
+        why = Status(created.status().code(),
+                     "interrupted by a restart of the service and cannot resume: " +
+                         created.status().message(),
+                     created.status().field());
+      }
+      {
+        std::lock_guard lock(st->state_mutex);
+        RunState& run = st->runs[p.run];
+        run.info.progress.state = SourceProgress::State::kInterrupted;
+        run.info.progress.error = why.toString();
+        run.source_ended = true;
+      }
+      (void)st->persistMeta();
+    }
+  }
+}
+
 MapService::~MapService() {
   // Sources first: they ingest through this service.
   std::vector<std::shared_ptr<MapState>> all;
@@ -1240,7 +1502,9 @@ StatusOr<std::unique_ptr<MapService>> MapService::open(const ServiceConfig& conf
   }
   impl->report.seconds =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return std::unique_ptr<MapService>(new MapService(std::move(impl)));
+  std::unique_ptr<MapService> service(new MapService(std::move(impl)));
+  service->resumeSources();
+  return service;
 }
 
 const ServiceConfig& MapService::config() const { return impl_->config; }
@@ -1345,7 +1609,10 @@ StatusOr<RunInfo> MapService::createRun(const CreateRunRequest& request) {
     if (st->runs.count(request.name))
       return Status(StatusCode::kAlreadyExists,
                     "map '" + request.map + "' has a run named '" + request.name + "'", "name");
-    for (const auto& [n, r] : st->runs) runs[n].info = r.info;  // static parts only
+    for (const auto& [n, r] : st->runs) {  // static parts only
+      runs[n].info = r.info;
+      runs[n].source_ended = r.source_ended;
+    }
   }
   // A server-side source is checked before the run exists (a bad dataset path or scene is
   // the client's error, and leaves nothing behind); its thread starts once the run exists.
@@ -1353,7 +1620,7 @@ StatusOr<RunInfo> MapService::createRun(const CreateRunRequest& request) {
   if (request.source != SourceKind::kPushed) {
     auto created = internal::SurveySource::create(
         request.name, request.source, request.source_config, impl_->config.scenes_dir,
-        std::make_shared<ServiceSourceSink>(this, st.get(), request.name));
+        std::make_shared<ServiceSourceSink>(this, st.get(), request.name), request.rig);
     if (!created) return created.status();
     source = std::move(*created);
   }
@@ -1366,6 +1633,8 @@ StatusOr<RunInfo> MapService::createRun(const CreateRunRequest& request) {
     if (request.source == SourceKind::kReplay) run.info.source_uri = request.source_config.dataset;
     if (request.source == SourceKind::kSimulator)
       run.info.source_uri = "sim:" + request.source_config.scene;
+    if (request.source == SourceKind::kAravis && !request.source_config.cameras.empty())
+      run.info.source_uri = "aravis:" + request.source_config.cameras.front().left;
   }
   run.info.source_config = request.source_config;
   run.info.rig = request.rig;
@@ -1410,7 +1679,14 @@ StatusOr<RunInfo> MapService::stopRun(const RunRequest& request) {
       st->sources.erase(it);
     }
   }
-  if (source) source->stop();
+  if (source) {
+    source->stop();
+    {
+      std::lock_guard lock(st->state_mutex);
+      st->runs[request.run].source_ended = true;
+    }
+    if (Status s = st->persistMeta(); !s) return s;
+  }
   return getRun(request);
 }
 
@@ -1657,7 +1933,8 @@ StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
     since = 0;
   }
   const std::uint64_t since_mesher = since == 0 ? 0 : since - base;
-  for (const auto& [b, pb] : pub->blocks) {
+  // The blocks as deltas send them (within ServiceConfig::mesh_delta_tolerance_voxels).
+  for (const auto& [b, pb] : pub->delta_blocks) {
     const auto& m = pb->mesh;
     if (m->version <= since_mesher || !inBox(b)) continue;
     MeshBlock mb;

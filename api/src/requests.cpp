@@ -193,6 +193,8 @@ const char* sourceStateName(SourceProgress::State state) {
       return "stopped";
     case SourceProgress::State::kFailed:
       return "failed";
+    case SourceProgress::State::kInterrupted:
+      return "interrupted";
   }
   return "none";
 }
@@ -203,11 +205,37 @@ Status validateSourceConfig(SourceKind kind, const SourceConfig& c) {
   const auto in = [](double v, double lo, double hi) {
     return std::isfinite(v) && v > lo && v <= hi;
   };
-  if (kind == SourceKind::kAravis)
-    return Status(StatusCode::kFailedPrecondition,
-                  "source aravis (live cameras) is not available yet in aditd; record with "
-                  "`adit record` and use a replay source",
-                  "source.kind");
+  if (kind == SourceKind::kAravis) {
+    if (c.cameras.empty())
+      return Status::invalidArgument("source.cameras",
+                                     "needs one {\"left\", \"right\"} entry per rig");
+    for (std::size_t i = 0; i < c.cameras.size(); ++i) {
+      const std::string f = "source.cameras[" + std::to_string(i) + "]";
+      if (c.cameras[i].left.empty())
+        return Status::invalidArgument(f + ".left", "is empty (an address or a device id)");
+      if (c.cameras[i].right.empty())
+        return Status::invalidArgument(f + ".right", "is empty (an address or a device id)");
+      if (c.cameras[i].left == c.cameras[i].right)
+        return Status::invalidArgument(f + ".right", "is the same camera as left");
+      for (const std::string* n : {&c.cameras[i].left_name, &c.cameras[i].right_name}) {
+        if (n->empty()) continue;
+        if (Status s =
+                validateName(*n, f + (n == &c.cameras[i].left_name ? ".left_name" : ".right_name"));
+            !s)
+          return s;
+      }
+    }
+    if (c.trigger != "free-run" && c.trigger != "software" && c.trigger != "hardware")
+      return Status::invalidArgument("source.trigger",
+                                     "must be \"free-run\", \"software\" or \"hardware\"");
+    if (!(c.pairing_tolerance_ms >= 0) || !std::isfinite(c.pairing_tolerance_ms))
+      return Status::invalidArgument("source.pairing_tolerance_ms", "must be finite and >= 0");
+    if (!in(c.frame_rate_hz, 0, 100))
+      return Status::invalidArgument("source.frame_rate_hz", "must be in (0, 100]");
+    for (std::size_t i = 0; i < c.sensors.size(); ++i)
+      if (c.sensors[i].empty())
+        return Status::invalidArgument("source.sensors[" + std::to_string(i) + "]", "is empty");
+  }
   if (kind == SourceKind::kSimulator) {
     if (c.scene.empty()) return Status::invalidArgument("source.scene", "is empty");
     if (c.motion != "out-and-back" && c.motion != "out")
@@ -261,6 +289,16 @@ Status CreateRunRequest::validate() const {
   }
   if (rig) {
     if (Status s = rig->validate(); !s) return internal::withFieldPrefix(s, "rig.");
+  }
+  if (source == SourceKind::kAravis && source_config.calibration.empty()) {
+    if (!rig)
+      return Status::invalidArgument("source.calibration",
+                                     "is required (a dataset directory or a calibration file) "
+                                     "unless the run has a rig");
+    if (source_config.cameras.size() != 1)
+      return Status::invalidArgument("source.cameras",
+                                     "has " + std::to_string(source_config.cameras.size()) +
+                                         " rigs but the run's rig calibrates one");
   }
   return Status::ok();
 }

@@ -16,9 +16,31 @@
 // trajectory and drift come from the WAL like any other run's. Each frame waits for its batch
 // to be fused before the next is tracked (the next reference view may be this frame).
 //
+//   aravis:    live cameras, one tracking::AravisStereoCamera per rig, calibrated by a dataset
+//              manifest, a calibration file or the run's rig (requests.hpp SourceConfig). The
+//              cameras are opened on the source's thread: a camera that does not answer fails
+//              the run (state "failed", the error naming the camera and its field) and the
+//              service goes on. A camera lost later is retried: the run keeps running with the
+//              loss in SourceProgress::error until frames flow again.
+//
+// Resuming (ResumePoint; MapService::open). A simulator or replay source interrupted by a
+// restart of the service starts again at the last frame set whose batch was acknowledged (the
+// "seed"): the tracker is initialised at that batch's tracked pose, the seed is tracked again
+// (deterministic: the simulator renders frame k with the same noise draw, a replay reads the
+// same images) but not ingested a second time; its keyframe stays with the source so the next
+// frames register to it as they did before the restart, and the map's keyframes (recovered
+// from the WAL) serve as references through the view bank as before. The covariance of frames
+// whose reference chain goes back to the seed is the tracker's (which starts at zero there)
+// plus the seed's acknowledged covariance carried through the chain (002 Eq. (6)-(7) with the
+// relative part's covariance zero), so the accumulated uncertainty goes on from where it was.
+// Not carried over: the tracker's motion model (the first step after the seed is predicted as
+// "unknown motion", as after a lost frame) and its calibration-scale term, which restarts from
+// the seed. Frames lost (not acknowledged) right before the crash are tracked again.
+//
 // Thread safety: start() may be called from any thread; stop() and the destructor from one.
 #pragma once
 
+#include <Eigen/Geometry>
 #include <atomic>
 #include <memory>
 #include <optional>
@@ -50,15 +72,27 @@ class SourceSink {
   virtual void progress(const SourceProgress& progress) = 0;
 };
 
+// Where a resumed source starts (see above): its run's last acknowledged tracked pose.
+struct ResumePoint {
+  std::int64_t stamp_ns = 0;
+  Eigen::Isometry3d T_W_B = Eigen::Isometry3d::Identity();
+  Matrix6d covariance = Matrix6d::Zero();
+  std::uint64_t frames_done = 0;  // tracked batches acknowledged before the restart
+  std::uint64_t resumes = 1;      // SourceProgress::resumes once started
+};
+
 class SurveySource {
  public:
   // Checks what can be checked at once (the dataset opens, the scene and its route exist),
   // naming the field ("source.dataset", "source.scene", "source.sensors") with
   // kInvalidArgument. `scenes_dir` is used when config.data_dir is empty. begin() starts it.
-  static StatusOr<std::unique_ptr<SurveySource>> create(const std::string& run, SourceKind kind,
-                                                        const SourceConfig& config,
-                                                        const std::string& scenes_dir,
-                                                        std::shared_ptr<SourceSink> sink);
+  // `rig`: the run's rig (a kAravis source without a calibration path uses it). `resume`: a
+  // simulator or replay source restarted after the service was (see above).
+  static StatusOr<std::unique_ptr<SurveySource>> create(
+      const std::string& run, SourceKind kind, const SourceConfig& config,
+      const std::string& scenes_dir, std::shared_ptr<SourceSink> sink,
+      const std::optional<tracking::StereoRig>& rig = std::nullopt,
+      const std::optional<ResumePoint>& resume = std::nullopt);
   // Starts the thread (once the run exists in the service).
   void begin();
   // Frame sets the source will produce.
@@ -81,6 +115,7 @@ class SurveySource {
   SourceConfig config_;
   std::shared_ptr<SourceSink> sink_;
   std::unique_ptr<Producer> producer_;
+  std::optional<ResumePoint> resume_;
   std::atomic<bool> stop_{false};
   std::thread thread_;
 };

@@ -85,6 +85,11 @@ Status parseConfigJson(const std::string& text, ServerConfig& config) {
         return Status::invalidArgument(key, "must be a non-negative number");
       }
       config.shutdown_grace_s = value.get<double>();
+    } else if (key == "mesh_delta_tolerance_voxels") {
+      if (!value.is_number() || !(value.get<double>() >= 0) || !(value.get<double>() <= 1)) {
+        return Status::invalidArgument(key, "must be a number in [0, 1]");
+      }
+      config.service.mesh_delta_tolerance_voxels = value.get<double>();
     } else if (key == "max_queue_batches" || key == "snapshot_every_batches" ||
                key == "snapshot_every_wal_bytes" || key == "keep_snapshots" ||
                key == "wal_segment_bytes" || key == "max_measurements_per_batch" ||

@@ -282,10 +282,25 @@ StatusOr<api::CreateRunRequest> createRunFromJson(const std::string& map, const 
   if (auto src = body.find("source"); src != body.end() && !src->is_null()) {
     if (src->is_object()) {
       // {"kind": "simulator", "scene": "edgar", ...}: a server-side source with its settings.
-      static const char* kKeys[] = {
-          "kind",     "scene",      "motion",    "speed_m_per_s",    "frame_rate_hz",
-          "width_px", "height_px",  "seed",      "data_dir",         "dataset",
-          "sensors",  "max_frames", "real_time", "max_disparity_px", "max_depth_m"};
+      static const char* kKeys[] = {"kind",
+                                    "scene",
+                                    "motion",
+                                    "speed_m_per_s",
+                                    "frame_rate_hz",
+                                    "width_px",
+                                    "height_px",
+                                    "seed",
+                                    "data_dir",
+                                    "dataset",
+                                    "sensors",
+                                    "max_frames",
+                                    "real_time",
+                                    "max_disparity_px",
+                                    "max_depth_m",
+                                    "cameras",
+                                    "calibration",
+                                    "trigger",
+                                    "pairing_tolerance_ms"};
       for (const auto& [key, value] : src->items()) {
         if (std::find_if(std::begin(kKeys), std::end(kKeys),
                          [&](const char* k) { return key == k; }) == std::end(kKeys))
@@ -313,6 +328,30 @@ StatusOr<api::CreateRunRequest> createRunFromJson(const std::string& map, const 
       ADIT_RETURN_IF_ERROR(optional(*src, "real_time", p, c.real_time, asBool));
       ADIT_RETURN_IF_ERROR(optional(*src, "max_disparity_px", p, c.max_disparity_px, asInt));
       ADIT_RETURN_IF_ERROR(optional(*src, "max_depth_m", p, c.max_depth_m, asDouble));
+      ADIT_RETURN_IF_ERROR(optional(*src, "calibration", p, c.calibration, asString));
+      ADIT_RETURN_IF_ERROR(optional(*src, "trigger", p, c.trigger, asString));
+      ADIT_RETURN_IF_ERROR(
+          optional(*src, "pairing_tolerance_ms", p, c.pairing_tolerance_ms, asDouble));
+      if (auto cams = src->find("cameras"); cams != src->end() && !cams->is_null()) {
+        if (!cams->is_array())
+          return typeError("source.cameras", "an array of {\"left\", \"right\"} objects");
+        for (std::size_t i = 0; i < cams->size(); ++i) {
+          const std::string f = "source.cameras[" + std::to_string(i) + "]";
+          const Json& cam = (*cams)[i];
+          ADIT_RETURN_IF_ERROR(requireObject(cam, f));
+          for (const auto& [key, value] : cam.items()) {
+            if (key != "left" && key != "right" && key != "left_name" && key != "right_name")
+              return Status::invalidArgument(f + "." + key, "unknown camera setting");
+          }
+          api::AravisRigCameras rc;
+          const std::string fp = f + ".";
+          ADIT_RETURN_IF_ERROR(optional(cam, "left", fp, rc.left, asString));
+          ADIT_RETURN_IF_ERROR(optional(cam, "right", fp, rc.right, asString));
+          ADIT_RETURN_IF_ERROR(optional(cam, "left_name", fp, rc.left_name, asString));
+          ADIT_RETURN_IF_ERROR(optional(cam, "right_name", fp, rc.right_name, asString));
+          c.cameras.push_back(std::move(rc));
+        }
+      }
       if (auto sn = src->find("sensors"); sn != src->end() && !sn->is_null()) {
         if (!sn->is_array()) return typeError("source.sensors", "an array of strings");
         for (std::size_t i = 0; i < sn->size(); ++i) {
@@ -419,10 +458,15 @@ Json toJson(const api::MapInfo& m) {
 }
 
 Json toJson(const api::SourceProgress& p) {
-  return {{"state", api::sourceStateName(p.state)}, {"frames_total", p.frames_total},
-          {"frames_processed", p.frames_processed}, {"frames_tracked", p.frames_tracked},
-          {"frames_lost", p.frames_lost},           {"seconds", p.seconds},
-          {"frames_per_s", p.frames_per_s},         {"error", p.error}};
+  return {{"state", api::sourceStateName(p.state)},
+          {"frames_total", p.frames_total},
+          {"frames_processed", p.frames_processed},
+          {"frames_tracked", p.frames_tracked},
+          {"frames_lost", p.frames_lost},
+          {"seconds", p.seconds},
+          {"frames_per_s", p.frames_per_s},
+          {"error", p.error},
+          {"resumes", p.resumes}};
 }
 
 Json toJson(const api::RunInfo& r) {
@@ -453,6 +497,19 @@ Json toJson(const api::RunInfo& r) {
       cfg["height_px"] = c.height_px;
       cfg["seed"] = c.seed;
       cfg["data_dir"] = c.data_dir;
+    } else if (r.source == api::SourceKind::kAravis) {
+      Json cams = Json::array();
+      for (const auto& cam : c.cameras)
+        cams.push_back({{"left", cam.left},
+                        {"right", cam.right},
+                        {"left_name", cam.left_name},
+                        {"right_name", cam.right_name}});
+      cfg["cameras"] = std::move(cams);
+      cfg["calibration"] = c.calibration;
+      cfg["sensors"] = c.sensors;
+      cfg["trigger"] = c.trigger;
+      cfg["frame_rate_hz"] = c.frame_rate_hz;
+      cfg["pairing_tolerance_ms"] = c.pairing_tolerance_ms;
     } else {
       cfg["dataset"] = c.dataset;
       cfg["sensors"] = c.sensors;

@@ -202,6 +202,11 @@ StatusOr<api::CreateRunRequest> createRunFromProto(const v1::CreateRunRequest& m
     if (c.has_real_time()) o.real_time = c.real_time();
     if (c.has_max_disparity_px()) o.max_disparity_px = c.max_disparity_px();
     if (c.has_max_depth_m()) o.max_depth_m = c.max_depth_m();
+    for (const auto& cam : c.cameras())
+      o.cameras.push_back({cam.left(), cam.right(), cam.left_name(), cam.right_name()});
+    if (c.has_calibration()) o.calibration = c.calibration();
+    if (c.has_trigger()) o.trigger = c.trigger();
+    if (c.has_pairing_tolerance_ms()) o.pairing_tolerance_ms = c.pairing_tolerance_ms();
   }
   return r;
 }
@@ -332,12 +337,23 @@ void toProto(const api::RunInfo& in, v1::RunInfo* out) {
     o->set_real_time(c.real_time);
     o->set_max_disparity_px(c.max_disparity_px);
     o->set_max_depth_m(c.max_depth_m);
+    for (const auto& cam : c.cameras) {
+      auto* pc = o->add_cameras();
+      pc->set_left(cam.left);
+      pc->set_right(cam.right);
+      pc->set_left_name(cam.left_name);
+      pc->set_right_name(cam.right_name);
+    }
+    o->set_calibration(c.calibration);
+    o->set_trigger(c.trigger);
+    o->set_pairing_tolerance_ms(c.pairing_tolerance_ms);
     toProto(in.progress, out->mutable_progress());
   }
 }
 
 void toProto(const api::SourceProgress& in, v1::SourceProgress* out) {
   out->set_state(api::sourceStateName(in.state));
+  out->set_resumes(in.resumes);
   out->set_frames_total(in.frames_total);
   out->set_frames_processed(in.frames_processed);
   out->set_frames_tracked(in.frames_tracked);

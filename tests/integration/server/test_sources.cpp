@@ -11,6 +11,7 @@
 #include <signal.h>
 
 #include <chrono>
+#include <iostream>
 #include <nlohmann/json.hpp>
 #include <thread>
 
@@ -119,10 +120,8 @@ TEST_F(SourcesTest, BadSourceConfigsAre400NamingTheField) {
               "source.dataset");
   expectField({{"kind", "lidar"}}, 400, "source.kind");
   expectField({{"scene", "tunnel"}}, 400, "source.kind");
-  // Live cameras are not served by aditd yet: a clear 412.
-  const json e = post("/v1/maps/m/runs", {{"name", "bad"}, {"source", {{"kind", "aravis"}}}}, 412);
-  EXPECT_EQ(e["error"]["field"], "source.kind");
-  EXPECT_NE(e["error"]["message"].get<std::string>().find("not available"), std::string::npos);
+  // Live cameras need cameras (test_aravis_source.cpp checks the rest of their config).
+  expectField({{"kind", "aravis"}}, 400, "source.cameras");
   // Nothing was created by the rejected requests.
   get("/v1/maps/m/runs/bad", 404);
 }
@@ -203,7 +202,8 @@ TEST_F(SourcesTest, SimulatorRunTracksFusesAndReportsDrift) {
   const json drift2 = get("/v1/maps/m/runs/sim/drift");
   EXPECT_EQ(drift2["measured_error_m"], drift["measured_error_m"]);
   EXPECT_EQ(drift2["reference_switches"], drift["reference_switches"]);
-  EXPECT_EQ(drift2["progress"]["state"], "stopped");  // not resumed after a restart
+  EXPECT_EQ(drift2["progress"]["state"], "finished");  // ended for good: not resumed
+  EXPECT_EQ(drift2["progress"]["resumes"], 0);
   EXPECT_EQ(triangles("m", run["acked_seq"].get<std::uint64_t>()), last_triangles);
 }
 
@@ -254,15 +254,108 @@ TEST_F(SourcesTest, SigtermStopsARunningSourceAndStopEndsOne) {
   const json stopped = post("/v1/maps/m/runs/second/stop", json::object(), 200);
   EXPECT_EQ(stopped["progress"]["state"], "stopped") << stopped.dump();
 
-  // SIGTERM with a source still running: aditd stops it and exits 0.
+  // SIGTERM with a source still running: aditd stops it and exits 0 ...
   server_->signal(SIGTERM);
   EXPECT_EQ(server_->wait(std::chrono::seconds(60)), 0);
   start();
+  // ... and resumes it at the next start, after its last acknowledged frame set; the run
+  // stopped by POST .../stop stays stopped.
   run = get("/v1/maps/m/runs/long");
-  EXPECT_EQ(run["progress"]["state"], "stopped");
+  const int before = run["acked_batches"].get<int>();
+  EXPECT_LT(before, 500);
+  EXPECT_EQ(run["progress"]["resumes"], 1) << run.dump();
+  EXPECT_EQ(get("/v1/maps/m/runs/second")["progress"]["state"], "stopped");
+  run = waitRun(
+      "/v1/maps/m/runs/long",
+      [&](const json& r) {
+        return r["progress"]["state"] == "failed" || r["acked_batches"].get<int>() > before + 1;
+      },
+      std::chrono::seconds(120));
+  EXPECT_EQ(run["progress"]["state"], "running") << run.dump();
+  EXPECT_GT(run["acked_batches"].get<int>(), before + 1);
+  const json stopped_long = post("/v1/maps/m/runs/long/stop", json::object(), 200);
   const json traj = get("/v1/maps/m/runs/long/trajectory");
-  EXPECT_EQ(traj["poses"].size(), run["acked_batches"].get<std::size_t>());
-  EXPECT_LT(run["acked_batches"].get<int>(), 500);
+  EXPECT_EQ(traj["poses"].size(), stopped_long["acked_batches"].get<std::size_t>());
+  for (std::size_t i = 1; i < traj["poses"].size(); ++i)
+    EXPECT_GT(traj["poses"][i]["stamp_ns"].get<std::int64_t>(),
+              traj["poses"][i - 1]["stamp_ns"].get<std::int64_t>())
+        << "pose " << i << ": a frame set was ingested twice";
+}
+
+// kill -9 in the middle of a simulator run: the restarted aditd resumes the source from the
+// frame set after the last acknowledged one, the tracker re-seeded from that frame's pose and
+// covariance. Every frame set of the route ends up in the run exactly once (none twice, none
+// skipped, bar frames the tracker loses), tracking goes on as well as before the crash, and
+// the accumulated covariance carries on from where it was.
+TEST_F(SourcesTest, Kill9DuringASimulatorRunResumesAfterTheLastAckedFrame) {
+  createMap("m");
+  constexpr int kFrames = 14;
+  post("/v1/maps/m/runs", {{"name", "sim"}, {"source", simulatorSource(kFrames)}}, 201);
+  json run = waitRun(
+      "/v1/maps/m/runs/sim",
+      [](const json& r) {
+        return r["progress"]["state"] != "running" && r["progress"]["state"] != "starting"
+                   ? true
+                   : r["acked_batches"].get<int>() >= 5;
+      },
+      std::chrono::seconds(240));
+  ASSERT_EQ(run["progress"]["state"], "running") << run.dump();
+  server_->signal(SIGKILL);
+  ASSERT_TRUE(server_->wait(std::chrono::seconds(30)).has_value());
+  start();
+  const json traj_before = get("/v1/maps/m/runs/sim/trajectory");
+  const std::size_t acked_before = traj_before["poses"].size();
+  ASSERT_GE(acked_before, 5u);
+  ASSERT_LT(acked_before, static_cast<std::size_t>(kFrames)) << "the run ended before the kill";
+
+  run = waitRun(
+      "/v1/maps/m/runs/sim",
+      [](const json& r) {
+        const std::string st = r["progress"]["state"];
+        return st == "finished" || st == "failed" || st == "interrupted";
+      },
+      std::chrono::seconds(240));
+  ASSERT_EQ(run["progress"]["state"], "finished") << run.dump();
+  EXPECT_EQ(run["progress"]["resumes"], 1);
+  EXPECT_EQ(run["progress"]["frames_processed"], kFrames) << run.dump();
+
+  const json traj = get("/v1/maps/m/runs/sim/trajectory");
+  const auto& poses = traj["poses"];
+  // The poses acked before the crash are untouched; the resumed ones follow, each frame set
+  // once, in order.
+  ASSERT_GT(poses.size(), acked_before);
+  for (std::size_t i = 0; i < acked_before; ++i) EXPECT_EQ(poses[i], traj_before["poses"][i]);
+  for (std::size_t i = 1; i < poses.size(); ++i)
+    EXPECT_GT(poses[i]["stamp_ns"].get<std::int64_t>(),
+              poses[i - 1]["stamp_ns"].get<std::int64_t>())
+        << "pose " << i;
+  EXPECT_GE(poses.size(), static_cast<std::size_t>(kFrames - 2)) << "frames skipped or lost";
+  // At 7 frames/s the resumed first frame set is one period after the seed.
+  const std::int64_t gap = poses[acked_before]["stamp_ns"].get<std::int64_t>() -
+                           poses[acked_before - 1]["stamp_ns"].get<std::int64_t>();
+  const std::int64_t period =
+      poses[1]["stamp_ns"].get<std::int64_t>() - poses[0]["stamp_ns"].get<std::int64_t>();
+  EXPECT_EQ(gap, period);
+  // The covariance carries on: the first resumed pose is at least as uncertain as the seed.
+  const auto trace3 = [](const json& p) {
+    return p["covariance"][0].get<double>() + p["covariance"][7].get<double>() +
+           p["covariance"][14].get<double>();
+  };
+  EXPECT_GE(trace3(poses[acked_before]), 0.99 * trace3(poses[acked_before - 1]));
+  // Tracking after the resume is as good as before: within decimetres of the truth.
+  for (std::size_t i = acked_before; i < poses.size(); ++i) {
+    EXPECT_LT(poses[i]["tracking"]["position_error_m"].get<double>(), 0.3) << "pose " << i;
+    EXPECT_GT(poses[i]["tracking"]["inlier_ratio"].get<double>(), 0.5) << "pose " << i;
+  }
+  const json drift = get("/v1/maps/m/runs/sim/drift");
+  EXPECT_LT(drift["measured_error_m"].get<double>(), 0.3) << drift.dump();
+  std::cout << "killed after " << acked_before << " acked frame sets; " << poses.size()
+            << " in the run after the resume; seed error "
+            << poses[acked_before - 1]["tracking"]["position_error_m"] << " m, first resumed "
+            << poses[acked_before]["tracking"]["position_error_m"] << " m, last "
+            << poses.back()["tracking"]["position_error_m"] << " m; seed sigma^2 trace "
+            << trace3(poses[acked_before - 1]) << ", first resumed " << trace3(poses[acked_before])
+            << "\n";
 }
 
 }  // namespace

@@ -82,6 +82,8 @@ inline ServiceConfig testConfig(const TempDir& dir) {
   c.storage_dir = dir.str();
   c.snapshot_every_batches = 0;  // tests take snapshots explicitly
   c.snapshot_every_wal_bytes = 0;
+  // Exact deltas: the tests compare them block for block (the tolerance has its own test).
+  c.mesh_delta_tolerance_voxels = 0;
   return c;
 }
 

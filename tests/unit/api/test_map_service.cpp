@@ -145,7 +145,10 @@ TEST(ApiMapService, UnknownMapsRunsAndTakenNames) {
   run.map = "m";
   run.name = "live";
   run.source = SourceKind::kAravis;
-  EXPECT_EQ(svc->createRun(run).status().code(), StatusCode::kFailedPrecondition);
+  EXPECT_EQ(svc->createRun(run).status().field(), "source.cameras");
+  run.source_config.cameras = {{"10.0.0.2", "10.0.0.3", "", ""}};
+  run.source_config.calibration = (dir.path() / "no-such-calibration.yml").string();
+  EXPECT_EQ(svc->createRun(run).status().field(), "source.calibration");
   // A view id may be used once per map.
   IngestRequest a = test::sphereBatch("m", "r", 0, 1);
   a.measurements[0].view_id = 42;
@@ -315,6 +318,76 @@ TEST(ApiMapService, SinceVersionDeltas) {
   ASSERT_TRUE(reset.isOk());
   EXPECT_TRUE(reset->reset);
   EXPECT_EQ(reset->changed.size(), all->changed.size());
+}
+
+// ServiceConfig::mesh_delta_tolerance_voxels: a re-meshed block whose vertices moved less than
+// the tolerance from the copy last sent in a delta is not sent again; the full mesh is exact.
+TEST(ApiMapService, DeltasLeaveOutBlocksThatMovedLessThanTheTolerance) {
+  // The sphere scanned by all six sensors, scaled about its centre (the origin) by `scale`.
+  const auto scaledSphere = [](double scale) {
+    IngestRequest req = test::sphereBatch("tol", "r", 0, 6);
+    for (auto& m : req.measurements) {
+      const Eigen::Vector3f o = m.T_W_S.block<3, 1>(0, 3).cast<float>();
+      for (auto& p : m.points.points_S) p = (p + o) * static_cast<float>(scale) - o;
+    }
+    return req;
+  };
+  for (const double tolerance : {0.1, 0.0}) {
+    SCOPED_TRACE("tolerance " + std::to_string(tolerance));
+    TempDir dir;
+    ServiceConfig cfg = test::testConfig(dir);
+    cfg.mesh_delta_tolerance_voxels = tolerance;
+    auto svc = test::openService(cfg);
+    ASSERT_TRUE(svc);
+    createMapAndRun(*svc, "tol", "r");
+    ASSERT_TRUE(svc->waitFused("tol", ingestOk(*svc, scaledSphere(1.0)), 60s).isOk());
+    MeshRequest req{"tol", MeshFormat::kPly, std::nullopt, 0};
+    auto first = svc->mesh(req);
+    ASSERT_TRUE(first.isOk());
+    ASSERT_FALSE(first->changed.empty());
+    MeshRequest full_req{"tol", MeshFormat::kPly, std::nullopt, std::nullopt};
+    auto full_before = svc->mesh(full_req);
+    ASSERT_TRUE(full_before.isOk());
+
+    // The surface moves outwards by 0.2 mm (0.004 voxel; radius 0.5 m * 4e-4): every block is
+    // re-meshed with its vertices slightly moved.
+    ASSERT_TRUE(svc->waitFused("tol", ingestOk(*svc, scaledSphere(1.0004)), 60s).isOk());
+    req.since = first->version;
+    auto small = svc->mesh(req);
+    ASSERT_TRUE(small.isOk());
+    EXPECT_GT(small->version, first->version);
+    auto full_small = svc->mesh(full_req);
+    ASSERT_TRUE(full_small.isOk());
+    EXPECT_NE(full_small->bytes, full_before->bytes) << "the full mesh is exact";
+    if (tolerance > 0) {
+      EXPECT_LT(small->changed.size(), first->changed.size() / 10)
+          << "blocks within the tolerance were sent again";
+    } else {
+      EXPECT_GT(small->changed.size(), first->changed.size() / 2);
+    }
+
+    // Half a voxel further out (weight-averaged: the surface moves by about a quarter voxel per
+    // batch): the blocks come over again.
+    std::uint64_t seq = 0;
+    for (int k = 0; k < 4; ++k) seq = ingestOk(*svc, scaledSphere(1.05));
+    ASSERT_TRUE(svc->waitFused("tol", seq, 60s).isOk());
+    req.since = small->version;
+    auto big = svc->mesh(req);
+    ASSERT_TRUE(big.isOk());
+    EXPECT_GT(big->changed.size(), first->changed.size() / 2);
+    // Every delta client agrees: since=0 now gives the same copies as the deltas applied.
+    std::map<BlockIndex, std::string> client;
+    for (const auto* d : {&*first, &*small, &*big}) {
+      for (const auto& b : d->changed) client[b.block] = b.bytes;
+      for (const auto& b : d->removed) client.erase(b);
+    }
+    req.since = 0;
+    auto all = svc->mesh(req);
+    ASSERT_TRUE(all.isOk());
+    std::map<BlockIndex, std::string> now;
+    for (const auto& b : all->changed) now[b.block] = b.bytes;
+    EXPECT_EQ(client, now);
+  }
 }
 
 TEST(ApiMapService, DeltasReportRemovedBlocks) {

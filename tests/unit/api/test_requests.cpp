@@ -226,12 +226,18 @@ TEST(ApiRequests, MapAndRunValidation) {
   EXPECT_TRUE(bad_run.validate().isOk());
   bad_run = run;
   bad_run.source = SourceKind::kAravis;
-  {
-    const Status s = bad_run.validate();
-    EXPECT_EQ(s.code(), StatusCode::kFailedPrecondition);
-    EXPECT_EQ(s.field(), "source.kind");
-    EXPECT_NE(s.message().find("not available yet"), std::string::npos);
-  }
+  expectField(bad_run.validate(), "source.cameras");
+  bad_run.source_config.cameras = {{"10.0.0.2", "", "", ""}};
+  expectField(bad_run.validate(), "source.cameras[0].right");
+  bad_run.source_config.cameras = {{"10.0.0.2", "10.0.0.2", "", ""}};
+  expectField(bad_run.validate(), "source.cameras[0].right");
+  bad_run.source_config.cameras = {{"10.0.0.2", "10.0.0.3", "", ""}};
+  expectField(bad_run.validate(), "source.calibration");  // no calibration and no rig
+  bad_run.source_config.trigger = "now";
+  expectField(bad_run.validate(), "source.trigger");
+  bad_run.source_config.trigger = "software";
+  bad_run.source_config.calibration = "/data/rig.yml";
+  EXPECT_TRUE(bad_run.validate().isOk());
   bad_run = run;
   bad_run.rig = tracking::StereoRig{};
   bad_run.rig->left = {"left", 640, 480, 500, 500, 320, 240, {}};

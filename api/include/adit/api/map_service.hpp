@@ -73,11 +73,23 @@ struct ServiceConfig {
   // the last publication and publishes one new mesh version at most this often (sooner when
   // it is idle and a waitFused() caller waits). 0: after every batch.
   std::uint32_t mesh_interval_ms = 1000;
+  // Mesh deltas (MeshRequest::since) leave out a re-meshed block whose surface stayed within
+  // this many voxels of the block's copy last sent in a delta (vertices on the same cube edge
+  // moved at most that much, every other vertex lies that close to the other copy's triangles,
+  // both ways): a client applying every delta then holds each block within this tolerance of
+  // the published mesh, and the blocks it gets are the ones whose surface really changed. Full
+  // meshes (no `since`) are always exact. 0: every re-meshed block is in the next delta (exact
+  // deltas). Default a quarter voxel (5 mm at 2 cm voxels, 1.6 cm at 6.25 cm): marching cubes
+  // on the TSDF resolves about a voxel, and a surface seen by jittering poses moves by a few
+  // millimetres per second for a long time (bench/README.md, server_load).
+  double mesh_delta_tolerance_voxels = 0.25;
   // fdatasync the WAL before acknowledging. Only benchmarks of the fusion path turn it off; with
   // false a crash may lose acknowledged batches.
   bool sync_wal = true;
 
-  Status validate() const;  // fields "max_queue_batches", "keep_snapshots", "wal_segment_bytes"
+  // Fields "max_queue_batches", "keep_snapshots", "wal_segment_bytes",
+  // "mesh_delta_tolerance_voxels".
+  Status validate() const;
 };
 
 // What start-up found (for logs and tests).
@@ -128,8 +140,11 @@ class MapService {
   // does not open, an unknown scene) and started on its own thread: it tracks its frames
   // against this map and ingests them like a client (survey_source.hpp); GET run reports its
   // progress, drift the tracker's figures. It stops at its end, with deleteMap, stopRun or the
-  // service's destruction (SIGTERM); a source interrupted by a restart is not resumed (its run
-  // reports state "stopped"). kAravis is kFailedPrecondition ("not available yet").
+  // service's destruction (SIGTERM). One still running when the service stopped (SIGTERM or
+  // a crash) is resumed by open(): simulator and replay sources from their last acknowledged
+  // frame set, with the tracker re-seeded from its pose and keyframe (survey_source.hpp
+  // "Resuming"; SourceProgress::resumes counts it); a kAravis run is marked "interrupted" (live
+  // frames of the gap are gone). Finished, failed and stopRun-stopped sources stay ended.
   StatusOr<RunInfo> createRun(const CreateRunRequest& request);
   // Stops a run's server-side source (at once when it has none or it ended) and returns the
   // run.
@@ -179,6 +194,7 @@ class MapService {
 
  private:
   explicit MapService(std::unique_ptr<Impl> impl);
+  void resumeSources();
   StatusOr<IngestResponse> ingestValidated(IngestRequest&& request);
   std::unique_ptr<Impl> impl_;
 };

@@ -143,13 +143,22 @@ struct MapInfo {
 
 // Where a run's measurements come from: kPushed (clients call ingest), or a server-side source
 // that the service runs on its own thread for the run's lifetime (survey_source.hpp): kReplay
-// (a recorded survey dataset, docs/dataset.md) or kSimulator (the Embree simulator rendering
-// the survey vehicle's stereo rigs in-process), both tracked by tracking::VisualOdometry
-// against the map itself. kAravis (live cameras) is kFailedPrecondition for now.
+// (a recorded survey dataset, docs/dataset.md), kSimulator (the Embree simulator rendering
+// the survey vehicle's stereo rigs in-process) or kAravis (live GigE Vision / USB3 Vision
+// cameras, one AravisStereoCamera per rig), all tracked by tracking::VisualOdometry against the
+// map itself.
 enum class SourceKind { kPushed, kReplay, kSimulator, kAravis };
 const char* sourceKindName(SourceKind kind);  // "pushed", "replay", "simulator", "aravis"
 // Parses the names above; kInvalidArgument naming `field` otherwise.
 StatusOr<SourceKind> parseSourceKind(std::string_view name, const std::string& field = "source");
+
+// The two cameras of one rig of a kAravis source (AravisCameraOptions::device / name): an IPv4
+// address (opened by unicast, no discovery) or an Aravis device id ("Fake_1": Aravis'
+// in-process fake camera, enabled on demand). Names default to "rig<i>_left" / "rig<i>_right".
+struct AravisRigCameras {
+  std::string left, right;
+  std::string left_name, right_name;
+};
 
 // Settings of a server-side source (CreateRunRequest::source_config). Fields name themselves
 // "source.<field>" in errors.
@@ -169,13 +178,27 @@ struct SourceConfig {
   // its body (empty: all of them).
   std::string dataset;
   std::vector<std::string> sensors;
-  // Both: stop after this many frame sets (-1: all); the pacing of frames in real time
-  // (false: as fast as tracking allows).
+  // kAravis: one entry per rig (rig i of the calibration); the calibration: a dataset directory
+  // (its manifest's stereo_depth sensors, selected by `sensors` as for kReplay, with their
+  // mounting on the body) or a calibration file written by `adit calibrate` (its rigs in file
+  // order, all mounted at the body origin: use it for a single rig), or empty to take the run's
+  // `rig` (CreateRunRequest::rig) as the only rig. Each camera is set to its calibrated image
+  // size. trigger: "free-run" (frame_rate_hz is the cameras' AcquisitionFrameRate), "software"
+  // (the source triggers both cameras of each rig back to back per frame set) or "hardware"
+  // (TriggerSource Line0, rising edge). Pairs form when their stamps differ by at most
+  // pairing_tolerance_ms (0: 1 ms for hardware triggers, half the frame period otherwise); a
+  // frame set takes one pair per rig, each within the tolerance of rig 0's stamp.
+  std::vector<AravisRigCameras> cameras;
+  std::string calibration;
+  std::string trigger = "free-run";
+  double pairing_tolerance_ms = 0;  // >= 0
+  // All: stop after this many frame sets (-1: all; a live source runs until stopped); the
+  // pacing of frames in real time (false: as fast as tracking allows; ignored by kAravis).
   std::int64_t max_frames = -1;
   bool real_time = false;
   // Tracking (tracking::VisualOdometryConfig): the stereo matcher's largest disparity (0: 127,
   // the simulated vehicle rigs' setting) and the depth beyond which measurements are dropped.
-  int max_disparity_px = 0;   // 0 or [16, 1024]
+  int max_disparity_px = 0;   // 0 (from the rig geometry and depth range) or [16, 1024]
   double max_depth_m = 10.0;  // (0, 100]
 };
 
@@ -189,20 +212,24 @@ struct CreateRunRequest {
   std::optional<tracking::StereoRig> rig;
   SourceConfig source_config;  // server-side sources
   // Fields "map", "name", "rig.*", "source.<field>" (e.g. "source.speed_m_per_s",
-  // "source.dataset" when empty for kReplay); kAravis is kFailedPrecondition ("not available yet")
-  // naming "source.kind".
+  // "source.dataset" when empty for kReplay, "source.cameras", "source.cameras[i].left",
+  // "source.trigger", "source.pairing_tolerance_ms" for kAravis).
   Status validate() const;
 };
 
 // What a server-side source is doing (RunInfo::source_state).
 struct SourceProgress {
-  enum class State { kNone, kStarting, kRunning, kFinished, kStopped, kFailed };
+  // kInterrupted: the service stopped (SIGTERM or a crash) while the source ran and the source
+  // cannot be resumed (live cameras: the frames of the gap are gone; see MapService::open).
+  enum class State { kNone, kStarting, kRunning, kFinished, kStopped, kFailed, kInterrupted };
   State state = State::kNone;      // kNone: a pushed run
   std::uint64_t frames_total = 0;  // frame sets the source will produce (0: unknown)
   std::uint64_t frames_processed = 0, frames_tracked = 0, frames_lost = 0;
-  double seconds = 0;       // since the source started
-  double frames_per_s = 0;  // processed / seconds
-  std::string error;        // kFailed: why (a Status string)
+  double seconds = 0;         // since the source started
+  double frames_per_s = 0;    // processed / seconds
+  std::string error;          // kFailed / kInterrupted: why (a Status string); a live source
+                              // that lost a camera keeps running and names it here
+  std::uint64_t resumes = 0;  // times the source was resumed after a restart of the service
 };
 const char* sourceStateName(SourceProgress::State state);
 
