@@ -18,6 +18,13 @@ add_executable(longrange_bench longrange_bench.cpp)
 target_link_libraries(longrange_bench PRIVATE adit_tracking opencv_core)
 adit_target(longrange_bench)
 
+# line_speed: the laser-line path (extraction, triangulation, Eq. 8-9, TSDF) per 5 MP stereo pair
+# on one core vs the memory-read floor and cv::remap (bench/run line_speed).
+add_executable(line_speed_bench line_speed_bench.cpp)
+target_link_libraries(line_speed_bench PRIVATE adit_tracking adit_mapping opencv_core opencv_imgproc
+                                               opencv_imgcodecs TBB::tbb)
+adit_target(line_speed_bench)
+
 # tunnel_drift: simulated Edgar-mine survey runs tracked by the visual odometry, scored for
 # drift, map RMS and completion against the scene (bench/run tunnel_drift).
 add_executable(tunnel_drift_bench tunnel_drift_bench.cpp)

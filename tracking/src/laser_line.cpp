@@ -3,7 +3,12 @@
 #include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <limits>
+
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 
 namespace adit::tracking {
 
@@ -93,46 +98,591 @@ Status LineExtractionOptions::validate() const {
   return Status::ok();
 }
 
-RowResult extractRow(const double* row, int width, int row_index, double saturation_level,
-                     const LineExtractionOptions& opt) {
-  RowResult out;
-  const auto n = static_cast<std::size_t>(width);
-  if (width < 3) return out;
-  const double sigma1 = opt.stripe_width_px;
-  const double sigma2 = 0.5 * opt.stripe_width_px;
-  int half = 0;
-  const std::vector<double> kernel = dogKernel(sigma1, sigma2, half);
-  half = std::min(half, width - 1);  // reflect() needs overshoot < width
+namespace {
 
+// The DoG kernel of one row width with the quantities the contrast rule and the windowed path
+// need. `half` is clipped to width - 1 (reflect() needs overshoot < width); the taps used are
+// taps[j + centre] for j in [-half, half].
+struct RowKernel {
+  std::vector<double> taps;
+  int centre = 0;
+  int half = 0;
+  double norm = 0;     // ||kernel||_2 over the used taps
+  double pos_sum = 0;  // sum of the positive used taps
+  double neg_sum = 0;  // -(sum of the negative used taps), >= 0
+  int pos_reach = 0;   // the positive taps are within [-pos_reach, pos_reach]
+  // (A^T A)^-1 of the parabola fit over t = -k..k for k = parabola_half_window_px (the same for
+  // every row away from the borders).
+  int parabola_k = 0;
+  Eigen::Matrix3d parabola_inv = Eigen::Matrix3d::Identity();
+  double tap(int j) const { return taps[static_cast<std::size_t>(j + centre)]; }
+};
+
+// (A^T A)^-1 for the least-squares parabola y = a + b t + c t^2 over t = -k..k.
+Eigen::Matrix3d parabolaNormalInverse(int k) {
+  Eigen::Matrix3d AtA = Eigen::Matrix3d::Zero();
+  for (int t = -k; t <= k; ++t) {
+    const Eigen::Vector3d a(1.0, t, double(t) * t);
+    AtA += a * a.transpose();
+  }
+  return AtA.inverse();
+}
+
+RowKernel rowKernel(const LineExtractionOptions& opt, int width) {
+  RowKernel k;
+  int full_half = 0;
+  k.taps = dogKernel(opt.stripe_width_px, 0.5 * opt.stripe_width_px, full_half);
+  k.centre = full_half;
+  k.half = std::min(full_half, width - 1);
+  double n2 = 0;
+  for (int j = -k.half; j <= k.half; ++j) {
+    const double v = k.tap(j);
+    n2 += v * v;
+    if (v > 0) {
+      k.pos_sum += v;
+      k.pos_reach = std::max(k.pos_reach, std::abs(j));
+    } else
+      k.neg_sum -= v;
+  }
+  k.norm = std::sqrt(n2);
+  k.parabola_k = opt.parabola_half_window_px;
+  k.parabola_inv = parabolaNormalInverse(k.parabola_k);
+  return k;
+}
+
+// Responses at 4 consecutive columns lo..lo+3 from w = the (reflected) row samples at
+// lo - half .. lo + 3 + half, each summed over j ascending. Both sources call this one
+// (not inlined) function, so the windowed path computes the same numbers bit for bit.
+constexpr int kLanes = 4;
+__attribute__((noinline)) void dogLanes(const double* w, const RowKernel& k, double* out) {
+  double acc[kLanes] = {};
+  const double* src = w;
+  for (int j = -k.half; j <= k.half; ++j, ++src) {
+    const double kv = k.tap(j);
+    for (int i = 0; i < kLanes; ++i) acc[i] += kv * src[i];
+  }
+  for (int i = 0; i < kLanes; ++i) out[i] = acc[i];
+}
+
+// The samples dogLanes needs for columns lo..lo+3 of a row (0 past the reflectable range;
+// those lanes are dropped).
+template <typename T>
+void laneWindow(const T* row, int width, int lo, int half, std::vector<double>& w) {
+  w.resize(static_cast<std::size_t>(kLanes + 2 * half));
+  if (lo - half >= 0 && lo + kLanes + half <= width) {
+    for (int i = 0; i < kLanes + 2 * half; ++i) w[static_cast<std::size_t>(i)] = row[lo - half + i];
+  } else {
+    for (int i = 0; i < kLanes + 2 * half; ++i) {
+      const int c = lo - half + i;
+      w[static_cast<std::size_t>(i)] =
+          c > -width && c < 2 * width - 1 ? row[reflect(c, width)] : 0.0;
+    }
+  }
+}
+
+double noiseSigma(double mad) {
+  return std::max(kMadToSigma * mad / std::sqrt(2.0), 1.0 / std::sqrt(12.0));
+}
+
+// The reference source of a row: the whole row in double, every response computed (the
+// method as written in 000, Sect. 2.2.1). The windowed source below must answer every question
+// the same way.
+class FullRowSource {
+ public:
+  FullRowSource(const double* row, int width, const RowKernel& kernel)
+      : row_(row), width_(width), k_(kernel) {}
+  double at(int x) const { return row_[x]; }
+  double sigmaN() const {
+    const auto n = static_cast<std::size_t>(width_);
+    std::vector<double> diffs(n - 1);
+    for (std::size_t i = 0; i + 1 < n; ++i) diffs[i] = row_[i + 1] - row_[i];
+    const double med_d = median(diffs);
+    for (double& d : diffs) d = std::abs(d - med_d);
+    return noiseSigma(median(diffs));
+  }
+  // The first strongest response; `level` is unused here (the windowed source may skip
+  // columns whose response is provably below it).
+  void findPeak(double /*level*/, int& peak, double& r_peak) {
+    resp_.resize(static_cast<std::size_t>(width_));
+    std::vector<double> w;
+    for (int lo = 0; lo < width_; lo += kLanes) {
+      double out[kLanes];
+      laneWindow(row_, width_, lo, k_.half, w);
+      dogLanes(w.data(), k_, out);
+      for (int i = 0; i < kLanes && lo + i < width_; ++i)
+        resp_[static_cast<std::size_t>(lo + i)] = out[i];
+    }
+    peak = 0;
+    for (int x = 1; x < width_; ++x)
+      if (resp_[static_cast<std::size_t>(x)] > resp_[static_cast<std::size_t>(peak)]) peak = x;
+    r_peak = resp_[static_cast<std::size_t>(peak)];
+  }
+  double background() const { return median(std::vector<double>(row_, row_ + width_)); }
+  // The largest local maximum of the response outside the kernel support around the peak
+  // (0 if none is positive); exact when >= level.
+  double secondPeak(int peak, double /*level*/) {
+    double second = 0;
+    for (int x = 1; x + 1 < width_; ++x) {
+      if (std::abs(x - peak) <= k_.half) continue;
+      const double r = resp_[static_cast<std::size_t>(x)];
+      if (r > second && r >= resp_[static_cast<std::size_t>(x - 1)] &&
+          r >= resp_[static_cast<std::size_t>(x + 1)])
+        second = r;
+    }
+    return second;
+  }
+  double response(int x) { return resp_[static_cast<std::size_t>(x)]; }
+
+ private:
+  const double* row_;
+  int width_;
+  const RowKernel& k_;
+  std::vector<double> resp_;
+};
+
+// ----- The windowed source for 8-bit rows -----
+//
+// Same answers as FullRowSource, far less work:
+//  - Medians (row background, first differences and their absolute deviations) are exact
+//    rank selections by counting: the value v at sorted position m is the smallest t with
+//    #(x <= t) > m. One pass over the row (32 bytes at a time) gets its extremes and confirms
+//    the previous row's three medians as guesses (#(x <= g - 1) <= m < #(x <= g)); a miss
+//    searches by more counting passes, and a value the 8-bit lanes cannot represent exactly
+//    falls back to the sort.
+//  - DoG responses are computed per block of kBlock columns, only where they can matter. The
+//    response at x is at most pos_sum * (brightest pixel under the positive taps, |j| <=
+//    pos_reach) - neg_sum * (darkest pixel of the row), so a block whose bound is below the
+//    level in question (the best response so far or the contrast rule's level, for the peak;
+//    ambiguity_ratio * peak for the second peak) cannot change the answer and is skipped. The
+//    blocks around the brightest pixel are bounded one by one, the rest of the row at once by
+//    its brightest pixel; only if that fails (a second bright structure) is every block
+//    bounded. Rows without a stripe thus still cost the full-row DoG.
+constexpr int kBlock = kLanes;
+
+enum class CountMode { kValue, kDiff, kAbsDev };
+
+// #(x > t[i]) for i = 0..3 over the items of the mode: kValue: row[i] (i < width); kDiff:
+// row[i + 1] - row[i] (i < width - 1); kAbsDev: |row[i + 1] - row[i] - med|. Exact for kValue
+// with t in [-1, 255], kDiff with |t| <= 126, kAbsDev with |med| <= 60 and t in [-1, 60].
+void countGreater(const std::uint8_t* row, int width, CountMode mode, int med, const int t[4],
+                  std::int64_t out[4]) {
+  for (int i = 0; i < 4; ++i) out[i] = 0;
+  const int n = mode == CountMode::kValue ? width : width - 1;
+  int x = 0;
+#if defined(__AVX2__)
+  const __m256i bias = _mm256_set1_epi8(static_cast<char>(0x80));
+  const __m256i zero = _mm256_setzero_si256();
+  const __m256i m127 = _mm256_set1_epi8(-127);
+  const __m256i med8 = _mm256_set1_epi8(static_cast<char>(med));
+  __m256i tv[4];
+  for (int i = 0; i < 4; ++i) {
+    // kValue compares row ^ 0x80 (signed) against t ^ 0x80; t = -1 is handled after the loop.
+    const int ti = mode == CountMode::kValue ? std::max(t[i], 0) - 128 : t[i];
+    tv[i] = _mm256_set1_epi8(static_cast<char>(ti));
+  }
+  // Need 32 items and, for the differences, row[x + 32].
+  const int simd_end = mode == CountMode::kValue ? n : width - 1;
+  while (x + 32 <= simd_end) {
+    __m256i acc[4] = {zero, zero, zero, zero};
+    // Byte counters: at most 255 steps before they are added up.
+    for (int step = 0; step < 255 && x + 32 <= simd_end; ++step, x += 32) {
+      const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x));
+      __m256i v;
+      if (mode == CountMode::kValue) {
+        v = _mm256_xor_si256(a, bias);
+      } else {
+        const __m256i b = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x + 1));
+        v = _mm256_subs_epi8(_mm256_xor_si256(b, bias), _mm256_xor_si256(a, bias));
+        if (mode == CountMode::kAbsDev)
+          v = _mm256_abs_epi8(_mm256_max_epi8(_mm256_subs_epi8(v, med8), m127));
+      }
+      for (int i = 0; i < 4; ++i) acc[i] = _mm256_sub_epi8(acc[i], _mm256_cmpgt_epi8(v, tv[i]));
+    }
+    for (int i = 0; i < 4; ++i) {
+      const __m256i s = _mm256_sad_epu8(acc[i], zero);
+      out[i] += _mm256_extract_epi64(s, 0) + _mm256_extract_epi64(s, 1) +
+                _mm256_extract_epi64(s, 2) + _mm256_extract_epi64(s, 3);
+    }
+  }
+  if (mode == CountMode::kValue)
+    for (int i = 0; i < 4; ++i)
+      if (t[i] < 0) out[i] = x;  // every value so far is > -1
+#endif
+  for (; x < n; ++x) {
+    int v = row[x];
+    if (mode != CountMode::kValue) v = row[x + 1] - row[x];
+    if (mode == CountMode::kAbsDev) v = std::abs(v - med);
+    for (int i = 0; i < 4; ++i) out[i] += v > t[i] ? 1 : 0;
+  }
+}
+
+// The value at sorted position m of the mode's items, or nothing when it is outside the range
+// countGreater represents exactly. `guess` is moved to the answer.
+bool selectRank(const std::uint8_t* row, int width, CountMode mode, int med, std::int64_t m,
+                int& guess) {
+  const std::int64_t n = mode == CountMode::kValue ? width : width - 1;
+  const int lo = mode == CountMode::kDiff ? -126 : -1;  // lowest threshold allowed
+  const int hi = mode == CountMode::kValue ? 255 : (mode == CountMode::kDiff ? 126 : 60);
+  if (mode == CountMode::kAbsDev && std::abs(med) > 60) return false;
+  int g = std::clamp(guess, lo + 2, hi - 1);
+  for (int pass = 0; pass < 8; ++pass) {
+    const int t[4] = {g - 2, g - 1, g, g + 1};
+    std::int64_t gt[4];
+    countGreater(row, width, mode, med, t, gt);
+    // #(x <= t) = n - #(x > t); the answer is the smallest t with #(x <= t) > m.
+    if (n - gt[0] > m) {
+      if (t[0] == lo) return false;  // answer <= lo: not represented (kDiff only)
+      g = std::max(lo + 2, g - 3);
+      continue;
+    }
+    if (n - gt[3] <= m) {
+      if (t[3] == hi) return false;
+      g = std::min(hi - 1, g + 3);
+      continue;
+    }
+    for (int i = 1; i < 4; ++i) {
+      if (n - gt[i] > m) {
+        guess = t[i];
+        return true;
+      }
+    }
+  }
+  return false;
+}
+
+// Per image: buffers reused across rows and the previous row's medians as guesses.
+struct WindowScratch {
+  std::vector<double> resp;
+  std::vector<std::uint8_t> done;  // per block
+  std::vector<double> window;      // reflected row samples of one block, in double
+  int guess_background = 0, guess_diff = 0, guess_mad = 1;
+};
+
+// One pass over the row: its extremes and, for the three medians, #(x > t) at the two
+// thresholds that confirm each guess g (#(x <= g - 1) <= m < #(x <= g)).
+struct Prescan {
+  int max = 0, min = 255;
+  std::int64_t value_gt[2] = {0, 0};   // row values > gb - 1, > gb
+  std::int64_t diff_gt[2] = {0, 0};    // differences > gd - 1, > gd
+  std::int64_t absdev_gt[2] = {0, 0};  // |difference - gd| > gm - 1, > gm
+};
+
+// gb in [0, 255], gd in [-60, 60], gm in [0, 60] (exact in the 8-bit lanes; see countGreater).
+// Two loops (values; differences) so each keeps its counters and thresholds in registers; the
+// last partial vector is done on the final 32 (33) bytes with the lanes already counted masked.
+Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm) {
+  Prescan s;
+  int x = 0, xd = 0;  // next value / difference not counted
+#if defined(__AVX2__)
+  const __m256i bias = _mm256_set1_epi8(static_cast<char>(0x80));
+  const __m256i zero = _mm256_setzero_si256();
+  const __m256i lane = _mm256_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16,
+                                        17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31);
+  const auto sum = [&](__m256i c) {
+    const __m256i t = _mm256_sad_epu8(c, zero);
+    return _mm256_extract_epi64(t, 0) + _mm256_extract_epi64(t, 1) + _mm256_extract_epi64(t, 2) +
+           _mm256_extract_epi64(t, 3);
+  };
+  if (width >= 33) {
+    // Values: extremes and the background's two counts.
+    const __m256i tb0 = _mm256_set1_epi8(static_cast<char>(std::max(gb - 1, 0) - 128));
+    const __m256i tb1 = _mm256_set1_epi8(static_cast<char>(gb - 128));
+    __m256i vmax = zero, vmin = _mm256_set1_epi8(-1);
+    std::int64_t items = 0;
+    const auto values = [&](__m256i a, __m256i valid, __m256i& c0, __m256i& c1) {
+      vmax = _mm256_max_epu8(vmax, a);
+      vmin = _mm256_min_epu8(vmin, a);
+      const __m256i sa = _mm256_xor_si256(a, bias);
+      c0 = _mm256_sub_epi8(c0, _mm256_and_si256(valid, _mm256_cmpgt_epi8(sa, tb0)));
+      c1 = _mm256_sub_epi8(c1, _mm256_and_si256(valid, _mm256_cmpgt_epi8(sa, tb1)));
+    };
+    const __m256i all = _mm256_set1_epi8(-1);
+    while (x + 32 <= width) {
+      __m256i c0 = zero, c1 = zero;
+      for (int step = 0; step < 255 && x + 32 <= width; ++step, x += 32, items += 32)
+        values(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x)), all, c0, c1);
+      s.value_gt[0] += sum(c0);
+      s.value_gt[1] += sum(c1);
+    }
+    if (x < width) {
+      const int x0 = width - 32;
+      const __m256i valid =
+          _mm256_cmpgt_epi8(lane, _mm256_set1_epi8(static_cast<char>(x - x0 - 1)));
+      __m256i c0 = zero, c1 = zero;
+      values(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x0)), valid, c0, c1);
+      s.value_gt[0] += sum(c0);
+      s.value_gt[1] += sum(c1);
+      items += width - x;
+      x = width;
+    }
+    if (gb == 0) s.value_gt[0] = items;  // every value is > -1
+    alignas(32) std::uint8_t hi[32], lo[32];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(hi), vmax);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(lo), vmin);
+    for (int i = 0; i < 32; ++i) {
+      s.max = std::max<int>(s.max, hi[i]);
+      s.min = std::min<int>(s.min, lo[i]);
+    }
+    // Differences row[i + 1] - row[i], i < width - 1: the noise's two medians.
+    const __m256i m127 = _mm256_set1_epi8(-127);
+    const __m256i med8 = _mm256_set1_epi8(static_cast<char>(gd));
+    const __m256i td0 = _mm256_set1_epi8(static_cast<char>(gd - 1));
+    const __m256i td1 = _mm256_set1_epi8(static_cast<char>(gd));
+    const __m256i tm0 = _mm256_set1_epi8(static_cast<char>(gm - 1));
+    const __m256i tm1 = _mm256_set1_epi8(static_cast<char>(gm));
+    const auto diffs = [&](int at, __m256i valid, __m256i* c) {
+      const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + at));
+      const __m256i b = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + at + 1));
+      const __m256i d = _mm256_subs_epi8(_mm256_xor_si256(b, bias), _mm256_xor_si256(a, bias));
+      const __m256i e = _mm256_abs_epi8(_mm256_max_epi8(_mm256_subs_epi8(d, med8), m127));
+      c[0] = _mm256_sub_epi8(c[0], _mm256_and_si256(valid, _mm256_cmpgt_epi8(d, td0)));
+      c[1] = _mm256_sub_epi8(c[1], _mm256_and_si256(valid, _mm256_cmpgt_epi8(d, td1)));
+      c[2] = _mm256_sub_epi8(c[2], _mm256_and_si256(valid, _mm256_cmpgt_epi8(e, tm0)));
+      c[3] = _mm256_sub_epi8(c[3], _mm256_and_si256(valid, _mm256_cmpgt_epi8(e, tm1)));
+    };
+    const int nd = width - 1;
+    while (xd + 32 <= nd) {
+      __m256i c[4] = {zero, zero, zero, zero};
+      for (int step = 0; step < 255 && xd + 32 <= nd; ++step, xd += 32) diffs(xd, all, c);
+      s.diff_gt[0] += sum(c[0]);
+      s.diff_gt[1] += sum(c[1]);
+      s.absdev_gt[0] += sum(c[2]);
+      s.absdev_gt[1] += sum(c[3]);
+    }
+    if (xd < nd) {
+      const int x0 = nd - 32;
+      const __m256i valid =
+          _mm256_cmpgt_epi8(lane, _mm256_set1_epi8(static_cast<char>(xd - x0 - 1)));
+      __m256i c[4] = {zero, zero, zero, zero};
+      diffs(x0, valid, c);
+      s.diff_gt[0] += sum(c[0]);
+      s.diff_gt[1] += sum(c[1]);
+      s.absdev_gt[0] += sum(c[2]);
+      s.absdev_gt[1] += sum(c[3]);
+      xd = nd;
+    }
+  }
+#endif
+  for (; x < width; ++x) {
+    const int v = row[x];
+    s.max = std::max(s.max, v);
+    s.min = std::min(s.min, v);
+    s.value_gt[0] += v > gb - 1 ? 1 : 0;
+    s.value_gt[1] += v > gb ? 1 : 0;
+  }
+  for (; xd + 1 < width; ++xd) {
+    const int d = row[xd + 1] - row[xd];
+    s.diff_gt[0] += d > gd - 1 ? 1 : 0;
+    s.diff_gt[1] += d > gd ? 1 : 0;
+    s.absdev_gt[0] += std::abs(d - gd) > gm - 1 ? 1 : 0;
+    s.absdev_gt[1] += std::abs(d - gd) > gm ? 1 : 0;
+  }
+  return s;
+}
+
+// Is g the value at sorted position m of n items, given #(x > g - 1) and #(x > g)?
+bool confirms(std::int64_t n, std::int64_t m, const std::int64_t gt[2]) {
+  return n - gt[0] <= m && n - gt[1] > m;
+}
+
+// Largest value of row[lo, hi).
+int rangeMax(const std::uint8_t* row, int lo, int hi) {
+  int x = lo;
+  int m = 0;
+#if defined(__AVX2__)
+  if (hi - lo >= 32) {
+    __m256i v = _mm256_setzero_si256();
+    for (; x + 32 <= hi; x += 32)
+      v = _mm256_max_epu8(v, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x)));
+    alignas(32) std::uint8_t b[32];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(b), v);
+    for (int i = 0; i < 32; ++i) m = std::max<int>(m, b[i]);
+  }
+#endif
+  for (; x < hi; ++x) m = std::max<int>(m, row[x]);
+  return m;
+}
+
+// First x with row[x] == v (width if none).
+int firstEqual(const std::uint8_t* row, int width, std::uint8_t v) {
+  int x = 0;
+#if defined(__AVX2__)
+  const __m256i t = _mm256_set1_epi8(static_cast<char>(v));
+  for (; x + 32 <= width; x += 32) {
+    const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x));
+    const auto mask = static_cast<unsigned>(_mm256_movemask_epi8(_mm256_cmpeq_epi8(a, t)));
+    if (mask != 0) return x + __builtin_ctz(mask);
+  }
+#endif
+  for (; x < width; ++x)
+    if (row[x] == v) return x;
+  return width;
+}
+
+class WindowedSource {
+ public:
+  WindowedSource(const std::uint8_t* row, int width, const RowKernel& kernel,
+                 double stripe_width_px, WindowScratch& s)
+      : row_(row), width_(width), k_(kernel), s_(s) {
+    nb_ = (width + kBlock - 1) / kBlock;
+    s_.resp.resize(static_cast<std::size_t>(width));
+    s_.done.assign(static_cast<std::size_t>(nb_), 0);
+    gb_ = std::clamp(s_.guess_background, 0, 255);
+    gd_ = std::clamp(s_.guess_diff, -60, 60);
+    gm_ = std::clamp(s_.guess_mad, 0, 60);
+    pre_ = prescan(row, width, gb_, gd_, gm_);
+    // The stripe's neighbourhood around the brightest pixel: the positive taps' reach plus
+    // twice the stripe width each side (the stripe's own extent), so the positive taps of the
+    // responses outside it do not see the stripe.
+    margin_ = k_.pos_reach + static_cast<int>(std::ceil(2.0 * stripe_width_px));
+  }
+  double at(int x) const { return row_[x]; }
+  double sigmaN() const {
+    const std::int64_t n = width_ - 1, m = (width_ - 1) / 2;  // median() of width - 1 diffs
+    int med = gd_;
+    if (!confirms(n, m, pre_.diff_gt) && !selectRank(row_, width_, CountMode::kDiff, 0, m, med))
+      return fallbackSigmaN();
+    int mad = gm_;
+    if ((med != gd_ || !confirms(n, m, pre_.absdev_gt)) &&
+        !selectRank(row_, width_, CountMode::kAbsDev, med, m, mad))
+      return fallbackSigmaN();
+    s_.guess_diff = med;
+    s_.guess_mad = mad;
+    return noiseSigma(static_cast<double>(mad));
+  }
+  void findPeak(double level, int& peak, double& r_peak) {
+    best_ = -std::numeric_limits<double>::infinity();
+    // Around the brightest pixel (the first one) first, then every block of the window that
+    // could hold a larger response or one above the contrast level.
+    const int p = firstEqual(row_, width_, static_cast<std::uint8_t>(pre_.max));
+    w_lo_ = std::max(0, p - margin_) / kBlock;
+    w_hi_ = std::min(width_ - 1, p + margin_) / kBlock;
+    computeBlock(p / kBlock);
+    for (int b = w_lo_; b <= w_hi_; ++b)
+      if (!done(b) && bound(b) >= std::max(best_, level)) computeBlock(b);
+    // Every response outside the window: its positive taps see only columns outside
+    // [a + pos_reach, z - pos_reach).
+    const int a = w_lo_ * kBlock, z = std::min(width_, (w_hi_ + 1) * kBlock);
+    int rest_max = 0;
+    if (a > 0) rest_max = std::max(rest_max, rangeMax(row_, 0, std::min(width_, a + k_.pos_reach)));
+    if (z < width_)
+      rest_max = std::max(rest_max, rangeMax(row_, std::max(0, z - k_.pos_reach), width_));
+    rest_bound_ = a == 0 && z == width_
+                      ? -std::numeric_limits<double>::infinity()
+                      : marginBound(k_.pos_sum * rest_max - k_.neg_sum * pre_.min);
+    if (rest_bound_ >= std::max(best_, level)) {
+      // Something else is bright: every block that could matter, by its own bound.
+      for (int b = 0; b < nb_; ++b)
+        if (!done(b) && bound(b) >= std::max(best_, level)) computeBlock(b);
+    }
+    // First strongest among the computed blocks (the skipped ones are all below it).
+    peak = -1;
+    r_peak = -std::numeric_limits<double>::infinity();
+    for (int b = first_; b <= last_; ++b) {
+      if (!done(b)) continue;
+      for (int x = b * kBlock; x < std::min(width_, (b + 1) * kBlock); ++x)
+        if (s_.resp[static_cast<std::size_t>(x)] > r_peak) {
+          r_peak = s_.resp[static_cast<std::size_t>(x)];
+          peak = x;
+        }
+    }
+  }
+  double background() const {
+    int v = gb_;
+    if (!confirms(width_, width_ / 2, pre_.value_gt) &&
+        !selectRank(row_, width_, CountMode::kValue, 0, width_ / 2, v)) {
+      std::vector<double> all(row_, row_ + width_);
+      return median(std::move(all));
+    }
+    s_.guess_background = v;
+    return v;
+  }
+  double secondPeak(int peak, double level) {
+    const bool everywhere = rest_bound_ >= level;
+    for (int b = everywhere ? 0 : w_lo_; b <= (everywhere ? nb_ - 1 : w_hi_); ++b)
+      if (!done(b) && bound(b) >= level) computeBlock(b);
+    double second = 0;
+    for (int b = first_; b <= last_; ++b) {
+      if (!done(b)) continue;
+      for (int x = std::max(1, b * kBlock); x < std::min(width_ - 1, (b + 1) * kBlock); ++x) {
+        if (std::abs(x - peak) <= k_.half) continue;
+        const double r = s_.resp[static_cast<std::size_t>(x)];
+        if (r > second && r >= response(x - 1) && r >= response(x + 1)) second = r;
+      }
+    }
+    return second;
+  }
+  double response(int x) {
+    const int b = x / kBlock;
+    if (!done(b)) computeBlock(b);
+    return s_.resp[static_cast<std::size_t>(x)];
+  }
+
+ private:
+  bool done(int b) const { return s_.done[static_cast<std::size_t>(b)] != 0; }
+  // Margins cover the rounding of the computed sums (a few ulps of terms <= 255).
+  static double marginBound(double bound) { return bound + 1e-9 * (std::abs(bound) + 255.0); }
+  // Upper bound of the responses of block b: the positive taps against the brightest pixel
+  // they reach, the negative ones against the row's darkest (reflected border columns are
+  // within the range).
+  double bound(int b) const {
+    const int lo = std::max(0, b * kBlock - k_.pos_reach);
+    const int hi = std::min(width_, (b + 1) * kBlock + k_.pos_reach);
+    int mx = 0;
+    for (int x = lo; x < hi; ++x) mx = std::max<int>(mx, row_[x]);
+    return marginBound(k_.pos_sum * mx - k_.neg_sum * pre_.min);
+  }
+  double fallbackSigmaN() const {
+    std::vector<double> row(row_, row_ + width_);
+    return FullRowSource(row.data(), width_, k_).sigmaN();
+  }
+  // The responses of one block, each summed in the reference's order (j ascending) so they
+  // are the same numbers; lanes past the row end are computed on zeros and dropped.
+  void computeBlock(int b) {
+    const int lo = b * kBlock;
+    const int n = std::min(width_ - lo, kBlock);
+    double acc[kBlock];
+    laneWindow(row_, width_, lo, k_.half, s_.window);
+    dogLanes(s_.window.data(), k_, acc);
+    for (int i = 0; i < n; ++i) {
+      s_.resp[static_cast<std::size_t>(lo + i)] = acc[i];
+      best_ = std::max(best_, acc[i]);
+    }
+    s_.done[static_cast<std::size_t>(b)] = 1;
+    first_ = std::min(first_, b);
+    last_ = std::max(last_, b);
+  }
+
+  const std::uint8_t* row_;
+  int width_;
+  const RowKernel& k_;
+  WindowScratch& s_;
+  int nb_ = 0;
+  int gb_ = 0, gd_ = 0, gm_ = 0;
+  Prescan pre_;
+  int margin_ = 0;
+  int w_lo_ = 0, w_hi_ = -1;  // the window's blocks
+  double best_ = 0;
+  double rest_bound_ = std::numeric_limits<double>::infinity();
+  int first_ = std::numeric_limits<int>::max(), last_ = -1;
+};
+
+// The method, for either source: the checks in RejectReason's order.
+template <typename Source>
+RowResult extractRowWith(Source& src, int width, int row_index, double saturation_level,
+                         const RowKernel& kernel, const LineExtractionOptions& opt) {
+  RowResult out;
+  const int half = kernel.half;
   // Row noise: MAD of first differences (robust to the few stripe pixels), / sqrt(2) for the
   // difference, floored at the quantisation noise.
-  std::vector<double> diffs(n - 1);
-  for (std::size_t i = 0; i + 1 < n; ++i) diffs[i] = row[i + 1] - row[i];
-  const double med_d = median(diffs);
-  for (double& d : diffs) d = std::abs(d - med_d);
-  const double sigma_n =
-      std::max(kMadToSigma * median(diffs) / std::sqrt(2.0), 1.0 / std::sqrt(12.0));
-  double k_norm2 = 0;
-  const int kc = static_cast<int>(kernel.size()) / 2;
-  for (int j = -half; j <= half; ++j) {
-    const double kv = kernel[static_cast<std::size_t>(j + kc)];
-    k_norm2 += kv * kv;
-  }
-  const double sigma_r = sigma_n * std::sqrt(k_norm2);
+  const double sigma_n = src.sigmaN();
+  const double sigma_r = sigma_n * kernel.norm;
 
-  // DoG response.
-  std::vector<double> resp(n);
-  for (int x = 0; x < width; ++x) {
-    double acc = 0;
-    for (int j = -half; j <= half; ++j)
-      acc += kernel[static_cast<std::size_t>(j + kc)] * row[reflect(x + j, width)];
-    resp[static_cast<std::size_t>(x)] = acc;
-  }
   // Strongest peak (000, Sect. 2.2.1: "the peak with the biggest gray value").
   int peak = 0;
-  for (int x = 1; x < width; ++x)
-    if (resp[static_cast<std::size_t>(x)] > resp[static_cast<std::size_t>(peak)]) peak = x;
-  const double r_peak = resp[static_cast<std::size_t>(peak)];
+  double r_peak = 0;
+  // Below this the contrast rule rejects the row whatever the peak (a margin for the division).
+  src.findPeak(opt.min_snr * sigma_r * (1 - 1e-9), peak, r_peak);
   LinePoint& p = out.point;
   p.row = row_index;
   p.response = r_peak;
@@ -146,11 +696,11 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
     return out;
   }
   // Raw peak near the DoG peak and the background (median of the row).
-  p.background_dn = median(std::vector<double>(row, row + width));
+  p.background_dn = src.background();
   int raw_peak = peak;
   for (int x = std::max(0, peak - 2); x <= std::min(width - 1, peak + 2); ++x)
-    if (row[x] > row[raw_peak]) raw_peak = x;
-  p.peak_dn = row[raw_peak];
+    if (src.at(x) > src.at(raw_peak)) raw_peak = x;
+  p.peak_dn = src.at(raw_peak);
   const double contrast = p.peak_dn - p.background_dn;
   if (contrast < opt.min_peak_above_background) {
     out.reason = RejectReason::kLowIntensity;
@@ -160,7 +710,7 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
   // bright stripe with a short saturated top -- 000's trapezoid -- is still fine).
   int saturated = 0;
   for (int x = std::max(0, peak - half); x <= std::min(width - 1, peak + half); ++x)
-    if (row[x] >= saturation_level) ++saturated;
+    if (src.at(x) >= saturation_level) ++saturated;
   if (saturated > opt.max_saturated_px) {
     out.reason = RejectReason::kSaturated;
     return out;
@@ -169,14 +719,14 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
   const double half_level = p.background_dn + 0.5 * contrast;
   double left_cross = -1, right_cross = -1;
   for (int x = raw_peak; x > 0; --x) {
-    if (row[x - 1] < half_level) {
-      left_cross = (x - 1) + (half_level - row[x - 1]) / (row[x] - row[x - 1]);
+    if (src.at(x - 1) < half_level) {
+      left_cross = (x - 1) + (half_level - src.at(x - 1)) / (src.at(x) - src.at(x - 1));
       break;
     }
   }
   for (int x = raw_peak; x + 1 < width; ++x) {
-    if (row[x + 1] < half_level) {
-      right_cross = x + (row[x] - half_level) / (row[x] - row[x + 1]);
+    if (src.at(x + 1) < half_level) {
+      right_cross = x + (src.at(x) - half_level) / (src.at(x) - src.at(x + 1));
       break;
     }
   }
@@ -190,15 +740,8 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
     return out;
   }
   // Second peak: the largest local maximum of the response outside the kernel support.
-  double second = 0;
-  for (int x = 1; x + 1 < width; ++x) {
-    if (std::abs(x - peak) <= half) continue;
-    const double r = resp[static_cast<std::size_t>(x)];
-    if (r > second && r >= resp[static_cast<std::size_t>(x - 1)] &&
-        r >= resp[static_cast<std::size_t>(x + 1)])
-      second = r;
-  }
-  if (second >= opt.ambiguity_ratio * r_peak) {
+  const double ambiguous_level = opt.ambiguity_ratio * r_peak;
+  if (src.secondPeak(peak, ambiguous_level * (1 - 1e-9)) >= ambiguous_level) {
     out.reason = RejectReason::kAmbiguous;
     return out;
   }
@@ -207,14 +750,11 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
     // Least-squares parabola y = a + b t + c t^2 (t = x - peak) over the window (000, Sect.
     // 2.2.1); the vertex -b / (2c) is the centre.
     const int k = std::min({opt.parabola_half_window_px, peak, width - 1 - peak});
-    Eigen::Matrix3d AtA = Eigen::Matrix3d::Zero();
     Eigen::Vector3d Atb = Eigen::Vector3d::Zero();
-    for (int t = -k; t <= k; ++t) {
-      const Eigen::Vector3d a(1.0, t, double(t) * t);
-      AtA += a * a.transpose();
-      Atb += a * resp[static_cast<std::size_t>(peak + t)];
-    }
-    const Eigen::Matrix3d AtA_inv = AtA.inverse();
+    for (int t = -k; t <= k; ++t)
+      Atb += Eigen::Vector3d(1.0, t, double(t) * t) * src.response(peak + t);
+    const Eigen::Matrix3d AtA_inv =
+        k == kernel.parabola_k ? kernel.parabola_inv : parabolaNormalInverse(k);
     const Eigen::Vector3d coef = AtA_inv * Atb;
     const double b = coef(1), c = coef(2);
     if (!(c < 0)) {
@@ -244,7 +784,7 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
       const int hi = std::min(width - 1, static_cast<int>(std::ceil(c + h + 0.5)));
       for (int x = lo; x <= hi; ++x) {
         const double f = std::clamp(h + 0.5 - std::abs(x - c), 0.0, 1.0);
-        const double w = f * std::max(row[x] - p.background_dn, 0.0);
+        const double w = f * std::max(src.at(x) - p.background_dn, 0.0);
         sw += w;
         swx += w * x;
       }
@@ -269,8 +809,37 @@ RowResult extractRow(const double* row, int width, int row_index, double saturat
   return out;
 }
 
+}  // namespace
+
+RowResult extractRow(const double* row, int width, int row_index, double saturation_level,
+                     const LineExtractionOptions& opt) {
+  if (width < 3) return RowResult{};
+  const RowKernel kernel = rowKernel(opt, width);
+  FullRowSource src(row, width, kernel);
+  return extractRowWith(src, width, row_index, saturation_level, kernel, opt);
+}
+
+RowResult extractRowWindowed(const std::uint8_t* row, int width, int row_index,
+                             double saturation_level, const LineExtractionOptions& opt) {
+  if (width < 3) return RowResult{};
+  const RowKernel kernel = rowKernel(opt, width);
+  WindowScratch scratch;
+  WindowedSource src(row, width, kernel, opt.stripe_width_px, scratch);
+  return extractRowWith(src, width, row_index, saturation_level, kernel, opt);
+}
+
 StatusOr<LineExtractionResult> extractLaserLine(const cv::Mat& image,
                                                 const LineExtractionOptions& options) {
+  LineExtractionResult out;
+  if (Status s = extractLaserLine(image, options, out); !s) return s;
+  return out;
+}
+
+Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& options,
+                        LineExtractionResult& out) {
+  out.points.clear();
+  out.rejected.fill(0);
+  out.rows_processed = 0;
   if (Status s = options.validate(); !s) return s;
   if (image.empty()) return Status::invalidArgument("image", "is empty");
   if (image.type() != CV_8UC1 && image.type() != CV_16UC1)
@@ -282,7 +851,25 @@ StatusOr<LineExtractionResult> extractLaserLine(const cv::Mat& image,
     return Status::invalidArgument("row_begin", "beyond the image height");
   const double full_scale = image.type() == CV_8UC1 ? 255.0 : 65535.0;
   const double sat = options.saturation_level > 0 ? options.saturation_level : full_scale;
-  LineExtractionResult out;
+  const RowKernel kernel = rowKernel(options, image.cols);
+  out.points.reserve(static_cast<std::size_t>(row_end - options.row_begin));
+  const auto add = [&out](const RowResult& rr) {
+    ++out.rows_processed;
+    if (rr.found)
+      out.points.push_back(rr.point);
+    else
+      ++out.rejected[static_cast<std::size_t>(rr.reason)];
+  };
+  if (image.type() == CV_8UC1 && options.windowed) {
+    // Per thread, reused across images (its guesses only steer the search, never the answer).
+    thread_local WindowScratch scratch;
+    for (int r = options.row_begin; r < row_end; ++r) {
+      WindowedSource src(image.ptr<std::uint8_t>(r), image.cols, kernel, options.stripe_width_px,
+                         scratch);
+      add(extractRowWith(src, image.cols, r, sat, kernel, options));
+    }
+    return Status::ok();
+  }
   std::vector<double> buf(static_cast<std::size_t>(image.cols));
   for (int r = options.row_begin; r < row_end; ++r) {
     if (image.type() == CV_8UC1) {
@@ -292,14 +879,10 @@ StatusOr<LineExtractionResult> extractLaserLine(const cv::Mat& image,
       const auto* src = image.ptr<std::uint16_t>(r);
       for (int c = 0; c < image.cols; ++c) buf[static_cast<std::size_t>(c)] = src[c];
     }
-    ++out.rows_processed;
-    RowResult rr = extractRow(buf.data(), image.cols, r, sat, options);
-    if (rr.found)
-      out.points.push_back(rr.point);
-    else
-      ++out.rejected[static_cast<std::size_t>(rr.reason)];
+    FullRowSource src(buf.data(), image.cols, kernel);
+    add(extractRowWith(src, image.cols, r, sat, kernel, options));
   }
-  return out;
+  return Status::ok();
 }
 
 std::vector<Eigen::Vector2d> rectifyPoints(const CameraModel& camera, const Eigen::Matrix3d& R_rect,
@@ -327,13 +910,67 @@ Status TriangulationOptions::validate() const {
 
 namespace {
 
+// A pixel's ray (x, y, 1) in its camera frame and its derivative along the pixel row.
+struct PixelRay {
+  Eigen::Vector3d ray = Eigen::Vector3d::UnitZ();
+  Eigen::Vector3d d_ray_dx = Eigen::Vector3d::Zero();
+};
+
+// distortNormalised and its Jacobian (Brown-Conrady, OpenCV's order).
+Eigen::Vector2d distortWithJacobian(const Distortion& d, const Eigen::Vector2d& xy,
+                                    Eigen::Matrix2d& J) {
+  const double x = xy.x(), y = xy.y();
+  const double r2 = x * x + y * y;
+  const double radial = 1 + r2 * (d.k1 + r2 * (d.k2 + r2 * d.k3));
+  const double dradial = d.k1 + r2 * (2 * d.k2 + 3 * r2 * d.k3);  // d radial / d r2
+  J(0, 0) = radial + 2 * x * x * dradial + 2 * d.p1 * y + 6 * d.p2 * x;
+  J(0, 1) = 2 * x * y * dradial + 2 * d.p1 * x + 2 * d.p2 * y;
+  J(1, 0) = 2 * x * y * dradial + 2 * d.p1 * x + 2 * d.p2 * y;
+  J(1, 1) = radial + 2 * y * y * dradial + 6 * d.p1 * y + 2 * d.p2 * x;
+  return {x * radial + 2 * d.p1 * x * y + d.p2 * (r2 + 2 * x * x),
+          y * radial + d.p1 * (r2 + 2 * y * y) + 2 * d.p2 * x * y};
+}
+
+// CameraModel::backproject (Gauss-Newton on distort(x) = x_d to the same 1e-12 tolerance)
+// with an analytic Jacobian, a starting guess (a neighbouring centre's solution converges in
+// one or two steps) and the derivative of the ray along the row, d ray / d u = J^-1 (1/fx, 0).
+PixelRay backprojectRay(const CameraModel& cam, const Eigen::Vector2d& px,
+                        const Eigen::Vector2d* guess = nullptr) {
+  const Eigen::Vector2d xd((px.x() - cam.cx_px) / cam.fx_px, (px.y() - cam.cy_px) / cam.fy_px);
+  PixelRay out;
+  if (cam.distortion.isZero()) {
+    out.ray = Eigen::Vector3d(xd.x(), xd.y(), 1.0);
+    out.d_ray_dx = Eigen::Vector3d(1.0 / cam.fx_px, 0, 0);
+    return out;
+  }
+  Eigen::Vector2d xy = guess && guess->allFinite() ? *guess : xd;
+  Eigen::Matrix2d J;
+  bool converged = false;
+  for (int attempt = 0; attempt < 2 && !converged; ++attempt) {
+    if (attempt == 1) xy = xd;  // a far guess that did not converge: from x_d, as the camera
+    for (int i = 0; i < 20; ++i) {
+      const Eigen::Vector2d err = distortWithJacobian(cam.distortion, xy, J) - xd;
+      if (err.squaredNorm() < 1e-24) {
+        converged = true;
+        break;
+      }
+      xy -= J.inverse() * err;
+    }
+  }
+  distortWithJacobian(cam.distortion, xy, J);
+  const Eigen::Vector2d d = J.inverse().col(0) / cam.fx_px;
+  out.ray = Eigen::Vector3d(xy.x(), xy.y(), 1.0);
+  out.d_ray_dx = Eigen::Vector3d(d.x(), d.y(), 0.0);
+  return out;
+}
+
 // Midpoint of the shortest segment between the two rays (003, Sect. 3.3: "the best 3D location
-// that serves as an intersection of the pixel rays ... in the least-squares sense").
-bool midpoint(const StereoRig& rig, const Eigen::Vector2d& l_px, const Eigen::Vector2d& r_px,
+// that serves as an intersection of the pixel rays ... in the least-squares sense"); ray_r and
+// the right centre o2 in L.
+bool midpoint(const Eigen::Vector3d& ray_l, const Eigen::Vector3d& ray_r, const Eigen::Vector3d& o2,
               Eigen::Vector3d& p_L) {
-  const Eigen::Vector3d d1 = rig.left.backproject(l_px).normalized();
-  const Eigen::Vector3d d2 = (rig.T_L_R.linear() * rig.right.backproject(r_px)).normalized();
-  const Eigen::Vector3d o2 = rig.T_L_R.translation();
+  const Eigen::Vector3d d1 = ray_l.normalized();
+  const Eigen::Vector3d d2 = ray_r.normalized();
   // Minimise |s d1 - (o2 + t d2)|^2.
   const double a = d1.dot(d1), b = d1.dot(d2), c = d2.dot(d2);
   const double d = d1.dot(o2), e = d2.dot(o2);
@@ -345,6 +982,54 @@ bool midpoint(const StereoRig& rig, const Eigen::Vector2d& l_px, const Eigen::Ve
   return std::isfinite(p_L.x()) && std::isfinite(p_L.y()) && std::isfinite(p_L.z());
 }
 
+enum class Outcome { kOk, kDepth, kReprojection };
+
+// One correspondence from its rays (right ray and derivative already rotated into L): the
+// midpoint, the depth check, the reprojection check in both raw images (with distortion) and
+// the first-order covariance J diag(sl^2, sr^2) J^T, J by central differences of +-kStep px
+// along the rows on the rays linearised at the centres (the rays' second derivative over 0.05
+// px is far below the 1e-12 of the undistortion).
+Outcome triangulateOne(const StereoRig& rig, const Eigen::Isometry3d& T_R_L,
+                       const StereoCorrespondence& c, const PixelRay& l, const PixelRay& r_L,
+                       const TriangulationOptions& options, StripePoint3& sp) {
+  const Eigen::Vector3d o2 = rig.T_L_R.translation();
+  Eigen::Vector3d p_L;
+  if (!midpoint(l.ray, r_L.ray, o2, p_L)) return Outcome::kDepth;
+  const Eigen::Vector3d p_R = T_R_L * p_L;
+  if (p_L.z() < options.min_depth_m || p_R.z() < options.min_depth_m) return Outcome::kDepth;
+  // 003, Sect. 3.3: back-project into both cameras and drop the point if either pixel error
+  // exceeds the threshold.
+  sp.p_L = p_L;
+  sp.reprojection_left_px = (rig.left.project(p_L) - c.left_px).norm();
+  sp.reprojection_right_px = (rig.right.project(p_R) - c.right_px).norm();
+  if (sp.reprojection_left_px > options.max_reprojection_px ||
+      sp.reprojection_right_px > options.max_reprojection_px)
+    return Outcome::kReprojection;
+  constexpr double kStep = 0.05;
+  Eigen::Matrix<double, 3, 2> J;
+  Eigen::Vector3d pp, pm;
+  if (!midpoint(l.ray + kStep * l.d_ray_dx, r_L.ray, o2, pp) ||
+      !midpoint(l.ray - kStep * l.d_ray_dx, r_L.ray, o2, pm))
+    return Outcome::kDepth;
+  J.col(0) = (pp - pm) / (2 * kStep);
+  if (!midpoint(l.ray, r_L.ray + kStep * r_L.d_ray_dx, o2, pp) ||
+      !midpoint(l.ray, r_L.ray - kStep * r_L.d_ray_dx, o2, pm))
+    return Outcome::kDepth;
+  J.col(1) = (pp - pm) / (2 * kStep);
+  const Eigen::Vector2d var(c.left_sigma_px * c.left_sigma_px, c.right_sigma_px * c.right_sigma_px);
+  sp.cov_L = J * var.asDiagonal() * J.transpose();
+  return Outcome::kOk;
+}
+
+void count(Outcome o, TriangulationResult& out) {
+  if (o == Outcome::kDepth) ++out.rejected_depth;
+  if (o == Outcome::kReprojection) ++out.rejected_reprojection;
+}
+
+PixelRay rotated(const Eigen::Matrix3d& R, const PixelRay& r) {
+  return {R * r.ray, R * r.d_ray_dx};
+}
+
 }  // namespace
 
 StatusOr<TriangulationResult> triangulateCorrespondences(
@@ -353,56 +1038,24 @@ StatusOr<TriangulationResult> triangulateCorrespondences(
   if (Status s = rig.validate(); !s) return s;
   if (Status s = options.validate(); !s) return s;
   TriangulationResult out;
+  out.points.reserve(pairs.size());
   const Eigen::Isometry3d T_R_L = rig.T_L_R.inverse();
+  const Eigen::Matrix3d R_L_R = rig.T_L_R.linear();
   for (std::size_t i = 0; i < pairs.size(); ++i) {
     const StereoCorrespondence& c = pairs[i];
     if (!c.left_px.allFinite() || !c.right_px.allFinite() || !std::isfinite(c.left_sigma_px) ||
         !std::isfinite(c.right_sigma_px) || c.left_sigma_px < 0 || c.right_sigma_px < 0)
       return Status::invalidArgument("pairs[" + std::to_string(i) + "]",
                                      "pixels and sigmas must be finite, sigmas >= 0");
-    Eigen::Vector3d p_L;
-    if (!midpoint(rig, c.left_px, c.right_px, p_L)) {
-      ++out.rejected_depth;
-      continue;
-    }
-    const Eigen::Vector3d p_R = T_R_L * p_L;
-    if (p_L.z() < options.min_depth_m || p_R.z() < options.min_depth_m) {
-      ++out.rejected_depth;
-      continue;
-    }
-    // 003, Sect. 3.3: back-project into both cameras (raw, with distortion) and drop the point
-    // if either pixel error exceeds the threshold.
     StripePoint3 sp;
-    sp.p_L = p_L;
     sp.index = i;
-    sp.reprojection_left_px = (rig.left.project(p_L) - c.left_px).norm();
-    sp.reprojection_right_px = (rig.right.project(p_R) - c.right_px).norm();
-    if (sp.reprojection_left_px > options.max_reprojection_px ||
-        sp.reprojection_right_px > options.max_reprojection_px) {
-      ++out.rejected_reprojection;
-      continue;
-    }
-    // First-order covariance from the centre sigmas along the rows (central differences).
-    constexpr double kStep = 0.05;
-    Eigen::Matrix<double, 3, 2> J;
-    bool ok = true;
-    for (int k = 0; k < 2 && ok; ++k) {
-      const Eigen::Vector2d dx(kStep, 0);
-      Eigen::Vector3d pp, pm;
-      ok = k == 0 ? midpoint(rig, c.left_px + dx, c.right_px, pp) &&
-                        midpoint(rig, c.left_px - dx, c.right_px, pm)
-                  : midpoint(rig, c.left_px, c.right_px + dx, pp) &&
-                        midpoint(rig, c.left_px, c.right_px - dx, pm);
-      if (ok) J.col(k) = (pp - pm) / (2 * kStep);
-    }
-    if (!ok) {
-      ++out.rejected_depth;
-      continue;
-    }
-    const Eigen::Vector2d var(c.left_sigma_px * c.left_sigma_px,
-                              c.right_sigma_px * c.right_sigma_px);
-    sp.cov_L = J * var.asDiagonal() * J.transpose();
-    out.points.push_back(sp);
+    const Outcome o =
+        triangulateOne(rig, T_R_L, c, backprojectRay(rig.left, c.left_px),
+                       rotated(R_L_R, backprojectRay(rig.right, c.right_px)), options, sp);
+    if (o == Outcome::kOk)
+      out.points.push_back(sp);
+    else
+      count(o, out);
   }
   return out;
 }
@@ -412,66 +1065,95 @@ StatusOr<TriangulationResult> triangulateStripe(const StereoRig& rig,
                                                 const LineExtractionResult& left,
                                                 const LineExtractionResult& right,
                                                 const TriangulationOptions& options) {
+  TriangulationResult out;
+  if (Status s = triangulateStripe(rig, rectification, left, right, options, out); !s) return s;
+  return out;
+}
+
+Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectification,
+                         const LineExtractionResult& left, const LineExtractionResult& right,
+                         const TriangulationOptions& options, TriangulationResult& out) {
+  out.points.clear();
+  out.unpaired = out.rejected_reprojection = out.rejected_depth = 0;
   if (Status s = rig.validate(); !s) return s;
   if (Status s = rectification.validate(); !s) return s;
   if (Status s = options.validate(); !s) return s;
-  auto raw = [](const LineExtractionResult& r) {
-    std::vector<Eigen::Vector2d> v;
-    v.reserve(r.points.size());
-    for (const LinePoint& p : r.points) v.emplace_back(p.col_px, static_cast<double>(p.row));
-    return v;
+  // Every centre is undistorted once (rows in order, each starting from the previous row's
+  // solution) and only the centres are rectified: rectifyPoints' arithmetic, KR * ray.
+  auto rays = [](const CameraModel& cam, const LineExtractionResult& r, const Eigen::Matrix3d& KR,
+                 std::vector<PixelRay>& ray, std::vector<Eigen::Vector2d>& rect) {
+    ray.resize(r.points.size());
+    rect.resize(r.points.size());
+    for (std::size_t i = 0; i < r.points.size(); ++i) {
+      const Eigen::Vector2d px(r.points[i].col_px, static_cast<double>(r.points[i].row));
+      Eigen::Vector2d prev = Eigen::Vector2d::Zero();
+      if (i > 0) prev = ray[i - 1].ray.head<2>();
+      ray[i] = backprojectRay(cam, px, i > 0 ? &prev : nullptr);
+      const Eigen::Vector3d h = KR * ray[i].ray;
+      rect[i] = Eigen::Vector2d(h.x() / h.z(), h.y() / h.z());
+    }
   };
-  const std::vector<Eigen::Vector2d> left_raw = raw(left), right_raw = raw(right);
-  const std::vector<Eigen::Vector2d> left_rect =
-      rectifyPoints(rig.left, rectification.R1, rectification.P1, left_raw);
-  const std::vector<Eigen::Vector2d> right_rect =
-      rectifyPoints(rig.right, rectification.R2, rectification.P2, right_raw);
+  // Per-thread scratch: fresh buffers of this size per call cost page faults (freed memory at
+  // the heap's top is returned to the system and touched anew next time).
+  thread_local std::vector<PixelRay> left_ray, right_ray;
+  thread_local std::vector<Eigen::Vector2d> left_rect, right_rect;
+  thread_local std::vector<std::size_t> order;
+  thread_local std::vector<double> ys;
+  rays(rig.left, left, rectification.P1.leftCols<3>() * rectification.R1, left_ray, left_rect);
+  rays(rig.right, right, rectification.P2.leftCols<3>() * rectification.R2, right_ray, right_rect);
   // Right centres ordered by rectified row.
-  std::vector<std::size_t> order(right_rect.size());
+  order.resize(right_rect.size());
   for (std::size_t i = 0; i < order.size(); ++i) order[i] = i;
   std::sort(order.begin(), order.end(),
             [&](std::size_t a, std::size_t b) { return right_rect[a].y() < right_rect[b].y(); });
-  std::vector<double> ys(order.size());
+  ys.resize(order.size());
   for (std::size_t i = 0; i < order.size(); ++i) ys[i] = right_rect[order[i]].y();
 
-  std::vector<StereoCorrespondence> pairs;
-  std::vector<std::size_t> left_index;
-  std::size_t unpaired = 0;
+  out.points.reserve(left_rect.size());
+  const Eigen::Isometry3d T_R_L = rig.T_L_R.inverse();
+  const Eigen::Matrix3d R_L_R = rig.T_L_R.linear();
   for (std::size_t i = 0; i < left_rect.size(); ++i) {
     const double y = left_rect[i].y();
     const auto it = std::lower_bound(ys.begin(), ys.end(), y);
     const auto hi = static_cast<std::size_t>(it - ys.begin());
-    if (hi == 0 || hi == ys.size()) {
-      // Exactly on the last/first row only.
-      if (hi < ys.size() && ys[hi] == y) {
-        // fall through below with lo = hi
-      } else {
-        ++unpaired;
-        continue;
-      }
+    // Exactly on the first/last right row only.
+    if ((hi == 0 || hi == ys.size()) && !(hi < ys.size() && ys[hi] == y)) {
+      ++out.unpaired;
+      continue;
     }
     const std::size_t a = order[hi == 0 ? 0 : hi - 1];
     const std::size_t b = order[hi == ys.size() ? hi - 1 : hi];
     const double ya = right_rect[a].y(), yb = right_rect[b].y();
     if (yb - ya > options.max_row_gap_px) {
-      ++unpaired;
+      ++out.unpaired;
       continue;
     }
     const double w = yb > ya ? (y - ya) / (yb - ya) : 0.0;
     StereoCorrespondence c;
-    c.left_px = left_raw[i];
-    c.right_px = (1 - w) * right_raw[a] + w * right_raw[b];
+    c.left_px = Eigen::Vector2d(left.points[i].col_px, static_cast<double>(left.points[i].row));
+    c.right_px =
+        (1 - w) *
+            Eigen::Vector2d(right.points[a].col_px, static_cast<double>(right.points[a].row)) +
+        w * Eigen::Vector2d(right.points[b].col_px, static_cast<double>(right.points[b].row));
     c.left_sigma_px = left.points[i].sigma_px;
     const double sa = right.points[a].sigma_px, sb = right.points[b].sigma_px;
     c.right_sigma_px = std::sqrt((1 - w) * (1 - w) * sa * sa + w * w * sb * sb);
-    pairs.push_back(c);
-    left_index.push_back(i);
+    if (!std::isfinite(c.left_sigma_px) || !std::isfinite(c.right_sigma_px) ||
+        c.left_sigma_px < 0 || c.right_sigma_px < 0)
+      return Status::invalidArgument("left/right.points", "sigmas must be finite and >= 0");
+    // The interpolated right pixel's own ray, from the interpolated rays as the guess.
+    const Eigen::Vector2d guess = ((1 - w) * right_ray[a].ray + w * right_ray[b].ray).head<2>();
+    StripePoint3 sp;
+    sp.index = i;
+    const Outcome o =
+        triangulateOne(rig, T_R_L, c, left_ray[i],
+                       rotated(R_L_R, backprojectRay(rig.right, c.right_px, &guess)), options, sp);
+    if (o == Outcome::kOk)
+      out.points.push_back(sp);
+    else
+      count(o, out);
   }
-  auto res = triangulateCorrespondences(rig, pairs, options);
-  if (!res) return res.status();
-  for (StripePoint3& p : res->points) p.index = left_index[p.index];
-  res->unpaired = unpaired;
-  return res;
+  return Status::ok();
 }
 
 }  // namespace adit::tracking

@@ -47,13 +47,19 @@ StatusOr<LineMeasurement> LineScanner::process(std::int64_t stamp_ns, const cv::
                                                mapping::ViewId view_id) const {
   if (!T_W_S.T.matrix().allFinite() || !T_W_S.cov.allFinite())
     return Status::invalidArgument("T_W_S", "pose and covariance must be finite");
-  StatusOr<LineExtractionResult> l = extractLaserLine(left, options_.extraction);
-  if (!l) return Status(l.status().code(), l.status().message(), "left");
-  StatusOr<LineExtractionResult> r = extractLaserLine(right, options_.extraction);
-  if (!r) return Status(r.status().code(), r.status().message(), "right");
-  StatusOr<TriangulationResult> tri =
-      triangulateStripe(rig_, rect_, *l, *r, options_.triangulation);
-  if (!tri) return tri.status();
+  // Per-thread results reused across frames: buffers of this size allocated and freed per
+  // frame cost page faults (about 0.4 GB/s on first touch; see DESIGN.md) that exceed the
+  // triangulation itself. process() stays reentrant.
+  thread_local LineExtractionResult l_buf, r_buf;
+  thread_local TriangulationResult tri_buf;
+  LineExtractionResult* l = &l_buf;
+  LineExtractionResult* r = &r_buf;
+  TriangulationResult* tri = &tri_buf;
+  if (Status s = extractLaserLine(left, options_.extraction, *l); !s)
+    return Status(s.code(), s.message(), "left");
+  if (Status s = extractLaserLine(right, options_.extraction, *r); !s)
+    return Status(s.code(), s.message(), "right");
+  if (Status s = triangulateStripe(rig_, rect_, *l, *r, options_.triangulation, *tri); !s) return s;
   LineMeasurement m;
   m.stamp_ns = stamp_ns;
   m.view_id = view_id;

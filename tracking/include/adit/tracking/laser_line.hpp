@@ -12,9 +12,12 @@
 // Rows without one clear stripe are rejected with a reason (never guessed); see RejectReason.
 //
 // Detecting on raw rows and rectifying only the detected points (rectifyPoints) is much cheaper
-// than remapping whole images. triangulateStripe pairs left/right centres on the same rectified
-// row and triangulates them with the reprojection-error check of 003_7c45f54f13022bde.txt,
-// Sect. 3.3.
+// than remapping whole images (bench/run line_speed: about 4 ms per 5 MP pair for the whole
+// path on one core, cv::remap of the two images alone about eight times that). For 8-bit images the
+// rows are searched by the windowed path (LineExtractionOptions::windowed, extractRowWindowed): the
+// same answers as the full-row DoG, computed only where they can matter. triangulateStripe pairs
+// left/right centres on the same rectified row and triangulates them with the reprojection-error
+// check of 003_7c45f54f13022bde.txt, Sect. 3.3.
 //
 // Units: pixels (OpenCV convention, (0, 0) = centre of the top-left pixel), intensities in the
 // image's digital numbers (DN), metres for 3-D points (as T_L_R). Thread safety: reentrant.
@@ -23,6 +26,7 @@
 #include <Eigen/Core>
 #include <array>
 #include <cstddef>
+#include <cstdint>
 #include <opencv2/core/mat.hpp>
 #include <vector>
 
@@ -70,6 +74,10 @@ struct LineExtractionOptions {
   // Rows to process: [row_begin, row_end); row_end = 0 means the image height.
   int row_begin = 0;
   int row_end = 0;
+  // 8-bit images: find the stripe's neighbourhood with a cheap pre-scan and compute the DoG only
+  // where a response could decide the peak or the ambiguity check (extractRowWindowed). Same
+  // centres, sigmas and rejections as the full-row path (false), which is the reference.
+  bool windowed = true;
 
   Status validate() const;  // names the bad field
 };
@@ -105,9 +113,21 @@ struct RowResult {
 RowResult extractRow(const double* row, int width, int row_index, double saturation_level,
                      const LineExtractionOptions& options);
 
+// The same for an 8-bit row, computing only what can change the answer: exact rank selection
+// by counting for the medians (background, noise), DoG responses only in column blocks whose
+// bound (positive taps x brightest pixel - negative taps x darkest pixel under the kernel)
+// reaches the level in question. Identical results to extractRow on the row converted to
+// double (tested to 1e-9 px on rendered frames and synthetic rows).
+RowResult extractRowWindowed(const std::uint8_t* row, int width, int row_index,
+                             double saturation_level, const LineExtractionOptions& options);
+
 // CV_8UC1 or CV_16UC1 image. Errors: "image" (empty / unsupported type), option fields.
 StatusOr<LineExtractionResult> extractLaserLine(const cv::Mat& image,
                                                 const LineExtractionOptions& options = {});
+// The same into `out`, reusing its storage (a caller that keeps `out` allocates nothing per
+// image); `out` is cleared first, also on error.
+Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& options,
+                        LineExtractionResult& out);
 
 // Raw (distorted) pixels of `camera` -> rectified pixels: undistort, rotate by R_rect (R1 or R2
 // of StereoRectification), project with the 3x3 part of P_rect (P1 or P2).
@@ -148,7 +168,9 @@ struct TriangulationResult {
 
 // Least-squares intersection (midpoint) of the two pixel rays, then the reprojection check in
 // both raw images (with distortion); covariance J diag(sl^2, sr^2) J^T with J = d p / d(x_l, x_r)
-// by central differences. Errors: the rig's validate() status, option fields.
+// by central differences (+-0.05 px) of the midpoint on the rays linearised at the two pixels
+// (each pixel is undistorted once, with an analytic Jacobian of the distortion). Errors: the
+// rig's validate() status, option fields.
 StatusOr<TriangulationResult> triangulateCorrespondences(
     const StereoRig& rig, const std::vector<StereoCorrespondence>& pairs,
     const TriangulationOptions& options = {});
@@ -158,11 +180,20 @@ StatusOr<TriangulationResult> triangulateCorrespondences(
 // max_row_gap_px apart) to build the correspondence, then triangulateCorrespondences. The raw
 // right pixel of a pair is the same interpolation of the raw right centres. Note: a wrong
 // column along the epipolar line cannot be detected by a two-view reprojection check; only
-// row-inconsistent pairs are. Errors: rig/rectification validate() status, option fields.
+// row-inconsistent pairs are. Each centre is undistorted once (from the previous row's ray) and
+// its ray reused for the rectification and the triangulation; the interpolated right pixel is
+// undistorted from the interpolated rays. Same points (1e-10 m) as triangulateCorrespondences on
+// the correspondences built with rectifyPoints. Errors: rig/rectification validate() status,
+// option fields.
 StatusOr<TriangulationResult> triangulateStripe(const StereoRig& rig,
                                                 const StereoRectification& rectification,
                                                 const LineExtractionResult& left,
                                                 const LineExtractionResult& right,
                                                 const TriangulationOptions& options = {});
+// The same into `out`, reusing its storage; `out` is cleared first, also on error. The
+// temporaries are per-thread buffers (reentrant).
+Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectification,
+                         const LineExtractionResult& left, const LineExtractionResult& right,
+                         const TriangulationOptions& options, TriangulationResult& out);
 
 }  // namespace adit::tracking
