@@ -18,6 +18,12 @@ add_executable(longrange_bench longrange_bench.cpp)
 target_link_libraries(longrange_bench PRIVATE adit_tracking opencv_core)
 adit_target(longrange_bench)
 
+# plate: the bent plate scanned through the whole chain, fused and scored (000 Sect. 3.1, 3.3;
+# bench/run plate).
+add_executable(plate_bench plate_bench.cpp)
+target_link_libraries(plate_bench PRIVATE adit_tracking adit_mapping opencv_core)
+adit_target(plate_bench)
+
 # line_speed: the laser-line path (extraction, triangulation, Eq. 8-9, TSDF) per 5 MP stereo pair
 # on one core vs the memory-read floor and cv::remap (bench/run line_speed).
 add_executable(line_speed_bench line_speed_bench.cpp)
@@ -60,6 +66,12 @@ if(NOT TARGET adit_test_support)
   message(STATUS "bench/: needs adit_test_support (ADIT_BUILD_TESTS=ON); benches not built")
   return()
 endif()
+# ballbar: the ball bar of 004 Sect. 5.2 at ten placements through the whole chain, spheres
+# fitted to the fused TSDF's zero crossings (bench/run ballbar).
+add_executable(ballbar_bench ballbar_bench.cpp)
+target_link_libraries(ballbar_bench PRIVATE adit_test_support adit_tracking adit_mapping opencv_core)
+adit_target(ballbar_bench)
+
 if(NOT TARGET adit_open3d_peer)
   message(STATUS "bench/: Open3D (the peer) not available; mapping_bench not built")
   return()

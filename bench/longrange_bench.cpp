@@ -66,7 +66,9 @@ int main(int argc, char** argv) {
   std::uint64_t seed = 1;
   std::int64_t frames = -1;
   std::string motion = "longrange";
-  int et_min_leds = 0;  // 0: all (000 Sect. 3.2 assumes every LED seen at t0)
+  int et_min_leds = 0;                 // 0: all (000 Sect. 3.2 assumes every LED seen at t0)
+  double start_m = -1, length_m = -1;  // < 0: the simulator's defaults (2 m, 14 m)
+  bool diagnose = false;
   // The paper's trackers: 5-megapixel cameras behind 16 mm lenses, 50 deg FOV (000, Sect. 3).
   int tracker_w = 2592, tracker_h = 1944;
   for (int i = 1; i < argc; ++i) {
@@ -75,6 +77,12 @@ int main(int argc, char** argv) {
       keep = true;
     else if (a == "--verbose")
       verbose = true;
+    else if (a == "--diagnose")
+      diagnose = verbose = true;
+    else if (i + 1 < argc && a == "--start-m")
+      start_m = std::stod(argv[++i]);
+    else if (i + 1 < argc && a == "--length-m")
+      length_m = std::stod(argv[++i]);
     else if (i + 1 < argc && a == "--data")
       data = argv[++i];
     else if (i + 1 < argc && a == "--dataset")
@@ -114,6 +122,8 @@ int main(int argc, char** argv) {
     sc.max_frames = frames;
     sc.handheld.tracker.width_px = tracker_w;
     sc.handheld.tracker.height_px = tracker_h;
+    if (start_m >= 0) sc.handheld.motion.long_range_start_m = start_m;
+    if (length_m > 0) sc.handheld.motion.long_range_length_m = length_m;
     bench::note("rendering %s (scene %s, seed %llu) ...", dataset_dir.c_str(), scene.c_str(),
                 static_cast<unsigned long long>(seed));
     const auto t0 = Clock::now();
@@ -233,6 +243,36 @@ int main(int argc, char** argv) {
         rr.handover_stamp_ns = p.stamp_ns;
         rr.handover_jump_m = p.handover_jump_m;
         rr.handover_distance_m = rr.distance_m.back();
+      }
+    }
+    if (diagnose) {
+      // Per tracker: blobs, live tracks, matched LEDs, ambiguous left tracks, the estimated row
+      // offset, and the row differences y_l - y_r of every left/right track pair seen now whose
+      // rows are within 3 px (the calibration's true residual offset shows as their mode).
+      for (int t = 0; t < 2; ++t) {
+        const LedStereoTracker& lt = t == 0 ? *led1 : *led2;
+        const LedFrame& f = t == 0 ? *f1 : *f2;
+        std::string dys;
+        std::size_t aged = 0;
+        for (const auto& l : lt.leftTracks()) {
+          if (!l.seenAt(f.frame_index)) continue;
+          if (l.samples.size() >= 5) ++aged;
+          for (const auto& r : lt.rightTracks()) {
+            if (!r.seenAt(f.frame_index)) continue;
+            const double dy = l.samples.back().px.y() - r.samples.back().px.y();
+            const double dx = l.samples.back().px.x() - r.samples.back().px.x();
+            if (std::abs(dy) < 3.0 && dx > 0) {
+              char b[32];
+              std::snprintf(b, sizeof(b), " %.2f", dy);
+              dys += b;
+            }
+          }
+        }
+        bench::note(
+            "  diag t%d: blobs %zu/%zu tracks %zu/%zu (left aged>=5: %zu) leds %zu ambiguous %zu "
+            "rejected_depth %zu row_offset %.3f px; dy:%s",
+            t + 1, f.left_blobs, f.right_blobs, f.left_tracks, f.right_tracks, aged, f.leds.size(),
+            f.ambiguous, f.rejected_depth, lt.rowOffsetPx(), dys.c_str());
       }
     }
     if (k % 30 == 0 || p2->handed_over || verbose) {

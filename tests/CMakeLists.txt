@@ -19,7 +19,8 @@ set(ADIT_SHARED_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Shar
 # adit_test_support: fixtures shared by tests and benches (tunnel scans; the Redwood frames are
 # read with adit_tracking's RGB-D sequence reader).
 add_library(adit_test_support STATIC
-  support/tunnel_scans.cpp)
+  support/tunnel_scans.cpp
+  support/handheld_chain.cpp)
 target_include_directories(adit_test_support PUBLIC ${PROJECT_SOURCE_DIR}/tests)
 target_link_libraries(adit_test_support
   PUBLIC adit_tracking adit_mapping Eigen3::Eigen
@@ -69,6 +70,7 @@ adit_add_test(tracking_tests
           unit/tracking/test_tracker_chain.cpp
           unit/tracking/test_registration.cpp
           unit/tracking/test_map_evaluation.cpp
+          unit/tracking/test_sphere_fit.cpp
   LIBS adit_tracking opencv_imgcodecs opencv_calib3d)
 
 # The api facade (maps, runs, WAL, recovery); test_wal.cpp also tests api/src internals.
@@ -93,6 +95,11 @@ adit_add_test(tunnel_vo_tests
 adit_add_test(handheld_chain_tests
   SOURCES integration/test_handheld_chain.cpp
   LIBS adit_tracking opencv_core)
+
+# Issue 4: the bunny scanned through the whole chain (stripes, LEDs, chain, TSDF at 0.5 mm).
+adit_add_test(bunny_chain_tests
+  SOURCES integration/bunny_chain_test.cpp
+  LIBS adit_test_support adit_tracking adit_mapping opencv_core)
 
 # Live Aravis cameras against arv-fake-gv-camera-0.8 processes on 127.0.0.1. Serial: only one
 # fake GigE Vision camera can serve UDP 127.0.0.1:3956 at a time.

@@ -13,6 +13,7 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/led_tracking.cpp
   src/tracker_chain.cpp
   src/line_scanner.cpp
+  src/sphere_fit.cpp
 )
 # sources/: recorded data (dataset format, replay, RGB-D sequences) and calibration.
 set(ADIT_TRACKING_DATASET_SOURCES

@@ -16,6 +16,10 @@ namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr std::size_t kMaxVotePairs = 64 * 64;
+// Row-offset bootstrap (processBlobs): the cluster half width (a few times the row noise of a
+// pair, 0.05-0.1 px) and how much denser than a uniform spread it must be.
+constexpr double kBootstrapHalfWidthPx = 0.2;
+constexpr double kBootstrapDensity = 3.0;
 
 bool positiveFinite(double v) { return std::isfinite(v) && v > 0; }
 
@@ -341,9 +345,65 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
   };
   // The residual row offset between the rectified views (calibration error: a principal point
   // or a rotation of the rig off by a little shifts every right row by a fraction of a pixel,
-  // enough to swap LEDs whose rows differ by less). Sampled from isolated pairs -- a left and a
-  // right track that are each other's only row candidate -- and taken as their running median.
-  if (options_.row_offset_samples > 0) {
+  // enough to swap LEDs whose rows differ by less). Once known, it is sampled from isolated
+  // pairs -- a left and a right track that are each other's only row candidate -- and taken as
+  // their running median.
+  //
+  // Bootstrap (until known): the offset can exceed row_tolerance_px (about 1.2 px for a
+  // 1944 x 1458 tracker with the simulator's default calibration errors: it grows with the
+  // focal length in pixels), and then no correct pair is consistent at offset 0, the isolated
+  // pairs are all wrong ones and their median locks the estimate on a wrong value. So every
+  // left/right pair seen now with |y_l - y_r| within max_row_offset_px + row_tolerance_px and a
+  // depth in range casts its y_l - y_r; correct pairs pile up at the offset frame after frame,
+  // wrong ones spread over the window. The offset is the median of the densest
+  // +-kBootstrapHalfWidthPx cluster once it holds row_offset_min_samples and kBootstrapDensity
+  // times the samples a uniform spread would put there.
+  if (options_.row_offset_samples > 0 && !row_offset_known_) {
+    const double window = options_.max_row_offset_px + options_.row_tolerance_px;
+    for (const Track& l : left_) {
+      if (!l.seenAt(frame)) continue;
+      for (const Track& r : right_) {
+        if (!r.seenAt(frame)) continue;
+        const Sample& a = l.samples.back();
+        const Sample& b = r.samples.back();
+        const double dy = a.px.y() - b.px.y();
+        if (std::abs(dy) > window) continue;
+        const double dd = a.px.x() - b.px.x() + geometry_.doffs_px;
+        if (!(dd > 0)) continue;
+        const double z = geometry_.fx_px * geometry_.baseline_m / dd;
+        if (z < options_.min_depth_m || z > options_.max_depth_m) continue;
+        bootstrap_samples_.push_back(dy);
+      }
+    }
+    const std::size_t cap = 4 * static_cast<std::size_t>(options_.row_offset_samples);
+    while (bootstrap_samples_.size() > cap) bootstrap_samples_.pop_front();
+    std::vector<double> v(bootstrap_samples_.begin(), bootstrap_samples_.end());
+    std::sort(v.begin(), v.end());
+    std::size_t best_lo = 0, best_n = 0;
+    for (std::size_t i = 0, j = 0; i < v.size(); ++i) {
+      // v[i .. j) lies within 2 * half width of v[i].
+      j = std::max(j, i);
+      while (j < v.size() && v[j] - v[i] <= 2 * kBootstrapHalfWidthPx) ++j;
+      if (j - i > best_n) {
+        best_n = j - i;
+        best_lo = i;
+      }
+    }
+    const double uniform = static_cast<double>(v.size()) * 2 * kBootstrapHalfWidthPx /
+                           std::max(2 * window, 2 * kBootstrapHalfWidthPx);
+    if (best_n >= static_cast<std::size_t>(options_.row_offset_min_samples) &&
+        static_cast<double>(best_n) >= kBootstrapDensity * uniform) {
+      const double median = v[best_lo + best_n / 2];
+      row_offset_px_ = std::clamp(median, -options_.max_row_offset_px, options_.max_row_offset_px);
+      row_offset_known_ = true;
+      // The running median of isolated pairs starts from the cluster.
+      row_offset_samples_.assign(v.begin() + static_cast<std::ptrdiff_t>(best_lo),
+                                 v.begin() + static_cast<std::ptrdiff_t>(best_lo + best_n));
+      while (row_offset_samples_.size() > static_cast<std::size_t>(options_.row_offset_samples))
+        row_offset_samples_.pop_front();
+      bootstrap_samples_.clear();
+    }
+  } else if (options_.row_offset_samples > 0) {
     std::vector<int> count_l(left_.size(), 0), count_r(right_.size(), 0), only_l(left_.size(), -1);
     for (std::size_t i = 0; i < left_.size(); ++i) {
       if (!left_[i].seenAt(frame)) continue;

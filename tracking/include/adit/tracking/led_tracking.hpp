@@ -83,10 +83,12 @@ struct LedTrackingOptions {
   double max_descriptor_rms_px = 0.25;
   double ambiguity_gap_px = 0.25;
   bool keep_matches = true;  // false: every pair is re-matched from its descriptor every frame
-  // Residual row offset y_l - y_r of the rectified views (calibration error), estimated as the
-  // running median over the last row_offset_samples isolated pairs (a left and a right track
-  // that are each other's only row candidate), used once row_offset_min_samples are in, clamped
-  // to +-max_row_offset_px; until then only isolated pairs are matched. 0 samples: no
+  // Residual row offset y_l - y_r of the rectified views (calibration error). Bootstrapped from
+  // the densest cluster of y_l - y_r over all candidate pairs within +-(max_row_offset_px +
+  // row_tolerance_px) (at least row_offset_min_samples in it; the offset may exceed
+  // row_tolerance_px), then followed as the running median over the last row_offset_samples
+  // isolated pairs (a left and a right track that are each other's only row candidate), clamped
+  // to +-max_row_offset_px; until it is known only isolated pairs are matched. 0 samples: no
   // estimation (offset 0).
   int row_offset_samples = 200;
   int row_offset_min_samples = 5;
@@ -199,6 +201,8 @@ class LedStereoTracker {
   double row_offset_px_ = 0;
   bool row_offset_known_ = false;
   std::deque<double> row_offset_samples_;
+  std::deque<double>
+      bootstrap_samples_;  // y_l - y_r of every candidate pair until the offset is known
   bool have_stamp_ = false;
   std::int64_t last_stamp_ns_ = 0;
 };

@@ -76,7 +76,10 @@ SceneDescription makeBallBarScene(const BallBarConfig& c) {
   // place them so the centre distance is exact.
   const double dz = c2.z() - c1.z();
   const double dx = std::sqrt(c.centre_distance_m * c.centre_distance_m - dz * dz);
-  const Eigen::Vector3d s1(-0.5 * dx, 0, c.radius1_m), s2(0.5 * dx, 0, c.radius2_m);
+  const Eigen::Vector3d bar_dir(std::cos(c.bar_yaw_rad), std::sin(c.bar_yaw_rad), 0);
+  const Eigen::Vector3d bar_mid(c.bar_x_m, c.bar_y_m, 0);
+  const Eigen::Vector3d s1 = bar_mid - 0.5 * dx * bar_dir + Eigen::Vector3d(0, 0, c.radius1_m);
+  const Eigen::Vector3d s2 = bar_mid + 0.5 * dx * bar_dir + Eigen::Vector3d(0, 0, c.radius2_m);
   int k = 1;
   for (const auto& [centre, r] : {std::pair{s1, c.radius1_m}, std::pair{s2, c.radius2_m}}) {
     AnalyticPrimitive s;

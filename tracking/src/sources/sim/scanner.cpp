@@ -449,13 +449,18 @@ StereoRig makeStereoTracker(const std::string& name, const StereoTrackerConfig& 
 StatusOr<ScannerMotion> makeScannerMotion(const Scene& scene, const std::string& motion,
                                           const ScannerMotionConfig& c) {
   const bool sweep = motion == "sweep";
-  if (!sweep && motion != "longrange") {
+  const bool pass = motion == "pass";
+  if (!sweep && !pass && motion != "longrange") {
     return Status::invalidArgument("motion",
-                                   "unknown motion for the handheld rig (sweep, longrange)");
+                                   "unknown motion for the handheld rig (sweep, longrange, pass)");
   }
   if (c.frame_rate_hz <= 0) return Status::invalidArgument("frame_rate_hz", "must be positive");
-  const double speed = c.speed_m_per_s > 0 ? c.speed_m_per_s : (sweep ? 0.1 : 0.5);
-  const double L = sweep ? c.sweep_length_m : c.long_range_length_m;
+  if (pass && !(c.pass_line_spacing_m > 0))
+    return Status::invalidArgument("pass_line_spacing_m", "must be positive");
+  const double speed = c.speed_m_per_s > 0 ? c.speed_m_per_s
+                       : pass              ? c.pass_line_spacing_m * c.frame_rate_hz
+                                           : (sweep ? 0.1 : 0.5);
+  const double L = sweep ? c.sweep_length_m : pass ? c.pass_length_m : c.long_range_length_m;
   if (L <= 0) return Status::invalidArgument("motion", "path length must be positive");
   const double x0 = -0.5 * L;  // over the scene origin half way
 
@@ -511,7 +516,9 @@ StatusOr<ScannerMotion> makeScannerMotion(const Scene& scene, const std::string&
   for (std::size_t k = 0; k < frames; ++k) {
     const double t = static_cast<double>(k) / c.frame_rate_hz;
     const double phi = 2 * kPi * t / T;
-    const double x = sweep ? -0.5 * L * std::cos(phi) : x0 + L * 0.5 * (1 - std::cos(0.5 * phi));
+    const double x = sweep  ? -0.5 * L * std::cos(phi)
+                     : pass ? x0 + speed * t
+                            : x0 + L * 0.5 * (1 - std::cos(0.5 * phi));
     const double y = c.wobble_lateral_m * std::sin(3 * phi);
     const double z = heightAt(x) + c.working_distance_m;
     Eigen::Isometry3d T_W_S = Eigen::Isometry3d::Identity();

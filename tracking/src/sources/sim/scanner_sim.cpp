@@ -42,7 +42,7 @@ Status runHandheldSimulation(const SimulationConfig& c,
                              const std::function<void(const SimulationProgress&)>& progress) {
   using Clock = std::chrono::steady_clock;
   const HandheldSimConfig& hc = c.handheld;
-  auto named = makeNamedScene(c.scene, c.data_dir);
+  auto named = makeNamedScene(c.scene, c.data_dir, c.ballbar);
   if (!named) return named.status();
   const SceneDescription desc = named->description;
   auto scene_or = Scene::create(named->description);

@@ -123,7 +123,8 @@ std::string str(double v) {
 }  // namespace
 
 StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
-                                        const std::filesystem::path& data_dir) {
+                                        const std::filesystem::path& data_dir,
+                                        const BallBarConfig& ballbar) {
   SimulatorScene s;
   if (name == "tunnel") {
     s.description = makeTunnelScene();
@@ -137,7 +138,7 @@ StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
     return s;
   }
   if (name == "ballbar") {
-    s.description = makeBallBarScene();
+    s.description = makeBallBarScene(ballbar);
     s.route_W = straightRoute({-4.5, 0, 0}, {-2.2, 0, 0});
     s.render.light_dn_at_1m = 2500;
     return s;
@@ -227,7 +228,7 @@ Status runSimulation(const SimulationConfig& c,
     return Status::invalidArgument("motion", "unknown motion (known: out-and-back, out)");
   }
   if (auto s = c.auto_exposure.validate(); !s) return s;
-  auto named = makeNamedScene(c.scene, c.data_dir);
+  auto named = makeNamedScene(c.scene, c.data_dir, c.ballbar);
   if (!named) return named.status();
   RenderConfig render = named->render;
   if (c.read_noise_dn >= 0) render.read_noise_dn = c.read_noise_dn;

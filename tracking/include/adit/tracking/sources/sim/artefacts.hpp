@@ -29,9 +29,13 @@ struct BallBarConfig {
   double marker_radius_m = 0.003;
   double marker_min_spacing_m = 0.02;  // markers keep this far apart and off the spheres' feet
   std::uint32_t seed = 4;              // marker placement
+  // The bar's placement on the plate (004 Sect. 5.2 measures it at ten positions and
+  // orientations): the midpoint between the spheres' feet, and the bar's angle from +x about z.
+  double bar_x_m = 0, bar_y_m = 0, bar_yaw_rad = 0;
 };
 // Plate in z = 0 centred on the origin, spheres resting on it (centres at z = radius) along x,
-// symmetric about the origin; markers are dark discs 0.1 mm above the plate.
+// symmetric about the origin, then turned by bar_yaw_rad about z and moved to (bar_x_m,
+// bar_y_m); markers are dark discs 0.1 mm above the plate, off the spheres' feet.
 SceneDescription makeBallBarScene(const BallBarConfig& config = {});
 
 struct BentPlateConfig {

@@ -216,11 +216,17 @@ StereoRig makeStereoTracker(const std::string& name, const StereoTrackerConfig& 
 
 struct ScannerMotionConfig {
   double frame_rate_hz = 15;  // 000_ffe26f2a8e264b69.txt, Sect. 3
-  double speed_m_per_s = -1;  // < 0: sweep 0.1, long range 0.5
+  double speed_m_per_s = -1;  // < 0: sweep 0.1, long range 0.5, pass: line spacing x frame rate
   double working_distance_m = 0.4;
   double sweep_length_m = 0.6;      // handheld sweep, centred on the scene origin along x
   double long_range_start_m = 2.0;  // long range: scanner from 2 m to 16 m from tracker 1
   double long_range_length_m = 14.0;
+  // "pass": one straight pass at constant speed over pass_length_m centred on the scene origin,
+  // one line every pass_line_spacing_m (000_ffe26f2a8e264b69.txt, Sect. 3.4: a 6 m long area,
+  // one line every 5 mm, 1,200 lines); trackers placed as for "longrange" (tracker 1
+  // long_range_start_m before the start, tracker 2 tracker_spacing_m down the line).
+  double pass_length_m = 6.0;
+  double pass_line_spacing_m = 0.005;
   double tracker_spacing_m = 6.0;  // tracker 2 down the line from tracker 1
   double tracker_height_m = 1.2;
   double wobble_deg = 4.0;  // hand wobble amplitude (roll and pitch)
@@ -236,8 +242,9 @@ struct ScannerMotion {
 };
 // "sweep": back and forth once over the scene origin along x (cosine-eased, with hand wobble);
 // "longrange": from long_range_start_m to start + length from tracker 1 along +x, over the scene
-// origin half way. The scanner looks down (z_S = -z_W) and keeps the working distance above a
-// smoothed profile of the surface (rays cast down). kInvalidArgument naming "motion".
+// origin half way; "pass": see pass_length_m. The scanner looks down (z_S = -z_W) and keeps the
+// working distance above a smoothed profile of the surface (rays cast down). kInvalidArgument
+// naming "motion".
 StatusOr<ScannerMotion> makeScannerMotion(const Scene& scene, const std::string& motion,
                                           const ScannerMotionConfig& config);
 

@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "adit/mapping/status.hpp"
+#include "adit/tracking/sources/sim/artefacts.hpp"
 #include "adit/tracking/sources/sim/renderer.hpp"
 #include "adit/tracking/sources/sim/scanner.hpp"
 #include "adit/tracking/sources/sim/scene.hpp"
@@ -37,9 +38,11 @@ struct SimulatorScene {
 // on a floor), or a path to a mesh file (.dae/.obj/.ply; route found
 // between the floor cell with most clearance and the farthest cell reachable from it).
 // `data_dir` holds mines/ (the shared data directory). kNotFound for an unknown name or a
-// missing file; kNotFound naming "route" when no drivable route is found.
+// missing file; kNotFound naming "route" when no drivable route is found. `ballbar` configures
+// the scene "ballbar" (the bar's placement on its plate); other scenes ignore it.
 StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
-                                        const std::filesystem::path& data_dir);
+                                        const std::filesystem::path& data_dir,
+                                        const BallBarConfig& ballbar = {});
 
 struct SimulationConfig {
   std::string scene = "tunnel";
@@ -63,6 +66,7 @@ struct SimulationConfig {
   // scene's fixed exposure.
   AutoExposureConfig auto_exposure;
   HandheldSimConfig handheld;  // rig "handheld" (speed and frame rate: handheld.motion)
+  BallBarConfig ballbar;       // scene "ballbar" (the bar's placement on the plate)
 };
 
 struct SimulationProgress {
