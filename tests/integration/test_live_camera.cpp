@@ -29,6 +29,7 @@
 #include "adit/tracking/sources/live/aravis_stereo.hpp"
 #include "adit/tracking/sources/live/live_recorder.hpp"
 #include "adit/tracking/sources/replay.hpp"
+#include "support/fake_gv_camera.hpp"
 
 extern char** environ;
 
@@ -36,10 +37,10 @@ namespace adit::tracking {
 namespace {
 
 namespace fs = std::filesystem;
+using test::FakeGvCamera;
 using Clock = std::chrono::steady_clock;
 using std::chrono::milliseconds;
 
-constexpr int kGvcpPort = 3956;
 constexpr const char* kCameraAddress = "127.0.0.1";
 
 double secondsSince(Clock::time_point t0) {
@@ -61,35 +62,6 @@ std::string readFile(const fs::path& p) {
   std::stringstream ss;
   ss << in.rdbuf();
   return ss.str();
-}
-
-// Inodes of the UDP sockets bound to 127.0.0.1:port or 0.0.0.0:port (from /proc/net/udp).
-std::vector<std::string> udpSocketInodes(int port) {
-  char want_lo[32], want_any[32];
-  std::snprintf(want_lo, sizeof want_lo, "0100007F:%04X", port);
-  std::snprintf(want_any, sizeof want_any, "00000000:%04X", port);
-  std::vector<std::string> inodes;
-  std::ifstream in("/proc/net/udp");
-  std::string line;
-  std::getline(in, line);  // header
-  while (std::getline(in, line)) {
-    std::istringstream ss(line);
-    std::string sl, local, remote, st, queues, tr, retr, uid, timeout, inode;
-    if (!(ss >> sl >> local >> remote >> st >> queues >> tr >> retr >> uid >> timeout >> inode))
-      continue;
-    if (local == want_lo || local == want_any) inodes.push_back(inode);
-  }
-  return inodes;
-}
-
-bool processOwnsSocket(pid_t pid, const std::string& inode) {
-  std::error_code ec;
-  const std::string want = "socket:[" + inode + "]";
-  for (const auto& e : fs::directory_iterator("/proc/" + std::to_string(pid) + "/fd", ec)) {
-    std::error_code ec2;
-    if (fs::read_symlink(e.path(), ec2).string() == want) return true;
-  }
-  return false;
 }
 
 // Runs a program (found on PATH), output to `log`; kills it after `timeout`. Returns the exit
@@ -121,84 +93,6 @@ int runProcess(const std::vector<std::string>& args, const fs::path& log, millis
   }
   return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
 }
-
-// One arv-fake-gv-camera-0.8 process on 127.0.0.1.
-class FakeGvCamera {
- public:
-  // `extra_args` go to arv-fake-gv-camera-0.8 as well (e.g. {"-r", "50"}: drop 5 % of packets).
-  explicit FakeGvCamera(std::string serial, std::vector<std::string> extra_args = {})
-      : serial_(std::move(serial)), extra_args_(std::move(extra_args)) {
-    log_ = fs::temp_directory_path() /
-           ("adit_fake_gv_" + serial_ + "_" + std::to_string(::getpid()) + ".log");
-  }
-  ~FakeGvCamera() {
-    kill();
-    std::error_code ec;
-    fs::remove(log_, ec);
-  }
-  FakeGvCamera(const FakeGvCamera&) = delete;
-  FakeGvCamera& operator=(const FakeGvCamera&) = delete;
-
-  // Starts the camera and waits (10 s deadline) until this process holds UDP 127.0.0.1:3956.
-  // Returns "" when it serves, else why not.
-  std::string start() {
-    if (pid_ > 0) return "already running";
-    if (auto held = udpSocketInodes(kGvcpPort); !held.empty())
-      return "UDP port 3956 on 127.0.0.1 is already bound by another process (socket inode " +
-             held.front() +
-             "): another GigE Vision camera, e.g. a stale arv-fake-gv-camera-0.8, is running; "
-             "stop it";
-    posix_spawn_file_actions_t fa;
-    posix_spawn_file_actions_init(&fa);
-    posix_spawn_file_actions_addopen(&fa, 0, "/dev/null", O_RDONLY, 0);
-    posix_spawn_file_actions_addopen(&fa, 1, log_.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    posix_spawn_file_actions_adddup2(&fa, 1, 2);
-    std::vector<std::string> args = {"arv-fake-gv-camera-0.8", "-i", kCameraAddress, "-s", serial_};
-    args.insert(args.end(), extra_args_.begin(), extra_args_.end());
-    std::vector<char*> argv;
-    for (auto& a : args) argv.push_back(a.data());
-    argv.push_back(nullptr);
-    const int rc = posix_spawnp(&pid_, argv[0], &fa, nullptr, argv.data(), environ);
-    posix_spawn_file_actions_destroy(&fa);
-    if (rc != 0) {
-      pid_ = 0;
-      return "cannot start arv-fake-gv-camera-0.8 (" + std::string(std::strerror(rc)) +
-             "); install aravis-tools";
-    }
-    const auto deadline = Clock::now() + milliseconds(10000);
-    while (Clock::now() < deadline) {
-      int status = 0;
-      if (::waitpid(pid_, &status, WNOHANG) == pid_) {
-        pid_ = 0;
-        return "arv-fake-gv-camera-0.8 -i 127.0.0.1 -s " + serial_ +
-               " exited before serving (it cannot bind 127.0.0.1:3956 here?); its output: " +
-               readFile(log_);
-      }
-      for (const auto& inode : udpSocketInodes(kGvcpPort))
-        if (processOwnsSocket(pid_, inode)) return "";
-      std::this_thread::sleep_for(milliseconds(10));
-    }
-    kill();
-    return "arv-fake-gv-camera-0.8 did not bind 127.0.0.1:3956 within 10 s; its output: " +
-           readFile(log_);
-  }
-
-  void kill() {
-    if (pid_ <= 0) return;
-    ::kill(pid_, SIGKILL);
-    int status = 0;
-    ::waitpid(pid_, &status, 0);
-    pid_ = 0;
-  }
-
-  const std::string& serial() const { return serial_; }
-
- private:
-  std::string serial_;
-  std::vector<std::string> extra_args_;
-  fs::path log_;
-  pid_t pid_ = 0;
-};
 
 std::string uniqueSerial() {
   static int counter = 0;

@@ -35,6 +35,7 @@
 #include "adit/tracking/calibration.hpp"
 #include "adit/tracking/sources/dataset.hpp"
 #include "integration/server/process.hpp"
+#include "support/fake_gv_camera.hpp"
 
 extern char** environ;
 
@@ -46,94 +47,7 @@ using nlohmann::json;
 using Clock = std::chrono::steady_clock;
 using std::chrono::milliseconds;
 
-constexpr int kGvcpPort = 3956;
 constexpr int kWidthPx = 320, kHeightPx = 240;
-
-// Inodes of the UDP sockets bound to 127.0.0.1:port or 0.0.0.0:port (from /proc/net/udp).
-std::vector<std::string> udpSocketInodes(int port) {
-  char want_lo[32], want_any[32];
-  std::snprintf(want_lo, sizeof want_lo, "0100007F:%04X", port);
-  std::snprintf(want_any, sizeof want_any, "00000000:%04X", port);
-  std::vector<std::string> inodes;
-  std::ifstream in("/proc/net/udp");
-  std::string line;
-  std::getline(in, line);
-  while (std::getline(in, line)) {
-    std::istringstream ss(line);
-    std::string sl, local, remote, st, queues, tr, retr, uid, timeout, inode;
-    if (!(ss >> sl >> local >> remote >> st >> queues >> tr >> retr >> uid >> timeout >> inode))
-      continue;
-    if (local == want_lo || local == want_any) inodes.push_back(inode);
-  }
-  return inodes;
-}
-
-bool processOwnsSocket(pid_t pid, const std::string& inode) {
-  std::error_code ec;
-  const std::string want = "socket:[" + inode + "]";
-  for (const auto& e : fs::directory_iterator("/proc/" + std::to_string(pid) + "/fd", ec)) {
-    std::error_code ec2;
-    if (fs::read_symlink(e.path(), ec2).string() == want) return true;
-  }
-  return false;
-}
-
-// One arv-fake-gv-camera-0.8 on 127.0.0.1 (as test_live_camera.cpp starts it).
-class FakeGvCamera {
- public:
-  FakeGvCamera(std::string serial, fs::path log)
-      : serial_(std::move(serial)), log_(std::move(log)) {}
-  ~FakeGvCamera() { kill(); }
-  FakeGvCamera(const FakeGvCamera&) = delete;
-  FakeGvCamera& operator=(const FakeGvCamera&) = delete;
-
-  // "" when it serves 127.0.0.1:3956, else why not.
-  std::string start() {
-    if (auto held = udpSocketInodes(kGvcpPort); !held.empty())
-      return "UDP 127.0.0.1:3956 is already bound (socket inode " + held.front() +
-             "): another GigE Vision camera, e.g. a stale arv-fake-gv-camera-0.8, is running";
-    posix_spawn_file_actions_t fa;
-    posix_spawn_file_actions_init(&fa);
-    posix_spawn_file_actions_addopen(&fa, 0, "/dev/null", O_RDONLY, 0);
-    posix_spawn_file_actions_addopen(&fa, 1, log_.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    posix_spawn_file_actions_adddup2(&fa, 1, 2);
-    std::vector<std::string> args = {"arv-fake-gv-camera-0.8", "-i", "127.0.0.1", "-s", serial_};
-    std::vector<char*> argv;
-    for (auto& a : args) argv.push_back(a.data());
-    argv.push_back(nullptr);
-    const int rc = posix_spawnp(&pid_, argv[0], &fa, nullptr, argv.data(), environ);
-    posix_spawn_file_actions_destroy(&fa);
-    if (rc != 0) {
-      pid_ = 0;
-      return "cannot start arv-fake-gv-camera-0.8 (" + std::string(std::strerror(rc)) + ")";
-    }
-    const auto deadline = Clock::now() + milliseconds(10000);
-    while (Clock::now() < deadline) {
-      int status = 0;
-      if (::waitpid(pid_, &status, WNOHANG) == pid_) {
-        pid_ = 0;
-        return "arv-fake-gv-camera-0.8 exited before serving";
-      }
-      for (const auto& inode : udpSocketInodes(kGvcpPort))
-        if (processOwnsSocket(pid_, inode)) return "";
-      std::this_thread::sleep_for(milliseconds(10));
-    }
-    kill();
-    return "arv-fake-gv-camera-0.8 did not bind 127.0.0.1:3956 within 10 s";
-  }
-  void kill() {
-    if (pid_ <= 0) return;
-    ::kill(pid_, SIGKILL);
-    int status = 0;
-    ::waitpid(pid_, &status, 0);
-    pid_ = 0;
-  }
-
- private:
-  std::string serial_;
-  fs::path log_;
-  pid_t pid_ = 0;
-};
 
 // A calibration file (as `adit calibrate` writes it) for one rig of kWidthPx x kHeightPx
 // cameras 0.12 m apart.
@@ -168,8 +82,7 @@ void writeCalibration(const fs::path& path) {
 class AravisSourceTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    camera_ = std::make_unique<FakeGvCamera>("ADITSRV" + std::to_string(::getpid() % 100000),
-                                             tmp_.path() / "fake-gv.log");
+    camera_ = std::make_unique<FakeGvCamera>("ADITSRV" + std::to_string(::getpid() % 100000));
     const std::string err = camera_->start();
     ASSERT_EQ(err, "") << "the fake GigE Vision camera is needed for this test";
     writeCalibration(calibration());
