@@ -305,6 +305,10 @@ VisualOdometryConfig corridorConfig() {
   c.T_W_B_start = bodyPose(0);
   c.stereo.max_disparity_px = 63;
   c.stereo.fill_holes = false;
+  // Full-resolution dense matching: at half resolution this small rig (f = 260 px, b = 0.25 m)
+  // fuses depth only to 2.5 m (max_fused_sigma_m), too little of the corridor for the view-bank
+  // queries below.
+  c.stereo.downsample = 1;
   c.sigma_disparity_offset_px = 0;  // exact calibration here
   return c;
 }

@@ -197,7 +197,15 @@ struct VisualOdometryConfig {
   std::string sensor = "vehicle";
   mapping::ViewId first_view_id = 1;  // views are numbered consecutively from here
   Eigen::Isometry3d T_W_B_start = Eigen::Isometry3d::Identity();  // the survey's origin
-  StereoMatchingOptions stereo;
+  // Dense disparity at half resolution by default (stereo.downsample = 2): about 4x faster,
+  // and the pose rests on the features' full-resolution disparities (refineDisparityAt) anyway.
+  // Edgar, 0.4 m/s, 100 frame sets: drift 0.74 % at 1.4-2.0 frame sets/s, against 0.46 % at
+  // 0.42 frame sets/s at full resolution (bench/README.md, tunnel_drift).
+  StereoMatchingOptions stereo = [] {
+    StereoMatchingOptions o;
+    o.downsample = 2;
+    return o;
+  }();
   StereoNoise noise;
   double max_depth_m = 10.0;  // features and fused depth beyond are dropped
   // The horopter of 001_5f9b9d9eea81568f.txt, per rig from its geometry: disparities
