@@ -34,6 +34,7 @@
 
 #include "adit/tracking/calibration.hpp"
 #include "adit/tracking/sources/dataset.hpp"
+#include "integration/server/json_client.hpp"
 #include "integration/server/process.hpp"
 #include "support/fake_gv_camera.hpp"
 
@@ -101,29 +102,12 @@ class AravisSourceTest : public ::testing::Test {
   fs::path calibration() const { return tmp_.path() / "calibration.yml"; }
 
   json post(const std::string& path, const json& body, int want) {
-    auto r = client_->Post(path, body.dump(), "application/json");
-    EXPECT_TRUE(r) << "POST " << path;
-    if (!r) return {};
-    EXPECT_EQ(r->status, want) << "POST " << path << ": " << r->body;
-    return json::parse(r->body, nullptr, false);
+    return postJson(*client_, path, body, want);
   }
-  json get(const std::string& path, int want = 200) {
-    auto r = client_->Get(path);
-    EXPECT_TRUE(r) << "GET " << path;
-    if (!r) return {};
-    EXPECT_EQ(r->status, want) << "GET " << path << ": " << r->body;
-    return json::parse(r->body, nullptr, false);
-  }
+  json get(const std::string& path, int want = 200) { return getJson(*client_, path, want); }
   json waitRun(const std::string& path, const std::function<bool(const json&)>& done,
                std::chrono::seconds timeout) {
-    const auto end = Clock::now() + timeout;
-    json run;
-    while (Clock::now() < end) {
-      run = get(path);
-      if (!run.is_object() || done(run)) break;
-      std::this_thread::sleep_for(milliseconds(100));
-    }
-    return run;
+    return waitForRun(*client_, path, done, timeout);
   }
 
   // Left: the GigE Vision fake on 127.0.0.1; right: Aravis' in-process fake inside aditd.

@@ -16,6 +16,7 @@
 #include <thread>
 
 #include "adit/tracking/sources/sim/simulator.hpp"
+#include "integration/server/json_client.hpp"
 #include "integration/server/process.hpp"
 
 namespace adit::test {
@@ -39,31 +40,13 @@ class SourcesTest : public ::testing::Test {
   }
 
   json post(const std::string& path, const json& body, int want) {
-    auto r = client_->Post(path, body.dump(), "application/json");
-    EXPECT_TRUE(r) << "POST " << path;
-    if (!r) return {};
-    EXPECT_EQ(r->status, want) << "POST " << path << ": " << r->body;
-    return json::parse(r->body, nullptr, false);
+    return postJson(*client_, path, body, want);
   }
-  json get(const std::string& path, int want = 200) {
-    auto r = client_->Get(path);
-    EXPECT_TRUE(r) << "GET " << path;
-    if (!r) return {};
-    EXPECT_EQ(r->status, want) << "GET " << path << ": " << r->body;
-    return json::parse(r->body, nullptr, false);
-  }
+  json get(const std::string& path, int want = 200) { return getJson(*client_, path, want); }
 
-  // Polls GET run until `done(run)` or the timeout; returns the last answer.
   json waitRun(const std::string& path, const std::function<bool(const json&)>& done,
                std::chrono::seconds timeout) {
-    const auto end = Clock::now() + timeout;
-    json run;
-    while (Clock::now() < end) {
-      run = get(path);
-      if (!run.is_object() || done(run)) break;
-      std::this_thread::sleep_for(std::chrono::milliseconds(100));
-    }
-    return run;
+    return waitForRun(*client_, path, done, timeout);
   }
 
   std::size_t triangles(const std::string& map, std::uint64_t wait_seq) {
