@@ -65,25 +65,6 @@ struct SimulatorProducer : SurveySource::Producer {
   std::uint64_t seed = 1;
   std::size_t steps = 0, k = 0;
 
-  tracking::sim::RenderConfig configFor(std::size_t rig) const {
-    tracking::sim::RenderConfig c = render_config;
-    c.exposure = exposure[rig].exposure();
-    return c;
-  }
-
-  Status settleExposure(const Eigen::Isometry3d& T_W_V) {
-    for (std::size_t r = 0; r < vehicle.rigs.size(); ++r) {
-      exposure.emplace_back(tracking::sim::AutoExposureConfig{}, render_config.exposure);
-      for (int i = 0; i < 12; ++i) {
-        renderer->setConfig(configFor(r));
-        auto images = renderer->renderStereo(vehicle.rigs[r], T_W_V * vehicle.T_V_L[r], seed);
-        if (!images) return images.status();
-        if (exposure[r].update(images->first.image)) break;
-      }
-    }
-    return Status::ok();
-  }
-
   Status prepare() override {
     auto scene = tracking::sim::Scene::create(named.description);
     if (!scene) return withFieldPrefix(scene.status(), "source.scene: ");
@@ -101,16 +82,22 @@ struct SimulatorProducer : SurveySource::Producer {
     const Eigen::Isometry3d& T_W_V = trajectory.T_W_V[k];
     f.frames.stamp_ns = trajectory.stamp_ns[k];
     f.T_W_B_true = T_W_V;
-    if (exposure.empty()) {
-      if (auto s = settleExposure(T_W_V); !s) return s;
+    while (exposure.size() < vehicle.rigs.size()) {
+      const std::size_t r = exposure.size();
+      tracking::sim::AutoExposure meter({}, render_config.exposure);
+      if (auto s = tracking::sim::settleExposure(*renderer, render_config, meter, vehicle.rigs[r],
+                                                 T_W_V * vehicle.T_V_L[r], seed);
+          !s) {
+        return s;
+      }
+      exposure.push_back(meter);
     }
     for (std::size_t r = 0; r < vehicle.rigs.size(); ++r) {
       // Rendered with the true rig; the tracker only knows the calibrated one.
-      renderer->setConfig(configFor(r));
-      auto images = renderer->renderStereo(vehicle.rigs[r], T_W_V * vehicle.T_V_L[r],
-                                           seed * 1'000'003ull + 2 * k + r);
+      auto images = tracking::sim::renderStereoMetered(*renderer, render_config, exposure[r],
+                                                       vehicle.rigs[r], T_W_V * vehicle.T_V_L[r],
+                                                       seed * 1'000'003ull + 2 * k + r);
       if (!images) return images.status();
-      exposure[r].update(images->first.image);
       f.frames.left.push_back(images->first.image);
       f.frames.right.push_back(images->second.image);
     }

@@ -378,6 +378,30 @@ bool AutoExposure::update(const cv::Mat& image) {
   return settled;
 }
 
+StatusOr<std::pair<RenderOutput, RenderOutput>> renderStereoMetered(
+    Renderer& renderer, const RenderConfig& base, AutoExposure& exposure, const StereoRig& rig,
+    const Eigen::Isometry3d& T_W_L, std::uint64_t seed, bool* settled) {
+  RenderConfig config = base;
+  config.exposure = exposure.exposure();
+  renderer.setConfig(config);
+  auto images = renderer.renderStereo(rig, T_W_L, seed);
+  if (!images) return images.status();
+  const bool s = exposure.update(images->first.image);
+  if (settled) *settled = s;
+  return images;
+}
+
+Status settleExposure(Renderer& renderer, const RenderConfig& base, AutoExposure& exposure,
+                      const StereoRig& rig, const Eigen::Isometry3d& T_W_L, std::uint64_t seed,
+                      int max_renders) {
+  bool settled = false;
+  for (int i = 0; i < max_renders && !settled; ++i) {
+    auto images = renderStereoMetered(renderer, base, exposure, rig, T_W_L, seed, &settled);
+    if (!images) return images.status();
+  }
+  return Status::ok();
+}
+
 // --- Calibration error injection ----------------------------------------------------------
 
 CameraModel perturbCamera(const CameraModel& truth, const CalibrationErrorConfig& c,

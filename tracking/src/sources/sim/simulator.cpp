@@ -330,14 +330,10 @@ Status runSimulation(const SimulationConfig& c,
   for (std::size_t r = 0; r < vehicle.rigs.size(); ++r) {
     exposure.emplace_back(c.auto_exposure, render.exposure);
     if (!c.auto_exposure.enabled || steps == 0) continue;
-    for (int i = 0; i < 12; ++i) {
-      RenderConfig rc = render;
-      rc.exposure = exposure[r].exposure();
-      renderer.setConfig(rc);
-      auto images = renderer.renderStereo(vehicle.rigs[r], traj->T_W_V[0] * vehicle.T_V_L[r],
-                                          mix(c.seed, 0xE4705E));
-      if (!images) return images.status();
-      if (exposure[r].update(images->first.image)) break;
+    if (auto s = settleExposure(renderer, render, exposure[r], vehicle.rigs[r],
+                                traj->T_W_V[0] * vehicle.T_V_L[r], mix(c.seed, 0xE4705E));
+        !s) {
+      return s;
     }
   }
   const auto t0 = Clock::now();
@@ -347,12 +343,9 @@ Status runSimulation(const SimulationConfig& c,
     for (std::size_t r = 0; r < vehicle.rigs.size(); ++r) {
       const StereoRig& truth = vehicle.rigs[r];
       const Eigen::Isometry3d T_W_L = T_W_V * vehicle.T_V_L[r];
-      RenderConfig rc = render;
-      rc.exposure = exposure[r].exposure();
-      renderer.setConfig(rc);
-      auto images = renderer.renderStereo(truth, T_W_L, mix(mix(c.seed, k), r));
+      auto images =
+          renderStereoMetered(renderer, render, exposure[r], truth, T_W_L, mix(mix(c.seed, k), r));
       if (!images) return images.status();
-      exposure[r].update(images->first.image);
       Frame left{truth.left.name, k, stamp, images->first.image};
       Frame right{truth.right.name, k, stamp, images->second.image};
       if (auto s = (*writer)->writeFrame(left); !s) return s;

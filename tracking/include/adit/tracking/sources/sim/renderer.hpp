@@ -110,6 +110,19 @@ class AutoExposure {
   double exposure_;
 };
 
+// Renders a rig at the meter's exposure (everything else from `base`) and meters the left
+// image for the next frame; *settled (may be null) as AutoExposure::update. Sets the
+// renderer's config, so not while another thread renders with it.
+StatusOr<std::pair<RenderOutput, RenderOutput>> renderStereoMetered(
+    Renderer& renderer, const RenderConfig& base, AutoExposure& exposure, const StereoRig& rig,
+    const Eigen::Isometry3d& T_W_L, std::uint64_t seed, bool* settled = nullptr);
+
+// Meters on one pose until the exposure settles (at most max_renders pairs): a crew starts the
+// cameras before driving off.
+Status settleExposure(Renderer& renderer, const RenderConfig& base, AutoExposure& exposure,
+                      const StereoRig& rig, const Eigen::Isometry3d& T_W_L, std::uint64_t seed,
+                      int max_renders = 12);
+
 // --- Calibration error injection ----------------------------------------------------------
 // The simulator renders with the true models and hands out perturbed ("calibrated") ones, as a
 // real calibration would. Default 1-sigma magnitudes are those of a good chessboard calibration
