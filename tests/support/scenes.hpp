@@ -166,6 +166,17 @@ inline std::vector<Eigen::Vector3f> scanPoints(const Shape& shape, const Eigen::
   return points;
 }
 
+// Rotation Rz(rz) Ry(ry) Rx(rx) (radians) and translation t.
+inline Eigen::Isometry3d makePose(double rx, double ry, double rz, const Eigen::Vector3d& t) {
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = (Eigen::AngleAxisd(rz, Eigen::Vector3d::UnitZ()) *
+                Eigen::AngleAxisd(ry, Eigen::Vector3d::UnitY()) *
+                Eigen::AngleAxisd(rx, Eigen::Vector3d::UnitX()))
+                   .toRotationMatrix();
+  T.translation() = t;
+  return T;
+}
+
 // Camera pose looking from `eye` at `target` (camera z forward, y down, x right).
 inline Eigen::Isometry3d lookAt(const Eigen::Vector3d& eye, const Eigen::Vector3d& target,
                                 const Eigen::Vector3d& up = Eigen::Vector3d::UnitZ()) {

@@ -2,6 +2,7 @@
 // covariance of 002_520b8a1c6b683a35.txt Eq. (5) and its chaining, Eq. (6)-(7), checked against
 // exact answers and Monte Carlo simulation (as 002 itself validates Eq. (5)).
 #include "adit/tracking/absolute_orientation.hpp"
+#include "support/scenes.hpp"
 
 #include <gtest/gtest.h>
 
@@ -16,15 +17,7 @@ namespace {
 
 using Vector6d = Eigen::Matrix<double, 6, 1>;
 
-Eigen::Isometry3d makePose(double rx, double ry, double rz, const Eigen::Vector3d& t) {
-  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-  T.linear() = (Eigen::AngleAxisd(rz, Eigen::Vector3d::UnitZ()) *
-                Eigen::AngleAxisd(ry, Eigen::Vector3d::UnitY()) *
-                Eigen::AngleAxisd(rx, Eigen::Vector3d::UnitX()))
-                   .toRotationMatrix();
-  T.translation() = t;
-  return T;
-}
+using test::makePose;  // tests/support/scenes.hpp
 
 PointList3d randomPoints(std::size_t n, std::mt19937_64& rng, double half_extent_m) {
   std::uniform_real_distribution<double> u(-half_extent_m, half_extent_m);

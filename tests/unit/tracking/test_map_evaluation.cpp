@@ -2,6 +2,7 @@
 // ICP registration and completion over the part the views saw, on analytic scenes whose answers
 // follow from their geometry.
 #include "adit/tracking/map_evaluation.hpp"
+#include "support/scenes.hpp"
 
 #include <gtest/gtest.h>
 
@@ -59,15 +60,7 @@ EvaluationView cameraAtOrigin() {
   return v;
 }
 
-Eigen::Isometry3d makePose(double rx, double ry, double rz, const Eigen::Vector3d& t) {
-  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-  T.linear() = (Eigen::AngleAxisd(rz, Eigen::Vector3d::UnitZ()) *
-                Eigen::AngleAxisd(ry, Eigen::Vector3d::UnitY()) *
-                Eigen::AngleAxisd(rx, Eigen::Vector3d::UnitX()))
-                   .toRotationMatrix();
-  T.translation() = t;
-  return T;
-}
+using test::makePose;  // tests/support/scenes.hpp
 
 TEST(MapCompletion, ShareOfTheSeenWallCoveredByTheMap) {
   const mapping::TriangleMesh wall = heightField(-3, 3, -3, 3, 0.1, flatWall);  // 36 m^2

@@ -1,6 +1,7 @@
 // Registration to a reference (002_520b8a1c6b683a35.txt Sect. V-A): depth-binned thinning with
 // exact counts, outlier clipping, and ICP recovering a known transform on an analytic tunnel.
 #include "adit/tracking/registration.hpp"
+#include "support/scenes.hpp"
 
 #include <gtest/gtest.h>
 
@@ -15,15 +16,7 @@ namespace {
 
 constexpr double kPi = std::numbers::pi;
 
-Eigen::Isometry3d makePose(double rx, double ry, double rz, const Eigen::Vector3d& t) {
-  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
-  T.linear() = (Eigen::AngleAxisd(rz, Eigen::Vector3d::UnitZ()) *
-                Eigen::AngleAxisd(ry, Eigen::Vector3d::UnitY()) *
-                Eigen::AngleAxisd(rx, Eigen::Vector3d::UnitX()))
-                   .toRotationMatrix();
-  T.translation() = t;
-  return T;
-}
+using test::makePose;  // tests/support/scenes.hpp
 
 // An analytic tunnel along x: the wall at radius r(theta, x) around the x axis, rough at
 // several scales (separable bumps, not helical ones, which would leave a screw motion nearly
