@@ -287,6 +287,43 @@ TEST(LedTracking, ResidualRowOffsetIsEstimatedAndRemoved) {
   }
 }
 
+// A residual row offset larger than row_tolerance_px (tracker 2 of `bench/run longrange` has
+// -1.0 to -1.2 px from its calibration errors): no correct pair is within the tolerance at
+// offset 0, while a wrong one is (LED 1's right blob lies 0.2 px from LED 0's left row). The
+// offset must come from the densest cluster of row differences, not from the isolated pairs
+// of the unknown offset, which are the wrong ones here.
+TEST(LedTracking, RowOffsetBeyondTheToleranceIsBootstrappedFromTheDensestCluster) {
+  const double offset = 1.2;
+  const std::vector<RectLed> leds = {{100, 60, 70},   {220, 58.8, 90}, {300, 220, 50},
+                                     {400, 380, 110}, {150, 300, 80},  {500, 450, 60}};
+  ASSERT_GT(offset, LedTrackingOptions{}.row_tolerance_px);
+  ASSERT_LT(offset, LedTrackingOptions{}.max_row_offset_px);
+  const auto correctPairs = [&](LedStereoTracker& t, double& offset_out) {
+    int correct = 0;
+    for (int k = 0; k < 20; ++k) {
+      const Synth s = rectBlobs(leds, offset);
+      auto f = t.processBlobs(k, s.left, s.right);
+      EXPECT_TRUE(f.isOk());
+      if (!f.isOk() || k < 19) continue;
+      for (const RectLed& l : leds) {
+        const LedObservation* o = byLeftX(*f, l.x);
+        if (o && std::abs(o->left_rect_px.x() - o->right_rect_px.x() - l.d) < 1e-9) ++correct;
+      }
+    }
+    offset_out = t.rowOffsetPx();
+    return correct;
+  };
+  LedStereoTracker t = makeTracker();
+  double estimated = 0;
+  EXPECT_EQ(correctPairs(t, estimated), static_cast<int>(leds.size()));
+  EXPECT_NEAR(estimated, offset, 1e-9);
+  // The control: without the estimate no pair is within the tolerance but the wrong one.
+  LedTrackingOptions no;
+  no.row_offset_samples = 0;
+  LedStereoTracker u = makeTracker(no);
+  EXPECT_EQ(correctPairs(u, estimated), 0);
+}
+
 // Rendered LEDs (blob detection on raw, distorted images, rectified centroids) at 2-3 m.
 TEST(LedTracking, RenderedLedsAreTriangulatedToAMillimetreRms) {
   StereoRig rig = testRig();
