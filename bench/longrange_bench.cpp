@@ -28,6 +28,7 @@
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "adit/tracking/tracker_chain.hpp"
 #include "report.hpp"
+#include "sim_dataset.hpp"
 
 namespace {
 
@@ -108,43 +109,25 @@ int main(int argc, char** argv) {
     }
   }
   sim::SimulationConfig sc;
-  bool rendered = false;
-  if (dataset_dir.empty()) {
-    dataset_dir =
-        (std::filesystem::temp_directory_path() / ("adit-longrange-" + std::to_string(::getpid())))
-            .string();
-    sc.scene = scene;
-    sc.rig = "handheld";
-    sc.motion = motion;
-    sc.out_dir = dataset_dir;
-    sc.data_dir = data;
-    sc.seed = seed;
-    sc.max_frames = frames;
-    sc.handheld.tracker.width_px = tracker_w;
-    sc.handheld.tracker.height_px = tracker_h;
-    if (start_m >= 0) sc.handheld.motion.long_range_start_m = start_m;
-    if (length_m > 0) sc.handheld.motion.long_range_length_m = length_m;
-    bench::note("rendering %s (scene %s, seed %llu) ...", dataset_dir.c_str(), scene.c_str(),
-                static_cast<unsigned long long>(seed));
-    const auto t0 = Clock::now();
-    if (Status s = sim::runSimulation(sc); !s) {
-      std::fprintf(stderr, "longrange_bench: %s\n", s.toString().c_str());
-      return 1;
-    }
-    rendered = true;
-    bench::note("rendered in %.1f s", std::chrono::duration<double>(Clock::now() - t0).count());
-  }
-  auto reader = DatasetReader::open(dataset_dir);
-  if (!reader) {
-    std::fprintf(stderr, "longrange_bench: %s\n", reader.status().toString().c_str());
+  sc.scene = scene;
+  sc.rig = "handheld";
+  sc.motion = motion;
+  sc.data_dir = data;
+  sc.seed = seed;
+  sc.max_frames = frames;
+  sc.handheld.tracker.width_px = tracker_w;
+  sc.handheld.tracker.height_px = tracker_h;
+  if (start_m >= 0) sc.handheld.motion.long_range_start_m = start_m;
+  if (length_m > 0) sc.handheld.motion.long_range_length_m = length_m;
+  auto ds = bench::openOrRenderDataset("longrange", dataset_dir, sc);
+  if (!ds) {
+    std::fprintf(stderr, "longrange_bench: %s\n", ds.status().toString().c_str());
     return 1;
   }
+  DatasetReader* reader = &ds->reader;
+  const bool rendered = ds->rendered;
+  dataset_dir = ds->dir;
   const DatasetManifest& m = reader->manifest();
-  bench::note("dataset %s: %s", dataset_dir.c_str(), m.description.c_str());
-  for (const auto& [k, v] : m.metadata) {
-    if (k.rfind("sim.", 0) == 0 && k != "sim.ground_truth")
-      bench::note("  %s = %s", k.c_str(), v.c_str());
-  }
   const sim::CalibrationErrorConfig ce = sc.calibration_error;
   bench::note(
       "  calibration error (simulator defaults): focal_rel_sigma %g, principal_px_sigma %g, "

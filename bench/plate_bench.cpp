@@ -42,6 +42,7 @@
 #include "adit/tracking/stereo_depth.hpp"
 #include "adit/tracking/tracker_chain.hpp"
 #include "report.hpp"
+#include "sim_dataset.hpp"
 
 namespace {
 
@@ -149,38 +150,21 @@ int main(int argc, char** argv) {
   sc.handheld.motion.pass_length_m = kPassLengthM;
   sc.handheld.motion.pass_line_spacing_m = kPassLengthM / lines;
   sc.handheld.motion.tracker_spacing_m = kTrackerSpacingM;
-  bool rendered = false;
-  if (dataset_dir.empty()) {
-    dataset_dir =
-        (std::filesystem::temp_directory_path() / ("adit-plate-" + std::to_string(::getpid())))
-            .string();
-    sc.out_dir = dataset_dir;
-    bench::note("rendering %s (scene plate, motion pass, %d lines, trackers %dx%d, seed %llu) ...",
-                dataset_dir.c_str(), lines, tracker_w, tracker_h,
-                static_cast<unsigned long long>(seed));
-    const auto t0 = Clock::now();
-    const auto progress = [&](const sim::SimulationProgress& p) {
-      if (p.step % 100 == 0 || p.step == p.steps)
-        bench::note("  rendered %zu/%zu steps in %.0f s", p.step, p.steps, p.seconds);
-    };
-    if (Status s = sim::runSimulation(sc, progress); !s) {
-      std::fprintf(stderr, "plate_bench: %s\n", s.toString().c_str());
-      return 1;
-    }
-    rendered = true;
-    bench::note("rendered in %.1f s", std::chrono::duration<double>(Clock::now() - t0).count());
-  }
-  auto reader = DatasetReader::open(dataset_dir);
-  if (!reader) {
-    std::fprintf(stderr, "plate_bench: %s\n", reader.status().toString().c_str());
+  if (dataset_dir.empty())
+    bench::note("plate: %d lines, trackers %dx%d", lines, tracker_w, tracker_h);
+  const auto progress = [&](const sim::SimulationProgress& p) {
+    if (p.step % 100 == 0 || p.step == p.steps)
+      bench::note("  rendered %zu/%zu steps in %.0f s", p.step, p.steps, p.seconds);
+  };
+  auto ds = bench::openOrRenderDataset("plate", dataset_dir, sc, progress);
+  if (!ds) {
+    std::fprintf(stderr, "plate_bench: %s\n", ds.status().toString().c_str());
     return 1;
   }
+  DatasetReader* reader = &ds->reader;
+  const bool rendered = ds->rendered;
+  dataset_dir = ds->dir;
   const DatasetManifest& m = reader->manifest();
-  bench::note("dataset %s: %s", dataset_dir.c_str(), m.description.c_str());
-  for (const auto& [k, v] : m.metadata) {
-    if (k.rfind("sim.", 0) == 0 && k != "sim.ground_truth")
-      bench::note("  %s = %s", k.c_str(), v.c_str());
-  }
   {
     const sim::CalibrationErrorConfig& ce = sc.calibration_error;
     bench::note(
