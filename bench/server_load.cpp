@@ -74,7 +74,11 @@ struct Options {
   int throughput_clients = 8;
   double throughput_s = 10;  // per server, split into two alternating rounds
   bool quick = false;
-  bool binary_deltas = false;  // Accept: application/x-protobuf for the delta polls
+  bool binary_deltas = false;      // Accept: application/x-protobuf for the delta polls
+  std::filesystem::path poll_log;  // one line per poll (--poll-log FILE); empty: none
+  // The pollers' mesh?format= (--delta-format): qmesh, the quantised blocks the web viewer
+  // polls, or glb, the format it polled before (for the comparison in bench/README.md).
+  std::string delta_format = "qmesh";
 };
 
 void usage() {
@@ -90,6 +94,10 @@ void usage() {
       "  --quick        a 10 s smoke run with 3 s throughput rounds (not figures to quote)\n"
       "  --binary-deltas  pollers ask for the protobuf delta (Accept: application/x-protobuf)\n"
       "                 instead of the JSON one\n"
+      "  --delta-format F  the pollers' mesh?format=: qmesh (default; what the web viewer\n"
+      "                 polls) or glb (GLB blocks, what it polled before)\n"
+      "  --poll-log FILE  write one line per poll: poller, t_s (since the window start), ms,\n"
+      "                 bytes, version, aditd's handler ms (its Server-Timing header)\n"
       "  --data DIR     shared data (default <repo>/../shared/data)\n");
 }
 
@@ -122,6 +130,12 @@ Options parseOptions(int argc, char** argv) {
       o.quick = true;
     } else if (a == "--binary-deltas") {
       o.binary_deltas = true;
+    } else if (a == "--delta-format") {
+      o.delta_format = next();
+      if (o.delta_format != "qmesh" && o.delta_format != "glb")
+        throw BenchError("--delta-format must be qmesh or glb");
+    } else if (a == "--poll-log") {
+      o.poll_log = next();
     } else if (a == "--data") {
       o.data_dir = next();
     } else if (a == "-h" || a == "--help") {
@@ -269,6 +283,12 @@ Json getJson(httplib::Client& c, const std::string& path) {
   return Json::parse(r->body);
 }
 
+// The `dur` (ms) of a `Server-Timing: handler;dur=MS` header; -1 when absent.
+double serverTimingMs(const std::string& header) {
+  const auto p = header.find("dur=");
+  return p == std::string::npos ? -1 : std::strtod(header.c_str() + p + 4, nullptr);
+}
+
 // Errors seen by the load clients: counted, the first few kept for the log.
 class ErrorLog {
  public:
@@ -394,8 +414,10 @@ int run(const Options& opt) {
       "%d clients x %.1f s per server; aditd http_threads %d (0: its default); load average "
       "%.2f; %u cores",
       opt.duration_s, opt.fps, opt.ingest_clients, opt.pollers, opt.poll_period_s * 1e3,
-      opt.binary_deltas ? "protobuf" : "JSON", opt.throughput_clients, opt.throughput_s,
-      http_threads, load_start, std::thread::hardware_concurrency());
+      (std::string(opt.binary_deltas ? "protobuf" : "JSON") + ", format=" + opt.delta_format)
+          .c_str(),
+      opt.throughput_clients, opt.throughput_s, http_threads, load_start,
+      std::thread::hardware_concurrency());
 
   auto seq_or = tracking::loadRgbdSequence(opt.data_dir / "rgbd_redwood");
   if (!seq_or) throw BenchError("loading rgbd_redwood: " + seq_or.status().toString());
@@ -447,6 +469,8 @@ int run(const Options& opt) {
   struct PollSample {
     double t_s, ms;
     std::size_t bytes;
+    std::uint64_t version;
+    double handler_ms;  // aditd's own handler time (Server-Timing), -1 when absent
   };
   std::vector<std::vector<PollSample>> poll_samples(static_cast<std::size_t>(opt.pollers));
   std::vector<std::thread> pollers;
@@ -460,7 +484,8 @@ int run(const Options& opt) {
       while (true) {
         std::this_thread::sleep_until(next);
         if (next >= t_end || stop_polls) break;
-        const std::string path = "/v1/maps/load/mesh?format=glb&since=" + std::to_string(since);
+        const std::string path =
+            "/v1/maps/load/mesh?format=" + opt.delta_format + "&since=" + std::to_string(since);
         const auto a = Clock::now();
         auto r = opt.binary_deltas
                      ? c->Get(path, httplib::Headers{{"Accept", "application/x-protobuf"}})
@@ -472,11 +497,12 @@ int run(const Options& opt) {
           load_errors.add("poll: HTTP " + std::to_string(r->status) + " " + r->body.substr(0, 200));
         } else {
           poll_ms[static_cast<std::size_t>(i)].push_back(secondsBetween(a, b) * 1e3);
-          poll_samples[static_cast<std::size_t>(i)].push_back(
-              {secondsBetween(t0, a), secondsBetween(a, b) * 1e3, r->body.size()});
           poll_bytes += static_cast<long>(r->body.size());
           const std::string v = r->get_header_value("X-Adit-Mesh-Version");
           if (!v.empty()) since = std::strtoull(v.c_str(), nullptr, 10);
+          poll_samples[static_cast<std::size_t>(i)].push_back(
+              {secondsBetween(t0, a), secondsBetween(a, b) * 1e3, r->body.size(), since,
+               serverTimingMs(r->get_header_value("Server-Timing"))});
         }
         next += std::chrono::duration_cast<Clock::duration>(
             std::chrono::duration<double>(opt.poll_period_s));
@@ -667,6 +693,16 @@ int run(const Options& opt) {
                 1);
     report.info("mesh_delta_polls_with_blocks_second_half", static_cast<double>(big_late.size()),
                 0);
+  }
+  if (!opt.poll_log.empty()) {
+    std::ofstream f(opt.poll_log);
+    f << "# poller t_s ms bytes version handler_ms\n";
+    for (std::size_t i = 0; i < poll_samples.size(); ++i)
+      for (const auto& p : poll_samples[i])
+        f << i << ' ' << p.t_s << ' ' << p.ms << ' ' << p.bytes << ' ' << p.version << ' '
+          << p.handler_ms << '\n';
+    if (!f) throw BenchError("cannot write " + opt.poll_log.string());
+    note("poll log: %s", opt.poll_log.c_str());
   }
   {
     // Server side: aditd's own handler time for the mesh route (request parsed to response

@@ -174,7 +174,7 @@ paths:
       tags: [queries]
       summary: The published mesh, whole or as a delta of blocks (read scope)
       parameters:
-        - {name: format, in: query, schema: {type: string, enum: [ply, obj, glb], default: ply}}
+        - {name: format, in: query, description: 'qmesh: deltas only (with since), the quantised block encoding of docs/api.md', schema: {type: string, enum: [ply, obj, glb, qmesh], default: ply}}
         - name: bbox
           in: query
           description: minx,miny,minz,maxx,maxy,maxz in the world frame (metres)

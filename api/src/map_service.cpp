@@ -3,9 +3,11 @@
 #include <algorithm>
 #include <array>
 #include <atomic>
+#include <bit>
 #include <chrono>
 #include <condition_variable>
 #include <cstdlib>
+#include <cstring>
 #include <deque>
 #include <filesystem>
 #include <future>
@@ -80,24 +82,95 @@ Status notFoundRun(const std::string& map, const std::string& run) {
 }
 
 constexpr std::size_t kMeshFormats = 3;  // mapping::MeshFormat: kPly, kObj, kGlb
+// Encoding slots of a block: one per mapping::MeshFormat, then the quantised block encoding.
+constexpr std::size_t kQuantisedSlot = kMeshFormats;
+constexpr std::size_t kEncodings = kMeshFormats + 1;
+constexpr const char* kQuantisedMimeType = "application/vnd.adit.qmesh";
 std::size_t formatIndex(mapping::MeshFormat f) { return static_cast<std::size_t>(f); }
 
-// Encoded bytes made once, on the first request, by whichever reader asks first; the other
-// readers wait for it and then share it. Readers poll at many times the ingest rate (the web
-// viewer, `mesh?since=` clients), so encoding per request would cost more than fusion.
+// Encoded bytes made once, by whichever thread asks first (the writer at publication for the
+// quantised delta blocks, else the first reader); the others wait for it and then share it.
+// Readers poll at many times the ingest rate (the web viewer, `mesh?since=` clients), so
+// encoding per request would cost more than fusion.
 class EncodingCache {
  public:
   template <class Encode>
+  const std::string& get(std::size_t slot, Encode&& encode) const {
+    std::call_once(once_[slot], [&] { bytes_[slot] = encode(); });
+    return bytes_[slot];
+  }
+  template <class Encode>
   const std::string& get(mapping::MeshFormat f, Encode&& encode) const {
-    const std::size_t i = formatIndex(f);
-    std::call_once(once_[i], [&] { bytes_[i] = encode(); });
-    return bytes_[i];
+    return get(formatIndex(f), std::forward<Encode>(encode));
   }
 
  private:
-  mutable std::array<std::once_flag, kMeshFormats> once_;
-  mutable std::array<std::string, kMeshFormats> bytes_;
+  mutable std::array<std::once_flag, kEncodings> once_;
+  mutable std::array<std::string, kEncodings> bytes_;
 };
+
+template <class T>
+void putLittle(std::string& out, T v) {
+  static_assert(std::endian::native == std::endian::little, "qmesh is written little-endian");
+  const auto at = out.size();
+  out.resize(at + sizeof(T));
+  std::memcpy(out.data() + at, &v, sizeof(T));
+}
+
+// The quantised block encoding "qmesh" v1 (docs/api.md, "Quantised mesh blocks"), little-endian:
+//   0  char[4] "AQM1"     4  uint32 vertex count n     8  uint32 triangle count t
+//   12 uint32 flags (bit 0: normals follow the positions; bit 1: indices are uint32, else uint16)
+//   16 float32 origin_W[3] (metres: the block origin, block index x voxel size)
+//   28 float32 scale_m (metres per position unit)
+//   32 int16 positions[3n], p_W = origin_W + scale_m * q
+//   then int8 normals[3n] (bit 0), n_W ~ q / 127 (renormalise); zero padding to a multiple of 4
+//   then indices uint16[3t] or uint32[3t] (bit 1), counter-clockwise seen from outside.
+// scale_m is voxel_size / 1024 (a 2 cm voxel: 0.02 mm steps, error at most half of that) unless
+// a vertex lies over 32 voxels from the origin (the mesher's never do), then the smallest scale
+// that fits. About 9 bytes per vertex + 6 per triangle against the GLB's 24 + 12 and its
+// 700-byte glTF header per block: deltas are bytes that every poller receives, and at start-up
+// (the map converging: each version re-meshes most blocks) their size is the poll latency.
+std::string encodeQuantisedBlock(const mapping::TriangleMesh& mesh, const BlockIndex& block,
+                                 double voxel_size_m) {
+  const std::size_t n = mesh.vertices_W.size(), t = mesh.triangles.size();
+  const bool normals = !mesh.normals_W.empty() && mesh.normals_W.size() == n;
+  const bool wide = n > 65535;
+  const Eigen::Vector3f origin =
+      (Eigen::Vector3d(block.x, block.y, block.z) * voxel_size_m).cast<float>();
+  float max_offset = 0;
+  for (const auto& v : mesh.vertices_W)
+    max_offset = std::max(max_offset, (v - origin).cwiseAbs().maxCoeff());
+  float scale = static_cast<float>(voxel_size_m / 1024.0);
+  if (max_offset / scale > 32767.0f) scale = max_offset / 32767.0f * (1.0f + 1e-6f);
+  std::string out;
+  out.reserve(32 + n * (normals ? 9 : 6) + 3 + t * (wide ? 12 : 6));
+  out += "AQM1";
+  putLittle(out, static_cast<std::uint32_t>(n));
+  putLittle(out, static_cast<std::uint32_t>(t));
+  putLittle(out, static_cast<std::uint32_t>((normals ? 1u : 0u) | (wide ? 2u : 0u)));
+  for (int a = 0; a < 3; ++a) putLittle(out, origin[a]);
+  putLittle(out, scale);
+  const float inv = 1.0f / scale;
+  for (const auto& v : mesh.vertices_W)
+    for (int a = 0; a < 3; ++a)
+      putLittle(out, static_cast<std::int16_t>(
+                         std::clamp(std::lround((v[a] - origin[a]) * inv), -32767L, 32767L)));
+  if (normals) {
+    for (const auto& nv : mesh.normals_W)
+      for (int a = 0; a < 3; ++a)
+        putLittle(out,
+                  static_cast<std::int8_t>(std::clamp(std::lround(nv[a] * 127.0f), -127L, 127L)));
+    while (out.size() % 4 != 0) out += '\0';
+  }
+  for (const auto& tri : mesh.triangles)
+    for (std::uint32_t i : tri) {
+      if (wide)
+        putLittle(out, i);
+      else
+        putLittle(out, static_cast<std::uint16_t>(i));
+    }
+  return out;
+}
 
 // One block of the published mesh. Immutable once shared (its cache fills on demand); a block
 // re-meshed by a later batch is a new PublishedBlock, so cached bytes never go stale.
@@ -608,8 +681,15 @@ struct MapState {
       block->mesh = std::make_shared<const IncrementalMesher::BlockMesh>(std::move(b));
       auto sent = current->delta_blocks.find(key);
       if (sent == current->delta_blocks.end() ||
-          !withinTolerance(*sent->second->mesh, *block->mesh, tolerance_m))
+          !withinTolerance(*sent->second->mesh, *block->mesh, tolerance_m)) {
+        // Deltas send this copy: its quantised bytes (what the web viewer and the pollers ask
+        // for) are made here, on the writer, so no reader waits for an encode (a few
+        // microseconds per block; the other formats stay on demand).
+        block->encoded.get(kQuantisedSlot, [&] {
+          return encodeQuantisedBlock(block->mesh->mesh, key, config.voxel_size_m);
+        });
         next->delta_blocks[key] = block;
+      }
       next->blocks[key] = std::move(block);
     }
     for (const BlockIndex& r : d.removed) {
@@ -1925,6 +2005,10 @@ StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
     return out;
   }
   out.delta = true;
+  if (request.quantised) {
+    out.quantised = true;
+    out.mime_type = kQuantisedMimeType;
+  }
   std::uint64_t since = *request.since;
   // A version of another instance of the map (before a restart or a re-creation), or one
   // that this instance never published: the client starts over.
@@ -1940,8 +2024,11 @@ StatusOr<MeshResponse> MapService::mesh(const MeshRequest& request) const {
     MeshBlock mb;
     mb.block = b;
     mb.version = base + m->version;
-    mb.bytes = pb->encoded.get(request.format,
-                               [&] { return mapping::encodeMesh(m->mesh, request.format); });
+    mb.bytes =
+        request.quantised
+            ? pb->encoded.get(kQuantisedSlot, [&] { return encodeQuantisedBlock(m->mesh, b, vs); })
+            : pb->encoded.get(request.format,
+                              [&] { return mapping::encodeMesh(m->mesh, request.format); });
     mb.vertex_count = m->mesh.vertexCount();
     mb.triangle_count = m->mesh.triangleCount();
     out.vertex_count += mb.vertex_count;

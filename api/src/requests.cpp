@@ -398,6 +398,9 @@ Status MeshRequest::validate() const {
     if ((bbox->min_W.array() > bbox->max_W.array()).any())
       return Status::invalidArgument("bbox", "min_W must be <= max_W in every axis");
   }
+  if (quantised && !since)
+    return Status::invalidArgument(
+        "format", "the quantised block encoding (qmesh) is for deltas: give since");
   return Status::ok();
 }
 

@@ -108,6 +108,12 @@ async function main() {
   const pageErrors = [];
   page.on('pageerror', (e) => pageErrors.push(String(e)));
   page.on('console', (m) => { if (m.type() === 'error') pageErrors.push(m.text()); });
+  // The viewer polls the quantised delta blocks (docs/api.md, "Quantised mesh blocks").
+  const meshFormats = new Set();
+  page.on('request', (r) => {
+    const u = new URL(r.url());
+    if (u.pathname.endsWith('/mesh')) meshFormats.add(u.searchParams.get('format'));
+  });
   await page.goto(`${base}/viewer/?map=e2e`);
   diagnose = async () => {
     mkdirSync(outDir, { recursive: true });
@@ -151,6 +157,7 @@ async function main() {
   if (lit < 0.02) fail(`the mesh canvas is blank (${(lit * 100).toFixed(2)} % of pixels differ from the background)`);
   if (points < 20) fail(`the drift plot has ${points} points, expected one per scan`);
   if (pageErrors.length) fail(`page errors: ${pageErrors.join('; ')}`);
+  if (meshFormats.size !== 1 || !meshFormats.has('qmesh')) fail(`mesh polls used formats ${[...meshFormats].join(', ')}, expected qmesh`);
   console.log('PASS');
 }
 

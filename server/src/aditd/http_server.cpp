@@ -5,8 +5,10 @@
 
 #include <httplib.h>
 #include <algorithm>
+#include <cctype>
 #include <charconv>
 #include <chrono>
+#include <cstdio>
 #include <deque>
 #include <map>
 #include <mutex>
@@ -251,6 +253,11 @@ struct HttpServer::Impl {
       }
       const double dt = std::chrono::duration<double>(Clock::now() - t0).count();
       metrics.observeRequest("http", name, res.status, dt);
+      // The handler's own time (request parsed to response ready, the same figure as the
+      // /metrics histogram), so a client can tell server work from queueing and transfer.
+      char timing[48];
+      std::snprintf(timing, sizeof timing, "handler;dur=%.3f", dt * 1e3);
+      res.set_header("Server-Timing", timing);
       if (res.status >= 500) {
         spdlog::error("transport=http method={} path={} route={} status={} ms={:.3f} cause=\"{}\"",
                       method, req.path, name, res.status, dt * 1e3, status.toString());
@@ -428,9 +435,16 @@ void HttpServer::Impl::registerRoutes() {
           api::MeshRequest r;
           r.map = pathArg(req, 1);
           if (req.has_param("format")) {
-            auto f = mapping::parseMeshFormat(req.get_param_value("format"));
-            if (!f) return f.status();
-            r.format = *f;
+            std::string name = req.get_param_value("format");
+            std::transform(name.begin(), name.end(), name.begin(),
+                           [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
+            if (name == "qmesh") {
+              r.quantised = true;  // deltas only: MeshRequest::validate names "format"
+            } else {
+              auto f = mapping::parseMeshFormat(name);
+              if (!f) return f.status();
+              r.format = *f;
+            }
           }
           if (req.has_param("since")) {
             auto s = uintParam(req, "since");
@@ -486,8 +500,10 @@ void HttpServer::Impl::registerRoutes() {
           }
           auto version = service.meshVersion({r.map});
           if (!version) return version.status();
+          // (Format key: a mapping::MeshFormat, or -1 for the quantised blocks.)
           auto body = mesh_cache.get(
-              {r.map, *version, r.since, static_cast<int>(r.format), protobuf}, encode);
+              {r.map, *version, r.since, r.quantised ? -1 : static_cast<int>(r.format), protobuf},
+              encode);
           if (!body) return body.status();
           sendShared(res, std::move(*body));
           return Status::ok();

@@ -628,7 +628,7 @@ std::string meshDeltaJsonText(const api::MeshResponse& m) {
   Json removed = Json::array();
   for (const auto& b : m.removed) removed.push_back(blockJson(b));
   const Json head = {{"version", m.version},
-                     {"format", mapping::meshFormatName(m.format)},
+                     {"format", m.quantised ? "qmesh" : mapping::meshFormatName(m.format)},
                      {"mime_type", m.mime_type},
                      {"delta", true},
                      {"reset", m.reset},

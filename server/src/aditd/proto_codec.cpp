@@ -239,9 +239,13 @@ v1::MeshFormat meshFormatToProto(mapping::MeshFormat format) {
 StatusOr<api::MeshRequest> meshRequestFromProto(const v1::GetMeshRequest& msg) {
   api::MeshRequest r;
   r.map = msg.map();
-  auto f = meshFormatFromProto(msg.format());
-  if (!f) return f.status();
-  r.format = *f;
+  if (msg.format() == v1::MESH_FORMAT_QMESH) {
+    r.quantised = true;  // deltas only (MeshRequest::validate names "format" otherwise)
+  } else {
+    auto f = meshFormatFromProto(msg.format());
+    if (!f) return f.status();
+    r.format = *f;
+  }
   if (msg.has_since()) r.since = msg.since();
   if (msg.has_bbox()) {
     const auto& b = msg.bbox();
@@ -379,7 +383,7 @@ void toProto(const api::MeshBlock& in, v1::MeshBlock* out) {
 
 void toProto(const api::MeshResponse& in, v1::MeshResponse* out) {
   out->set_version(in.version);
-  out->set_format(meshFormatToProto(in.format));
+  out->set_format(in.quantised ? v1::MESH_FORMAT_QMESH : meshFormatToProto(in.format));
   out->set_mime_type(in.mime_type);
   out->set_data(in.bytes);
   out->set_delta(in.delta);

@@ -1,11 +1,10 @@
-// adit web viewer: the map's mesh (updated block by block from `mesh?format=glb&since=V`), the
+// adit web viewer: the map's mesh (updated block by block from `mesh?format=qmesh&since=V`), the
 // runs' trajectories, and a drift plot (distance travelled vs predicted 1-sigma position error
 // and, where the run has ground truth, the measured error). Served by aditd under /viewer/;
 // bundled with three.js by the CMake build (server/web, esbuild), never committed bundled.
 //
 // URL parameters: ?map=NAME (default: the first map), &token=BEARER (when aditd has auth).
 import * as THREE from 'three';
-import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 import { OrbitControls } from 'three/examples/jsm/controls/OrbitControls.js';
 import { drawDriftPlot, driftSeriesFromTrajectory } from './drift_plot.js';
 
@@ -65,7 +64,6 @@ controls.enableDamping = true;
 const material = new THREE.MeshStandardMaterial({
   color: 0xb9c2cc, roughness: 0.85, metalness: 0.0, side: THREE.DoubleSide, flatShading: false,
 });
-const loader = new GLTFLoader();
 
 function resize() {
   const w = container.clientWidth, h = container.clientHeight;
@@ -94,8 +92,41 @@ function decodeBase64(text) {
   return bytes.buffer;
 }
 
-function parseGlb(buffer) {
-  return new Promise((resolve, reject) => loader.parse(buffer, '', resolve, reject));
+// One block in the quantised encoding "qmesh" v1 (docs/api.md, "Quantised mesh blocks"):
+// a 32-byte header (magic "AQM1", vertex count, triangle count, flags, origin_W, scale_m), int16
+// positions relative to the origin, int8 normals (flag bit 0), padding to 4 bytes, uint16 or
+// uint32 indices (flag bit 1). Returns a BufferGeometry in the map's world frame (metres).
+function decodeQmeshBlock(buffer) {
+  const view = new DataView(buffer);
+  const magic = String.fromCharCode(...new Uint8Array(buffer, 0, 4));
+  if (buffer.byteLength < 32 || magic !== 'AQM1') throw new Error(`not a qmesh block (${magic})`);
+  const n = view.getUint32(4, true), t = view.getUint32(8, true), flags = view.getUint32(12, true);
+  const origin = [view.getFloat32(16, true), view.getFloat32(20, true), view.getFloat32(24, true)];
+  const scale = view.getFloat32(28, true);
+  let offset = 32;
+  const positions = new Float32Array(3 * n);
+  for (let i = 0; i < 3 * n; ++i) positions[i] = origin[i % 3] + scale * view.getInt16(offset + 2 * i, true);
+  offset += 6 * n;
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute('position', new THREE.BufferAttribute(positions, 3));
+  if (flags & 1) {
+    const normals = new Float32Array(3 * n);
+    for (let i = 0; i < n; ++i) {
+      const x = view.getInt8(offset + 3 * i), y = view.getInt8(offset + 3 * i + 1), z = view.getInt8(offset + 3 * i + 2);
+      const len = Math.hypot(x, y, z) || 1;
+      normals[3 * i] = x / len; normals[3 * i + 1] = y / len; normals[3 * i + 2] = z / len;
+    }
+    geometry.setAttribute('normal', new THREE.BufferAttribute(normals, 3));
+    offset += 3 * n;
+    offset = (offset + 3) & ~3;
+  }
+  const wide = (flags & 2) !== 0;
+  const end = offset + 3 * t * (wide ? 4 : 2);
+  if (end > buffer.byteLength) throw new Error(`qmesh block truncated (${buffer.byteLength} of ${end} bytes)`);
+  // A copy: the indices' offset in `buffer` need not suit a typed array view of it.
+  const indices = wide ? new Uint32Array(buffer.slice(offset, end)) : new Uint16Array(buffer.slice(offset, end));
+  geometry.setIndex(new THREE.BufferAttribute(indices, 1));
+  return geometry;
 }
 
 function removeBlock(key) {
@@ -106,21 +137,16 @@ function removeBlock(key) {
   blocks.delete(key);
 }
 
-async function applyBlock(change) {
+function applyBlock(change) {
   const key = change.block.join(',');
   removeBlock(key);
   if (!change.triangle_count) return;
-  const gltf = await parseGlb(decodeBase64(change.data));
-  gltf.scene.updateMatrixWorld(true);
-  gltf.scene.traverse((node) => {
-    if (!node.isMesh) return;
-    const geometry = node.geometry.clone().applyMatrix4(node.matrixWorld);
-    if (!geometry.attributes.normal) geometry.computeVertexNormals();
-    const mesh = new THREE.Mesh(geometry, material);
-    mesh.name = `block ${key}`;
-    meshGroup.add(mesh);
-    blocks.set(key, mesh);
-  });
+  const geometry = decodeQmeshBlock(decodeBase64(change.data));
+  if (!geometry.attributes.normal) geometry.computeVertexNormals();
+  const mesh = new THREE.Mesh(geometry, material);
+  mesh.name = `block ${key}`;
+  meshGroup.add(mesh);
+  blocks.set(key, mesh);
 }
 
 function frameMesh() {
@@ -138,12 +164,13 @@ function frameMesh() {
 
 async function pollMesh(map) {
   const since = meshVersion === null ? 0 : meshVersion;
-  const delta = await getJson(`/v1/maps/${encodeURIComponent(map)}/mesh?format=glb&since=${since}`);
+  // qmesh: a third of the GLB blocks' bytes (docs/api.md); every viewer receives each delta.
+  const delta = await getJson(`/v1/maps/${encodeURIComponent(map)}/mesh?format=qmesh&since=${since}`);
   if (delta.reset || meshVersion === null) {
     for (const key of [...blocks.keys()]) removeBlock(key);
   }
   for (const key of delta.removed || []) removeBlock(key.join(','));
-  for (const change of delta.changed || []) await applyBlock(change);
+  for (const change of delta.changed || []) applyBlock(change);
   meshVersion = delta.version;
   if (!framed && blocks.size > 0) frameMesh();
   document.body.dataset.meshBlocks = String(blocks.size);

@@ -230,6 +230,103 @@ TEST_F(AditdTest, CreateIngestJsonAndGetPlyMeshWithCurl) {
   EXPECT_EQ(plyVertexCount(boxed.body), 0);
 }
 
+std::string base64Decode(const std::string& text) {
+  static const std::string kAlphabet =
+      "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+  std::string out;
+  std::uint32_t acc = 0;
+  int bits = 0;
+  for (char c : text) {
+    if (c == '=') break;
+    const auto v = kAlphabet.find(c);
+    if (v == std::string::npos) continue;
+    acc = (acc << 6) | static_cast<std::uint32_t>(v);
+    bits += 6;
+    if (bits >= 8) {
+      bits -= 8;
+      out += static_cast<char>((acc >> bits) & 0xFFu);
+    }
+  }
+  return out;
+}
+
+template <class T>
+T little(const std::string& b, std::size_t at) {
+  T v{};
+  std::memcpy(&v, b.data() + at, sizeof(T));
+  return v;
+}
+
+// format=qmesh (docs/api.md, "Quantised mesh blocks"): JSON and protobuf deltas carry the same
+// quantised blocks, whose decoded vertices lie on the wall; far fewer bytes than GLB blocks;
+// deltas only. Every answer says the handler's own time (Server-Timing).
+TEST_F(AditdTest, QuantisedDeltaBlocksOverJsonAndProtobuf) {
+  createMapAndRun();
+  json batch = {{"measurements", {pointsMeasurement(1, 0.0), pointsMeasurement(2, 0.01)}}};
+  auto ack = curl(tmp_, "POST", url("/v1/maps/m1/runs/r1/measurements"), batch.dump());
+  ASSERT_EQ(ack.http_status, 200) << ack.body;
+  const auto seq = ack.bodyJson()["acked_seq"].get<std::uint64_t>();
+
+  auto q = curl(tmp_, "GET",
+                url("/v1/maps/m1/mesh?format=qmesh&since=0&wait_seq=" + std::to_string(seq)));
+  ASSERT_EQ(q.http_status, 200) << q.body.substr(0, 300);
+  EXPECT_EQ(q.header("Server-Timing").rfind("handler;dur=", 0), 0u) << q.headers;
+  const json j = q.bodyJson();
+  EXPECT_EQ(j["format"], "qmesh");
+  EXPECT_EQ(j["mime_type"], "application/vnd.adit.qmesh");
+  ASSERT_FALSE(j["changed"].empty());
+  std::vector<std::string> json_blocks;
+  std::size_t vertices = 0;
+  for (const auto& jb : j["changed"]) {
+    const std::string b = base64Decode(jb["data"].get<std::string>());
+    json_blocks.push_back(b);
+    ASSERT_GE(b.size(), 32u);
+    ASSERT_EQ(b.substr(0, 4), "AQM1");
+    const auto n = little<std::uint32_t>(b, 4), t = little<std::uint32_t>(b, 8);
+    EXPECT_EQ(n, jb["vertex_count"].get<std::uint32_t>());
+    EXPECT_EQ(t, jb["triangle_count"].get<std::uint32_t>());
+    const auto flags = little<std::uint32_t>(b, 12);
+    const std::size_t normals_end =
+        32 + 6 * std::size_t{n} + ((flags & 1u) ? 3 * std::size_t{n} : 0);
+    EXPECT_EQ(b.size(), (normals_end + 3) / 4 * 4 + 3 * std::size_t{t} * ((flags & 2u) ? 4 : 2));
+    const float origin_z = little<float>(b, 24), scale = little<float>(b, 28);
+    for (std::uint32_t i = 0; i < n; ++i) {
+      const float z = origin_z + scale * static_cast<float>(
+                                             little<std::int16_t>(b, 32 + 6 * std::size_t{i} + 4));
+      EXPECT_NEAR(z, 1.0, 0.03);  // the wall
+    }
+    vertices += n;
+  }
+  EXPECT_EQ(vertices, j["vertex_count"].get<std::size_t>());
+
+  httplib::Client cli("127.0.0.1", server_->httpPort());
+  const httplib::Headers pb{{"Accept", "application/x-protobuf"}};
+  auto r = cli.Get("/v1/maps/m1/mesh?format=qmesh&since=0", pb);
+  ASSERT_TRUE(r);
+  ASSERT_EQ(r->status, 200);
+  adit::v1::MeshResponse msg;
+  ASSERT_TRUE(msg.ParseFromString(r->body));
+  EXPECT_EQ(msg.format(), adit::v1::MESH_FORMAT_QMESH);
+  ASSERT_EQ(static_cast<std::size_t>(msg.changed_size()), json_blocks.size());
+  std::size_t q_bytes = 0;
+  for (int i = 0; i < msg.changed_size(); ++i) {
+    EXPECT_EQ(msg.changed(i).data(), json_blocks[static_cast<std::size_t>(i)]);
+    q_bytes += msg.changed(i).data().size();
+  }
+  auto g = cli.Get("/v1/maps/m1/mesh?format=glb&since=0", pb);
+  ASSERT_TRUE(g);
+  ASSERT_EQ(g->status, 200);
+  adit::v1::MeshResponse glb;
+  ASSERT_TRUE(glb.ParseFromString(g->body));
+  std::size_t glb_bytes = 0;
+  for (const auto& b : glb.changed()) glb_bytes += b.data().size();
+  EXPECT_LT(q_bytes * 2, glb_bytes) << q_bytes << " qmesh bytes, " << glb_bytes << " GLB";
+
+  auto full = curl(tmp_, "GET", url("/v1/maps/m1/mesh?format=qmesh"));
+  EXPECT_EQ(full.http_status, 400) << full.body;
+  EXPECT_EQ(full.bodyJson()["error"]["field"], "format") << full.body;
+}
+
 TEST_F(AditdTest, OtherRoutesAnswer) {
   createMapAndRun();
   json batch = {{"measurements", {pointsMeasurement(7, 0.0)}}};

@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 #include <fstream>
 
 #include "adit/v1/map_service.grpc.pb.h"
@@ -143,6 +144,32 @@ TEST_F(AditdGrpcTest, IngestStreamAcksEachBatchAndStopsAtABadOne) {
   EXPECT_TRUE(delta.delta());
   EXPECT_EQ(delta.changed_size(), 0);
   EXPECT_EQ(delta.version(), full.version());
+
+  // Quantised delta blocks (docs/api.md, "Quantised mesh blocks"): every block since 0, each
+  // "AQM1" with its counts; the whole mesh has no quantised form (INVALID_ARGUMENT).
+  grpc::ClientContext qctx;
+  v1::GetMeshRequest qreq;
+  qreq.set_map("m1");
+  qreq.set_since(0);
+  qreq.set_format(v1::MESH_FORMAT_QMESH);
+  v1::MeshResponse q;
+  ASSERT_TRUE(stub_->GetMesh(&qctx, qreq, &q).ok());
+  EXPECT_EQ(q.format(), v1::MESH_FORMAT_QMESH);
+  ASSERT_GT(q.changed_size(), 0);
+  std::uint64_t q_vertices = 0;
+  for (const auto& b : q.changed()) {
+    ASSERT_GE(b.data().size(), 32u);
+    EXPECT_EQ(b.data().substr(0, 4), "AQM1");
+    std::uint32_t n = 0;
+    std::memcpy(&n, b.data().data() + 4, 4);
+    EXPECT_EQ(n, b.vertex_count());
+    q_vertices += n;
+  }
+  EXPECT_EQ(q_vertices, q.vertex_count());
+  grpc::ClientContext fctx;
+  qreq.clear_since();
+  v1::MeshResponse qfull;
+  EXPECT_EQ(stub_->GetMesh(&fctx, qreq, &qfull).error_code(), grpc::StatusCode::INVALID_ARGUMENT);
 
   // Unknown map: NOT_FOUND.
   grpc::ClientContext nctx;

@@ -1,6 +1,7 @@
 // MapService: ingest, mesh queries and deltas, persistence and recovery, concurrent readers.
 #include <gtest/gtest.h>
 
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <map>
@@ -318,6 +319,127 @@ TEST(ApiMapService, SinceVersionDeltas) {
   ASSERT_TRUE(reset.isOk());
   EXPECT_TRUE(reset->reset);
   EXPECT_EQ(reset->changed.size(), all->changed.size());
+}
+
+// A qmesh block (docs/api.md, "Quantised mesh blocks") decoded by the documented layout, written
+// here independently of the encoder.
+struct QmeshBlock {
+  mapping::TriangleMesh mesh;
+  float scale_m = 0;
+  Eigen::Vector3f origin_W = Eigen::Vector3f::Zero();
+};
+
+template <class T>
+T readLittle(const std::string& bytes, std::size_t offset) {
+  T v{};
+  if (offset + sizeof(T) > bytes.size()) throw std::out_of_range("qmesh block truncated");
+  std::memcpy(&v, bytes.data() + offset, sizeof(T));
+  return v;
+}
+
+QmeshBlock decodeQmesh(const std::string& bytes) {
+  QmeshBlock out;
+  if (bytes.substr(0, 4) != "AQM1") throw std::invalid_argument("no AQM1 magic");
+  const auto n = readLittle<std::uint32_t>(bytes, 4), t = readLittle<std::uint32_t>(bytes, 8);
+  const auto flags = readLittle<std::uint32_t>(bytes, 12);
+  for (int a = 0; a < 3; ++a)
+    out.origin_W[a] = readLittle<float>(bytes, 16 + 4 * static_cast<std::size_t>(a));
+  out.scale_m = readLittle<float>(bytes, 28);
+  std::size_t at = 32;
+  for (std::uint32_t i = 0; i < n; ++i, at += 6) {
+    Eigen::Vector3f p;
+    for (int a = 0; a < 3; ++a)
+      p[a] = out.origin_W[a] + out.scale_m * static_cast<float>(readLittle<std::int16_t>(
+                                                 bytes, at + 2 * static_cast<std::size_t>(a)));
+    out.mesh.vertices_W.push_back(p);
+  }
+  if (flags & 1u) {
+    for (std::uint32_t i = 0; i < n; ++i, at += 3) {
+      Eigen::Vector3f v;
+      for (int a = 0; a < 3; ++a)
+        v[a] = readLittle<std::int8_t>(bytes, at + static_cast<std::size_t>(a));
+      out.mesh.normals_W.push_back(v.normalized());
+    }
+    at = (at + 3) / 4 * 4;
+  }
+  for (std::uint32_t i = 0; i < t; ++i) {
+    std::array<std::uint32_t, 3> tri{};
+    for (auto& k : tri) {
+      if (flags & 2u) {
+        k = readLittle<std::uint32_t>(bytes, at);
+        at += 4;
+      } else {
+        k = readLittle<std::uint16_t>(bytes, at);
+        at += 2;
+      }
+    }
+    out.mesh.triangles.push_back(tri);
+  }
+  if (at != bytes.size()) throw std::invalid_argument("qmesh block has trailing bytes");
+  return out;
+}
+
+// MeshRequest::quantised: the same delta blocks as the PLY ones, positions within half a
+// quantisation step, normals within the int8 rounding, the same triangles; far fewer bytes than
+// GLB; deltas only.
+TEST(ApiMapService, QuantisedDeltaBlocksMatchThePlyBlocks) {
+  TempDir dir;
+  auto svc = test::openService(test::testConfig(dir));
+  ASSERT_TRUE(svc);
+  createMapAndRun(*svc, "q", "r");
+  ASSERT_TRUE(svc->waitFused("q", ingestOk(*svc, test::sphereBatch("q", "r", 0, 6)), 60s).isOk());
+
+  MeshRequest req;
+  req.map = "q";
+  req.since = 0;
+  auto ply = svc->mesh(req);
+  req.format = mapping::MeshFormat::kGlb;
+  auto glb = svc->mesh(req);
+  req.quantised = true;
+  auto q = svc->mesh(req);
+  ASSERT_TRUE(ply.isOk() && glb.isOk() && q.isOk()) << q.status().toString();
+  EXPECT_TRUE(q->quantised);
+  EXPECT_EQ(q->mime_type, "application/vnd.adit.qmesh");
+  EXPECT_EQ(q->version, ply->version);
+  ASSERT_EQ(q->changed.size(), ply->changed.size());
+  ASSERT_FALSE(q->changed.empty());
+  std::size_t q_bytes = 0, glb_bytes = 0;
+  for (std::size_t i = 0; i < q->changed.size(); ++i) {
+    const auto& qb = q->changed[i];
+    const auto& pb = ply->changed[i];
+    ASSERT_EQ(qb.block, pb.block);
+    EXPECT_EQ(qb.version, pb.version);
+    EXPECT_EQ(qb.vertex_count, pb.vertex_count);
+    EXPECT_EQ(qb.triangle_count, pb.triangle_count);
+    q_bytes += qb.bytes.size();
+    glb_bytes += glb->changed[i].bytes.size();
+    const QmeshBlock d = decodeQmesh(qb.bytes);
+    const mapping::TriangleMesh ref = test::decodePly(pb.bytes, dir);
+    // The origin is the block's (voxel indices x voxel size); 1024 steps per voxel.
+    EXPECT_NEAR(d.origin_W.x(), qb.block.x * kVoxel, 1e-6);
+    EXPECT_NEAR(d.origin_W.z(), qb.block.z * kVoxel, 1e-6);
+    EXPECT_NEAR(d.scale_m, kVoxel / 1024, 1e-9);
+    ASSERT_EQ(d.mesh.vertices_W.size(), ref.vertices_W.size());
+    ASSERT_EQ(d.mesh.triangles, ref.triangles);
+    ASSERT_EQ(d.mesh.normals_W.size(), ref.normals_W.size());
+    for (std::size_t k = 0; k < ref.vertices_W.size(); ++k) {
+      EXPECT_LE((d.mesh.vertices_W[k] - ref.vertices_W[k]).cwiseAbs().maxCoeff(),
+                0.5f * d.scale_m + 1e-6f)
+          << "block " << qb.block.x << "," << qb.block.y << "," << qb.block.z << " vertex " << k;
+      if (!ref.normals_W.empty()) {
+        EXPECT_GT(d.mesh.normals_W[k].dot(ref.normals_W[k].normalized()), 0.999f);
+      }
+    }
+  }
+  EXPECT_LT(q_bytes * 2, glb_bytes) << q_bytes << " qmesh bytes vs " << glb_bytes << " GLB";
+
+  // Deltas only.
+  MeshRequest full;
+  full.map = "q";
+  full.quantised = true;
+  auto bad = svc->mesh(full);
+  ASSERT_FALSE(bad.isOk());
+  EXPECT_EQ(bad.status().field(), "format");
 }
 
 // ServiceConfig::mesh_delta_tolerance_voxels: a re-meshed block whose vertices moved less than

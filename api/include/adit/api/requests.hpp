@@ -367,7 +367,11 @@ struct MeshRequest {
   // Delta: only the blocks changed after this version (from an earlier MeshResponse::version),
   // each encoded on its own, plus the blocks removed since. 0 = every block.
   std::optional<std::uint64_t> since;
-  Status validate() const;  // fields "map", "bbox", "since"
+  // Deltas only: each changed block in the compact quantised block encoding ("qmesh",
+  // docs/api.md: int16 positions relative to the block origin, int8 normals, uint16/uint32
+  // indices; about a third of the GLB bytes) instead of `format`.
+  bool quantised = false;
+  Status validate() const;  // fields "map", "bbox", "since", "format" (quantised needs since)
 };
 
 struct MeshBlock {
@@ -384,6 +388,7 @@ struct MeshResponse {
   // 2024), and stay below 2^53 so JSON clients read them exactly.
   std::uint64_t version = 0;
   MeshFormat format = MeshFormat::kPly;
+  bool quantised = false;  // MeshRequest::quantised: `changed` blocks are in the qmesh encoding
   std::string mime_type;
   // Without `since`: the welded mesh of all (bbox-selected) blocks in `bytes`.
   std::string bytes;
