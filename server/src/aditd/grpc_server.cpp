@@ -126,9 +126,13 @@ class MapServiceImpl final : public v1::MapService::Service {
     return call(ctx, "WatchMesh", Scope::kRead, [&] {
       api::MeshRequest r;
       r.map = req->map();
-      auto f = meshFormatFromProto(req->format());
-      if (!f) return f.status();
-      r.format = *f;
+      if (req->format() == v1::MESH_FORMAT_QMESH) {
+        r.quantised = true;  // the stream sends only deltas, which qmesh is made for
+      } else {
+        auto f = meshFormatFromProto(req->format());
+        if (!f) return f.status();
+        r.format = *f;
+      }
       std::uint64_t since = req->has_since() ? req->since() : 0;
       const auto poll = std::chrono::milliseconds(req->poll_ms() == 0 ? 100 : req->poll_ms());
       bool first = true;

@@ -166,6 +166,18 @@ async function main() {
     assert.ok(BigInt(second.version) > BigInt(first.version), 'newer mesh version');
     assert.ok(second.changed.length > 0, 'the new scan changed blocks');
     watch.cancel();
+    // The same stream in the quantised block format (docs/api.md: magic AQM1, then the counts).
+    const qwatch = client.WatchMesh({ map: 'm1', format: 'MESH_FORMAT_QMESH', poll_ms: 20 });
+    const qfirst = await new Promise((resolve, reject) => {
+      qwatch.on('data', resolve);
+      qwatch.on('error', reject);
+    });
+    assert.ok(qfirst.changed.length > 0, 'the qmesh watch sends every block first');
+    const qb = qfirst.changed[0].data;
+    assert.equal(qb.subarray(0, 4).toString('latin1'), 'AQM1');
+    assert.ok(qb.readUInt32LE(4) > 0 && qb.readUInt32LE(8) > 0, 'qmesh block has geometry');
+    qwatch.on('error', () => {});  // CANCELLED
+    qwatch.cancel();
     checks++;
 
     const traj = await unary(client, 'GetTrajectory', { map: 'm1', run: 'r1' });
