@@ -19,6 +19,7 @@
 //   ballbar_bench --data DIR [--placements N (1..10)] [--frames N] [--length-m L]
 //                 [--seed N] [--voxel-mm V] [--outlier-mm D] [--keep] [--cache DIR]
 //                 [--true-scanner-calibration (diagnostics: not the figures)] [--centroid]
+//                 [--gaussian]
 #include <unistd.h>
 
 #include <algorithm>
@@ -89,13 +90,17 @@ int main(int argc, char** argv) {
   std::string cache;  // keep and reuse rendered datasets here
   // Diagnostics: the scanner's true calibration instead of the manifest's (not the figures).
   bool true_scanner_calibration = false;
-  LineScannerOptions line_options;  // --centroid: 004's gray-weight centroid instead of DoG
+  // --centroid: 004's gray-weight centroid instead of the DoG parabola; --gaussian: the DoG's
+  // detection with Gaussian peak interpolation on the raw profile (LineMethod::kDogGaussian).
+  LineScannerOptions line_options;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     if (a == "--keep")
       keep = true;
     else if (a == "--centroid")
       line_options.extraction.method = LineMethod::kGrayCentroid;
+    else if (a == "--gaussian")
+      line_options.extraction.method = LineMethod::kDogGaussian;
     else if (a == "--true-scanner-calibration")
       true_scanner_calibration = true;
     else if (i + 1 < argc && a == "--cache")

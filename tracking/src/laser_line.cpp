@@ -746,7 +746,7 @@ RowResult extractRowWith(Source& src, int width, int row_index, double saturatio
     return out;
   }
 
-  if (opt.method == LineMethod::kDogParabola) {
+  if (opt.method != LineMethod::kGrayCentroid) {
     // Least-squares parabola y = a + b t + c t^2 (t = x - peak) over the window (000, Sect.
     // 2.2.1); the vertex -b / (2c) is the centre.
     const int k = std::min({opt.parabola_half_window_px, peak, width - 1 - peak});
@@ -770,6 +770,29 @@ RowResult extractRowWith(Source& src, int width, int row_index, double saturatio
     // d(offset)/db = -1/(2c); at the vertex d(offset)/dc = b/(2c^2) is small and neglected.
     const double sigma_b = sigma_r * std::sqrt(AtA_inv(1, 1));
     p.sigma_px = sigma_b / (2.0 * std::abs(c));
+    if (opt.method == LineMethod::kDogGaussian && raw_peak > 0 && raw_peak < width - 1) {
+      // Gaussian peak interpolation on the raw profile (see LineMethod): with l_j = ln(I_j -
+      // background), offset = (l_-1 - l_+1) / (2 (l_-1 - 2 l_0 + l_+1)).
+      const double im = src.at(raw_peak - 1) - p.background_dn;
+      const double i0 = src.at(raw_peak) - p.background_dn;
+      const double ip = src.at(raw_peak + 1) - p.background_dn;
+      const bool usable = im > 0 && i0 > 0 && ip > 0 && src.at(raw_peak - 1) < saturation_level &&
+                          src.at(raw_peak) < saturation_level &&
+                          src.at(raw_peak + 1) < saturation_level;
+      const double lm = usable ? std::log(im) : 0, l0 = usable ? std::log(i0) : 0,
+                   lp = usable ? std::log(ip) : 0;
+      const double den = lm - 2.0 * l0 + lp;
+      if (usable && den < 0) {
+        const double g = 0.5 * (lm - lp) / den;
+        if (std::abs(g) <= 1.0) {
+          p.col_px = raw_peak + g;
+          // First-order propagation of the read noise through the three logarithms.
+          const double dm = (0.5 - g) / den, d0 = 2.0 * g / den, dp = (-0.5 - g) / den;
+          p.sigma_px =
+              sigma_n * std::sqrt(dm * dm / (im * im) + d0 * d0 / (i0 * i0) + dp * dp / (ip * ip));
+        }
+      }
+    }
   } else {
     // Gray-weight centroid (004_eb51918cca1b8cdd.txt, Sect. 3.2) of the background-subtracted
     // intensities; the window is re-centred on the estimate with fractional edge weights.

@@ -3,6 +3,8 @@
 // laser-plane model and calibration (004 Eq. (7)-(9)), on synthetic data with exact answers.
 #include <gtest/gtest.h>
 
+#include <string>
+
 #include <algorithm>
 #include <cmath>
 #include <functional>
@@ -40,6 +42,12 @@ RowResult runRow(const std::vector<double>& row, const LineExtractionOptions& op
   return extractRow(row.data(), static_cast<int>(row.size()), 0, 255.0, opt);
 }
 
+const char* methodName(LineMethod m) {
+  return m == LineMethod::kDogParabola   ? "DoG+parabola"
+         : m == LineMethod::kDogGaussian ? "DoG+Gaussian"
+                                         : "centroid";
+}
+
 LineExtractionOptions options(LineMethod m) {
   LineExtractionOptions o;
   o.method = m;
@@ -49,7 +57,8 @@ LineExtractionOptions options(LineMethod m) {
 
 TEST(LaserLine, SubPixelCentreNoiseFree) {
   std::mt19937 rng(1);
-  for (LineMethod m : {LineMethod::kDogParabola, LineMethod::kGrayCentroid}) {
+  for (LineMethod m :
+       {LineMethod::kDogParabola, LineMethod::kGrayCentroid, LineMethod::kDogGaussian}) {
     double max_err = 0;
     for (double fwhm : {4.0, 5.0, 6.0}) {
       for (int i = 0; i <= 20; ++i) {
@@ -64,10 +73,8 @@ TEST(LaserLine, SubPixelCentreNoiseFree) {
         EXPECT_EQ(r.point.background_dn, 12);
       }
     }
-    RecordProperty(m == LineMethod::kDogParabola ? "dog_max_err_px" : "centroid_max_err_px",
-                   std::to_string(max_err));
-    std::printf("noise-free max error (%s): %.4f px\n",
-                m == LineMethod::kDogParabola ? "DoG+parabola" : "centroid", max_err);
+    RecordProperty(std::string(methodName(m)) + "_max_err_px", std::to_string(max_err));
+    std::printf("noise-free max error (%s): %.4f px\n", methodName(m), max_err);
     EXPECT_LT(max_err, 0.05);
   }
 }
@@ -93,7 +100,8 @@ TEST(LaserLine, SubPixelCentreWithReadNoise) {
   // |bias| < 0.02 px, and the reported sigma within a factor 2 of the measured RMS.
   std::mt19937 rng(7);
   std::uniform_real_distribution<double> frac(0.0, 1.0);
-  for (LineMethod m : {LineMethod::kDogParabola, LineMethod::kGrayCentroid}) {
+  for (LineMethod m :
+       {LineMethod::kDogParabola, LineMethod::kGrayCentroid, LineMethod::kDogGaussian}) {
     double sum = 0, sum2 = 0, sum_sigma = 0;
     const int n = 400;
     for (int i = 0; i < n; ++i) {
@@ -108,11 +116,48 @@ TEST(LaserLine, SubPixelCentreWithReadNoise) {
     }
     const double bias = sum / n, rms = std::sqrt(sum2 / n), mean_sigma = sum_sigma / n;
     std::printf("noise 2 DN (%s): bias %.4f px, rms %.4f px, mean reported sigma %.4f px\n",
-                m == LineMethod::kDogParabola ? "DoG+parabola" : "centroid", bias, rms, mean_sigma);
+                methodName(m), bias, rms, mean_sigma);
     EXPECT_LT(std::abs(bias), 0.02);
-    EXPECT_LT(rms, 0.06);
+    // kDogGaussian interpolates three raw samples without the DoG's smoothing: about 2.8x the
+    // parabola's noise by construction (its documented tolerance), for far less skew bias below.
+    EXPECT_LT(rms, m == LineMethod::kDogGaussian ? 0.08 : 0.06);
     EXPECT_GT(mean_sigma, 0.5 * rms);
     EXPECT_LT(mean_sigma, 2.0 * rms);
+  }
+}
+
+// A stripe on a curved surface: the image column maps to the distance from the laser plane
+// non-linearly, s = d + k d^2 (d = column - centre), so the profile G(s) is skewed while its
+// maximum stays at the centre. The DoG's smoothing and the parabola move the estimate towards
+// the heavier tail; Gaussian interpolation of the raw samples stays close (LineMethod).
+TEST(LaserLine, SkewedProfileOfACurvedSurfaceBiasesTheParabolaNotTheGaussian) {
+  const double sigma = 5.0 / kFwhmPerSigma;
+  for (double k : {0.02, 0.04}) {
+    double bias_parabola = 0, bias_gauss = 0;
+    int n = 0;
+    for (int i = 0; i <= 10; ++i) {
+      const double centre = 300.0 + 0.1 * i;
+      std::vector<double> row(640);
+      for (int x = 0; x < 640; ++x) {
+        const double d = x - centre;
+        // Beyond the mapping's turning point the surface leaves the sheet: background only.
+        const double s = 1 + 2 * k * d > 0.2 ? d + k * d * d : 1e3;
+        row[static_cast<std::size_t>(x)] =
+            std::round(12 + 180 * std::exp(-0.5 * s * s / (sigma * sigma)));
+      }
+      const RowResult p = runRow(row, options(LineMethod::kDogParabola));
+      const RowResult g = runRow(row, options(LineMethod::kDogGaussian));
+      ASSERT_TRUE(p.found && g.found);
+      bias_parabola += p.point.col_px - centre;
+      bias_gauss += g.point.col_px - centre;
+      ++n;
+    }
+    bias_parabola /= n;
+    bias_gauss /= n;
+    std::printf("skew %.2f / px: mean error DoG+parabola %+.4f px, DoG+Gaussian %+.4f px\n", k,
+                bias_parabola, bias_gauss);
+    EXPECT_LT(std::abs(bias_gauss), 0.03);
+    EXPECT_LT(std::abs(bias_gauss), 0.25 * std::abs(bias_parabola));
   }
 }
 

@@ -87,7 +87,10 @@ TEST(LaserLineWindowed, SameAsFullRowOnRandomRows) {
     LineExtractionOptions opt;
     std::uniform_real_distribution<double> u(0.0, 1.0);
     opt.stripe_width_px = 1.0 + 9.0 * u(rng);
-    opt.method = u(rng) < 0.3 ? LineMethod::kGrayCentroid : LineMethod::kDogParabola;
+    const double pick = u(rng);
+    opt.method = pick < 0.3   ? LineMethod::kGrayCentroid
+                 : pick < 0.5 ? LineMethod::kDogGaussian
+                              : LineMethod::kDogParabola;
     opt.parabola_half_window_px = 1 + static_cast<int>(u(rng) * 3);
     if (u(rng) < 0.2) opt.ambiguity_ratio = 0.2 + 0.8 * u(rng);
     const int width = widths[static_cast<std::size_t>(i) % widths.size()];

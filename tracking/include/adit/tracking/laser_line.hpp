@@ -36,7 +36,18 @@
 
 namespace adit::tracking {
 
-enum class LineMethod { kDogParabola, kGrayCentroid };
+// kDogParabola: 000_ffe26f2a8e264b69.txt, Sect. 2.2.1 (parabola through the DoG response).
+// kGrayCentroid: 004_eb51918cca1b8cdd.txt, Sect. 3.2.
+// kDogGaussian: the DoG finds and vets the stripe as for kDogParabola; the centre is the vertex
+// of the parabola through the logarithms of the three background-subtracted raw samples around
+// the brightest one (Gaussian peak interpolation). Why: on a curved surface the stripe's image
+// profile is skewed (the column-to-plane-distance mapping bends), and both the DoG's smoothing
+// and a parabola over a skewed peak move the centre towards the heavier tail, while the raw
+// profile's maximum stays on the laser plane. Rendered stripes on a 20 mm sphere (plane through
+// its centre, 640 px scanner): DoG+parabola 0.02-0.03 px off in opposite directions in the two
+// images (a 0.04-0.05 mm depth bias), three-point Gaussian 0.004 px. Falls back to the
+// parabola where the three samples are not all below saturation and above the background.
+enum class LineMethod { kDogParabola, kGrayCentroid, kDogGaussian };
 
 // Why a row has no stripe centre. The checks run in this order; the first failing one counts.
 enum class RejectReason : int {
