@@ -8,8 +8,11 @@
 // tracker gets the true calibration, as speed does not depend on it).
 // Figures: frames_per_s = frame sets per second = the rate each rig's stream is kept up with
 // (target 15; 002 ran at 7); pairs_per_s = stereo pairs per second (both rigs);
-// opencv_sgbm_pairs_per_s = cv::StereoSGBM (MODE_SGBM, 128 disparities, block 5, P1/P2 =
+// opencv_sgbm_pairs_per_s = cv::StereoSGBM (MODE_SGBM, the tracker's horopter, block 5, P1/P2 =
 // 8/32 b^2, uniqueness 10, speckle 100/32) compute() per rectified pair, serially.
+// A/B switches for the tracker's dense matching (defaults: StereoMatchingOptions' own):
+// --matcher sgbm|sad, --sgbm-mode 5path|3way|8path|hh4, --lr-source mirrored|sgbm;
+// --no-peer skips the peer (for perf record of the tracker alone).
 #include <tbb/global_control.h>
 
 #include <algorithm>
@@ -50,6 +53,11 @@ int main(int argc, char** argv) {
   fs::path data = "/work/shared/data";
   std::string scene_name = "edgar";
   int frames = 60, warmup = 5, width = 640, height = 480;
+  bool peer = true;
+  // Stereo variants for A/B runs in one binary (defaults: StereoMatchingOptions' own).
+  const char* lr_source = nullptr;
+  const char* sgbm_mode = nullptr;
+  const char* matcher = nullptr;
   for (int i = 1; i < argc; ++i) {
     const auto arg = [&](const char* name) {
       return std::strcmp(argv[i], name) == 0 && i + 1 < argc;
@@ -66,10 +74,19 @@ int main(int argc, char** argv) {
       width = std::atoi(argv[++i]);
     else if (arg("--height"))
       height = std::atoi(argv[++i]);
+    else if (arg("--lr-source"))
+      lr_source = argv[++i];
+    else if (arg("--sgbm-mode"))
+      sgbm_mode = argv[++i];
+    else if (arg("--matcher"))
+      matcher = argv[++i];
+    else if (std::strcmp(argv[i], "--no-peer") == 0)
+      peer = false;  // for profiling the tracker alone (perf record)
     else {
       std::fprintf(stderr,
                    "usage: vo_speed_bench [--data DIR] [--scene NAME] [--frames N] [--warmup N] "
-                   "[--width W] [--height H]\n");
+                   "[--width W] [--height H] [--no-peer] [--lr-source mirrored|sgbm] "
+                   "[--sgbm-mode 5path|3way|8path|hh4] [--matcher sgbm|sad]\n");
       return 2;
     }
   }
@@ -129,6 +146,40 @@ int main(int argc, char** argv) {
     config.rigs.push_back({vehicle.rigs[r], vehicle.T_V_L[r]});
   config.T_W_B_start = trajectory->T_W_V.front();
   config.stereo.fill_holes = false;  // the horopter: from each rig's geometry (defaults)
+  if (lr_source != nullptr) {
+    if (std::strcmp(lr_source, "mirrored") == 0)
+      config.stereo.lr_source = LeftRightSource::kMirroredPair;
+    else if (std::strcmp(lr_source, "sgbm") == 0)
+      config.stereo.lr_source = LeftRightSource::kSemiGlobalCosts;
+    else {
+      std::fprintf(stderr, "vo_speed: --lr-source must be mirrored or sgbm\n");
+      return 2;
+    }
+  }
+  if (matcher != nullptr) {
+    if (std::strcmp(matcher, "sgbm") == 0)
+      config.stereo.matcher = StereoMatcherKind::kSemiGlobal;
+    else if (std::strcmp(matcher, "sad") == 0)
+      config.stereo.matcher = StereoMatcherKind::kBlockSad;
+    else {
+      std::fprintf(stderr, "vo_speed: --matcher must be sgbm or sad\n");
+      return 2;
+    }
+  }
+  if (sgbm_mode != nullptr) {
+    if (std::strcmp(sgbm_mode, "5path") == 0)
+      config.stereo.sgbm_mode = SgbmMode::kFivePath;
+    else if (std::strcmp(sgbm_mode, "3way") == 0)
+      config.stereo.sgbm_mode = SgbmMode::kThreeWay;
+    else if (std::strcmp(sgbm_mode, "8path") == 0)
+      config.stereo.sgbm_mode = SgbmMode::kEightPath;
+    else if (std::strcmp(sgbm_mode, "hh4") == 0)
+      config.stereo.sgbm_mode = SgbmMode::kHH4;
+    else {
+      std::fprintf(stderr, "vo_speed: --sgbm-mode must be 5path, 3way, 8path or hh4\n");
+      return 2;
+    }
+  }
   mapping::VolumeConfig vc;
   vc.voxel_size_m = 0.0625;  // 002 Sect. III
   vc.truncation_m = 0.25;
@@ -195,10 +246,13 @@ int main(int argc, char** argv) {
       horopter->min_disparity_px, num_disparities, kBlock, 8 * kBlock * kBlock,
       32 * kBlock * kBlock, 1, 63, 10, 100, 32, cv::StereoSGBM::MODE_SGBM);
   cv::Mat d16;
-  sgbm->compute(pairs.front().first, pairs.front().second, d16);  // warm-up
-  const auto t_peer = Clock::now();
-  for (const auto& [l, r] : pairs) sgbm->compute(l, r, d16);
-  const double peer_s = seconds(t_peer, Clock::now());
+  double peer_s = 0;
+  if (peer) {
+    sgbm->compute(pairs.front().first, pairs.front().second, d16);  // warm-up
+    const auto t_peer = Clock::now();
+    for (const auto& [l, r] : pairs) sgbm->compute(l, r, d16);
+    peer_s = seconds(t_peer, Clock::now());
+  }
   const double load_end = loadAverage();
 
   bench::note(
@@ -213,11 +267,13 @@ int main(int argc, char** argv) {
   report.info("pairs_per_s", fps * static_cast<double>(vehicle.rigs.size()), 2);
   report.info("ms_per_frame_set", 1000.0 * vo_s / timed, 1);
   report.info("cpu_ms_per_frame_set", 1000.0 * vo_cpu_s / timed, 1);
-  report.info("opencv_sgbm_pairs_per_s", static_cast<double>(pairs.size()) / peer_s, 2);
-  report.info(
-      "vo_pairs_per_s_over_opencv_sgbm",
-      fps * static_cast<double>(vehicle.rigs.size()) / (static_cast<double>(pairs.size()) / peer_s),
-      3);
+  if (peer) {
+    report.info("opencv_sgbm_pairs_per_s", static_cast<double>(pairs.size()) / peer_s, 2);
+    report.info("vo_pairs_per_s_over_opencv_sgbm",
+                fps * static_cast<double>(vehicle.rigs.size()) /
+                    (static_cast<double>(pairs.size()) / peer_s),
+                3);
+  }
   report.info("load_average_start", load_start, 2);
   report.info("load_average_end", load_end, 2);
   report.print();

@@ -7,6 +7,7 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 #include <string>
+#include <vector>
 
 namespace adit::tracking {
 
@@ -15,6 +16,8 @@ namespace {
 constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
 // The refinement corrects the fits' bias (~0.1-0.2 px); a larger move is not trusted.
 constexpr double kRefineMaxStepPx = 0.5;
+// A Gauss-Newton step this small has converged: further iterations move d by less than this.
+constexpr double kRefineConvergedPx = 1e-3;
 
 Status checkImage(const cv::Mat& image, const char* field) {
   if (image.empty()) return Status::invalidArgument(field, "is empty");
@@ -50,19 +53,40 @@ cv::Mat toGray(const cv::Mat& image) {
 cv::Mat sgbmOneWay(const cv::Mat& left, const cv::Mat& right, const StereoMatchingOptions& o) {
   const int range = o.max_disparity_px - o.min_disparity_px + 1;
   const int n = (range + 15) / 16 * 16;
-  // SGBM leaves columns x < d_min + n without a full search; padding moves them into the pad.
-  const int pad = o.pad_left ? o.min_disparity_px + n : 0;
+  // SGBM leaves columns x < d_min + n without a full search; padding by n moves them into the
+  // pad except x < d_min, whose matches (x - d < 0 for every d >= d_min) all lie left of the
+  // right image anyway. (A pad of d_min + n costs d_min more columns for no measurement.)
+  const int pad = o.pad_left ? n : 0;
   cv::Mat lp, rp;
   cv::copyMakeBorder(left, lp, 0, 0, pad, 0, cv::BORDER_REPLICATE);
   cv::copyMakeBorder(right, rp, 0, 0, pad, 0, cv::BORDER_REPLICATE);
   const int cn = left.channels();
   const int b2 = o.block_size_px * o.block_size_px;
-  // disp12MaxDiff = -1 and speckle window 0: the LR check and the speckle filter are ours and
-  // run the same way for both matchers.
+  // OpenCV's SGBM always runs its own left-right test on the right map it derives from the
+  // aggregated costs (disp12MaxDiff <= 0 means 1 px in OpenCV 4.6, calib3d/src/stereosgbm.cpp);
+  // kSemiGlobalCosts relies on it, kMirroredPair adds ours on top. Speckle window 0: the
+  // speckle filter is ours and runs the same way for both matchers.
+  const int disp12_max_diff =
+      std::max(1, static_cast<int>(std::ceil(o.lr_max_difference_px - 1e-9)));
+  int mode = cv::StereoSGBM::MODE_SGBM;
+  switch (o.sgbm_mode) {
+    case SgbmMode::kFivePath:
+      mode = cv::StereoSGBM::MODE_SGBM;
+      break;
+    case SgbmMode::kThreeWay:
+      mode = cv::StereoSGBM::MODE_SGBM_3WAY;
+      break;
+    case SgbmMode::kEightPath:
+      mode = cv::StereoSGBM::MODE_HH;
+      break;
+    case SgbmMode::kHH4:
+      mode = cv::StereoSGBM::MODE_HH4;
+      break;
+  }
   cv::Ptr<cv::StereoSGBM> sgbm =
       cv::StereoSGBM::create(o.min_disparity_px, n, o.block_size_px, o.sgbm_p1_per_pixel * cn * b2,
-                             o.sgbm_p2_per_pixel * cn * b2, -1, o.sgbm_prefilter_cap,
-                             o.uniqueness_ratio_percent, 0, 0, cv::StereoSGBM::MODE_SGBM);
+                             o.sgbm_p2_per_pixel * cn * b2, disp12_max_diff, o.sgbm_prefilter_cap,
+                             o.uniqueness_ratio_percent, 0, 0, mode);
   cv::Mat d16;
   sgbm->compute(lp, rp, d16);
   d16 = d16.colRange(pad, pad + left.cols);
@@ -229,37 +253,57 @@ void refineSubpixel(const cv::Mat& left_in, const cv::Mat& right_in, cv::Mat& di
   }
   const int half = o.block_size_px / 2;
   const double max_step = kRefineMaxStepPx;
+  std::vector<const float*> l_rows(static_cast<std::size_t>(o.block_size_px));
+  std::vector<const float*> r_rows(l_rows.size()), g_rows(l_rows.size());
   for (int v = half; v < h - half; ++v) {
+    for (int j = 0; j < o.block_size_px; ++j) {
+      const auto k = static_cast<std::size_t>(j);
+      l_rows[k] = left.ptr<float>(v - half + j);
+      r_rows[k] = right.ptr<float>(v - half + j);
+      g_rows[k] = grad.ptr<float>(v - half + j);
+    }
     float* drow = disparity.ptr<float>(v);
     for (int u = half; u < w - half; ++u) {
       const double d0 = drow[u];
       if (!std::isfinite(d0)) continue;
       double d = d0;
       bool ok = true;
-      for (int it = 0; it < o.subpixel_refine_iterations && ok; ++it) {
-        double jtj = 0, jtr = 0;
-        for (int j = -half; j <= half && ok; ++j) {
-          const float* l = left.ptr<float>(v + j);
-          const float* r = right.ptr<float>(v + j);
-          const float* g = grad.ptr<float>(v + j);
-          for (int i = -half; i <= half; ++i) {
-            const double x = u + i - d;
-            const int x0 = static_cast<int>(std::floor(x));
-            if (x0 < 1 || x0 + 2 >= w) {
-              ok = false;
-              break;
-            }
-            const double a = x - x0;
-            const double rv = (1 - a) * r[x0] + a * r[x0 + 1];
-            const double gv = (1 - a) * g[x0] + a * g[x0 + 1];
-            const double res = l[u + i] - rv;  // d(res)/dd = +gv
-            jtj += gv * gv;
-            jtr += gv * res;
-          }
+      for (int it = 0; it < o.subpixel_refine_iterations; ++it) {
+        // Every window pixel u + i samples the right row at u + i - d: one integer base and
+        // one interpolation weight for the whole window.
+        const double x = u - d;
+        const double x_floor = std::floor(x);
+        const int x0 = static_cast<int>(x_floor);
+        if (x0 - half < 1 || x0 + half + 2 >= w) {
+          ok = false;
+          break;
         }
-        if (!ok || jtj <= 1e-6) break;
-        d -= jtr / jtj;
-        if (std::abs(d - d0) > max_step) ok = false;
+        const float a = static_cast<float>(x - x_floor);
+        const float b = 1.0f - a;
+        double jtj = 0, jtr = 0;
+        for (std::size_t k = 0; k < l_rows.size(); ++k) {
+          const float* l = l_rows[k] + u - half;
+          const float* r = r_rows[k] + x0 - half;
+          const float* g = g_rows[k] + x0 - half;
+          float row_jtj = 0, row_jtr = 0;
+          for (int i = 0; i <= 2 * half; ++i) {
+            const float rv = b * r[i] + a * r[i + 1];
+            const float gv = b * g[i] + a * g[i + 1];
+            const float res = l[i] - rv;  // d(res)/dd = +gv
+            row_jtj += gv * gv;
+            row_jtr += gv * res;
+          }
+          jtj += row_jtj;
+          jtr += row_jtr;
+        }
+        if (jtj <= 1e-6) break;
+        const double step = jtr / jtj;
+        d -= step;
+        if (std::abs(d - d0) > max_step) {
+          ok = false;
+          break;
+        }
+        if (std::abs(step) < kRefineConvergedPx) break;
       }
       if (ok) drow[u] = static_cast<float>(d);
     }
@@ -349,41 +393,61 @@ StatusOr<DisparityResult> downsampledDisparity(const cv::Mat& left, const cv::Ma
   auto coarse = computeDisparity(l, r, low);
   if (!coarse) return coarse.status();
   // pyrDown centres low-resolution pixel x on full-resolution pixel f x, so full pixel X samples
-  // the low-resolution maps at X / f (WARP_INVERSE_MAP: dst(X) = src(M X)).
-  const cv::Mat M = (cv::Mat_<double>(2, 3) << 1.0 / f, 0, 0, 0, 1.0 / f, 0);
+  // the low-resolution maps at X / f: bilinear for the disparity, the nearest sample
+  // (floor(X / f + 1/2)) for the flag. This is cv::warpAffine's result for the scale 1/f
+  // (INTER_LINEAR / INTER_NEAREST, constant border; f = 2, 4 puts X / f on its 1/32 px grid, so
+  // the weights are exact) in one pass over the image instead of four warps.
+  const cv::Mat& dl = coarse->disparity_px;
+  const cv::Mat& fl_low = coarse->flags;
+  const int wl = dl.cols, hl = dl.rows;
+  const auto tapDisparity = [&](int y, int x) {
+    return x >= 0 && x < wl && y >= 0 && y < hl ? dl.ptr<float>(y)[x] : kNaN;
+  };
+  const auto tapMeasured = [&](int y, int x) {
+    return x >= 0 && x < wl && y >= 0 && y < hl &&
+           fl_low.ptr<std::uint8_t>(y)[x] == kDisparityMeasured;
+  };
   DisparityResult out;
-  cv::warpAffine(coarse->disparity_px, out.disparity_px, M, left.size(),
-                 cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
-  cv::warpAffine(coarse->flags, out.flags, M, left.size(), cv::INTER_NEAREST | cv::WARP_INVERSE_MAP,
-                 cv::BORDER_CONSTANT, cv::Scalar(kDisparityNone));
-  // Bilinear interpolation next to a hole gives NaN (a NaN neighbour), and next to a filled
-  // pixel mixes measured and filled values: such pixels are holes.
-  const cv::Mat measured_low = coarse->flags == kDisparityMeasured;
-  cv::Mat measured_full;
-  cv::warpAffine(measured_low, measured_full, M, left.size(),
-                 cv::INTER_LINEAR | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(0));
-  // Between the two sides of a depth edge bilinear interpolation invents a surface in between
-  // (flying pixels): where it is more than one low-resolution pixel from the nearest sample,
-  // the pixel is a hole.
-  cv::Mat nearest;
-  cv::warpAffine(coarse->disparity_px, nearest, M, left.size(),
-                 cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
-  out.disparity_px *= static_cast<double>(f);
-  for (int v = 0; v < out.flags.rows; ++v) {
+  out.disparity_px.create(left.size(), CV_32FC1);
+  out.flags.create(left.size(), CV_8UC1);
+  const float ff = static_cast<float>(f);
+  for (int v = 0; v < left.rows; ++v) {
+    const int y0 = v / f;
+    const float ay = static_cast<float>(v % f) / ff;
+    const int ny = (2 * v + f) / (2 * f);
     float* d = out.disparity_px.ptr<float>(v);
     std::uint8_t* fl = out.flags.ptr<std::uint8_t>(v);
-    const std::uint8_t* m = measured_full.ptr<std::uint8_t>(v);
-    const float* dn = nearest.ptr<float>(v);
-    for (int u = 0; u < out.flags.cols; ++u) {
-      if (!std::isfinite(d[u]) ||
-          !(std::abs(d[u] - static_cast<float>(f) * dn[u]) <= static_cast<float>(f))) {
-        fl[u] = kDisparityNone;
-      } else if (fl[u] == kDisparityMeasured && m[u] != 255) {
-        fl[u] = options.fill_holes ? kDisparityFilled : kDisparityNone;
+    for (int u = 0; u < left.cols; ++u) {
+      const int x0 = u / f;
+      const float ax = static_cast<float>(u % f) / ff;
+      const int nx = (2 * u + f) / (2 * f);
+      // Every tap counts for the value (a NaN neighbour makes NaN, as in cv::warpAffine: next
+      // to a hole the pixel is a hole) ...
+      const float value =
+          (1 - ay) * ((1 - ax) * tapDisparity(y0, x0) + ax * tapDisparity(y0, x0 + 1)) +
+          ay * ((1 - ax) * tapDisparity(y0 + 1, x0) + ax * tapDisparity(y0 + 1, x0 + 1));
+      // ... only the taps with weight for "measured": next to a filled pixel the value mixes
+      // measured and filled disparities, so such pixels are not measurements.
+      const bool all_measured = tapMeasured(y0, x0) && (ax == 0 || tapMeasured(y0, x0 + 1)) &&
+                                (ay == 0 || tapMeasured(y0 + 1, x0)) &&
+                                (ax == 0 || ay == 0 || tapMeasured(y0 + 1, x0 + 1));
+      const bool near_inside = nx < wl && ny < hl;
+      std::uint8_t flag =
+          near_inside ? fl_low.ptr<std::uint8_t>(ny)[nx] : std::uint8_t{kDisparityNone};
+      const float nearest = near_inside ? dl.ptr<float>(ny)[nx] : kNaN;
+      const float full = ff * value;
+      // Between the two sides of a depth edge bilinear interpolation invents a surface in
+      // between (flying pixels): where it is more than one low-resolution pixel from the nearest
+      // sample, the pixel is a hole.
+      if (!std::isfinite(full) || !(std::abs(full - ff * nearest) <= ff)) {
+        flag = kDisparityNone;
+      } else if (flag == kDisparityMeasured && !all_measured) {
+        flag = options.fill_holes ? kDisparityFilled : kDisparityNone;
       }
-      if (fl[u] == kDisparityNone) d[u] = kNaN;
-      if (fl[u] == kDisparityMeasured) ++out.measured;
-      if (fl[u] == kDisparityFilled) ++out.filled;
+      fl[u] = flag;
+      d[u] = flag == kDisparityNone ? kNaN : full;
+      if (flag == kDisparityMeasured) ++out.measured;
+      if (flag == kDisparityFilled) ++out.filled;
     }
   }
   return out;
@@ -401,15 +465,25 @@ StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& r
   r.disparity_px = oneWay(left, right, options);
   r.flags = cv::Mat(h, w, CV_8UC1, cv::Scalar(kDisparityNone));
 
+  // With kSemiGlobalCosts, SGBM has already run the test on its own right map (sgbmOneWay);
+  // what is left here is rejecting matches that fall into the left pad.
+  const bool mirrored =
+      options.left_right_check && (options.matcher != StereoMatcherKind::kSemiGlobal ||
+                                   options.lr_source == LeftRightSource::kMirroredPair);
   cv::Mat right_d;
-  if (options.left_right_check) right_d = rightOneWay(left, right, options);
+  if (mirrored) right_d = rightOneWay(left, right, options);
   const float max_diff = static_cast<float>(options.lr_max_difference_px);
   for (int v = 0; v < h; ++v) {
     float* dl = r.disparity_px.ptr<float>(v);
     std::uint8_t* f = r.flags.ptr<std::uint8_t>(v);
-    const float* dr = options.left_right_check ? right_d.ptr<float>(v) : nullptr;
+    const float* dr = mirrored ? right_d.ptr<float>(v) : nullptr;
     for (int u = 0; u < w; ++u) {
       if (!std::isfinite(dl[u])) continue;
+      if (options.left_right_check && dr == nullptr &&
+          std::lround(static_cast<float>(u) - dl[u]) < 0) {
+        dl[u] = kNaN;
+        continue;
+      }
       if (dr != nullptr) {
         // A match in the left pad (u - d < 0) has no right pixel: rejected like an occlusion.
         const long ur = std::lround(static_cast<float>(u) - dl[u]);

@@ -86,6 +86,40 @@ INSTANTIATE_TEST_SUITE_P(Stereo, BothMatchers,
                            return info.param == StereoMatcherKind::kSemiGlobal ? "Sgbm" : "Sad";
                          });
 
+TEST(StereoDepth, EverySgbmModeAndRightMapSourceRecoversSubpixelShift) {
+  // The same exact answer (7.25 px everywhere in the interior) from each cv::StereoSGBM mode
+  // and from the LR check on SGBM's own right map as on the mirrored pair's.
+  const Texture tex(7);
+  const int w = 220, h = 120;
+  const double d_true = 7.25;
+  const cv::Mat left = render(tex, w, h, [](int) { return 0.0; });
+  const cv::Mat right = render(tex, w, h, [&](int) { return d_true; });
+  for (SgbmMode mode :
+       {SgbmMode::kFivePath, SgbmMode::kThreeWay, SgbmMode::kEightPath, SgbmMode::kHH4})
+    for (LeftRightSource lr : {LeftRightSource::kMirroredPair, LeftRightSource::kSemiGlobalCosts}) {
+      SCOPED_TRACE(::testing::Message()
+                   << "mode " << static_cast<int>(mode) << " lr " << static_cast<int>(lr));
+      StereoMatchingOptions o = baseOptions(StereoMatcherKind::kSemiGlobal);
+      o.sgbm_mode = mode;
+      o.lr_source = lr;
+      o.fill_holes = false;
+      auto r = computeDisparity(left, right, o);
+      ASSERT_TRUE(r.isOk()) << r.status().toString();
+      int count = 0, within = 0;
+      for (int v = 10; v < h - 10; ++v)
+        for (int u = 20; u < w - 10; ++u) {
+          ++count;
+          if (r->flags.at<std::uint8_t>(v, u) == kDisparityMeasured &&
+              std::abs(r->disparity_px.at<float>(v, u) - d_true) < 0.1)
+            ++within;
+        }
+      EXPECT_EQ(within, count);
+      // Matches that would fall into the left pad (u - d < 0) have no right pixel.
+      for (int v = 0; v < h; ++v)
+        for (int u = 0; u < 7; ++u) EXPECT_NE(r->flags.at<std::uint8_t>(v, u), kDisparityMeasured);
+    }
+}
+
 TEST(StereoDepth, DownsampledMatchingComesBackAtFullSize) {
   // Matching at half resolution: full-size maps, disparities in full-resolution pixels, the
   // interior measured; a shift of 9.5 px is 4.75 px at half resolution.
@@ -142,6 +176,44 @@ TEST(StereoDepth, PaddingLetsTheLeftBorderBeMatched) {
   }
 }
 
+TEST(StereoDepth, HoropterWithPositiveMinimumMatchesFromTheFirstColumnThatCan) {
+  // Horopter [16, 47], true disparity 20.5: a left column u has its match inside the right
+  // image from u = 21 on; with padding every such column is measured, and none before it.
+  const Texture tex(13);
+  const int w = 200, h = 60;
+  const double d_true = 20.5;
+  const cv::Mat left = render(tex, w, h, [](int) { return 0.0; });
+  const cv::Mat right = render(tex, w, h, [&](int) { return d_true; });
+  for (SgbmMode mode : {SgbmMode::kFivePath, SgbmMode::kThreeWay}) {
+    SCOPED_TRACE(static_cast<int>(mode));
+    StereoMatchingOptions o = baseOptions(StereoMatcherKind::kSemiGlobal);
+    o.min_disparity_px = 16;
+    o.max_disparity_px = 47;
+    o.sgbm_mode = mode;
+    o.fill_holes = false;
+    auto r = computeDisparity(left, right, o);
+    ASSERT_TRUE(r.isOk()) << r.status().toString();
+    // A half-pixel shift of this texture is the sub-pixel refinement's worst case (and columns
+    // < 26 have its window partly off the right image): a few pixels keep SGBM's 1/16 px
+    // estimate, so the bound is on the mean, with a whole-pixel bound on each.
+    double sum_err = 0;
+    int count = 0;
+    for (int v = 10; v < h - 10; ++v) {
+      for (int u = 0; u < 20; ++u)
+        EXPECT_NE(r->flags.at<std::uint8_t>(v, u), kDisparityMeasured) << u << "," << v;
+      for (int u = 24; u < w - 10; ++u) {
+        ASSERT_EQ(r->flags.at<std::uint8_t>(v, u), kDisparityMeasured) << u << "," << v;
+        if (u < 26) continue;
+        const double err = std::abs(r->disparity_px.at<float>(v, u) - d_true);
+        EXPECT_LT(err, 0.3) << u << "," << v;
+        sum_err += err;
+        ++count;
+      }
+    }
+    EXPECT_LT(sum_err / count, 0.05);
+  }
+}
+
 TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
   // Background at d = 8 everywhere, a foreground slab at d = 20 over left columns [80, 120).
   // The slab covers right columns [60, 100), so background left pixels u in [68, 80) (whose
@@ -158,9 +230,33 @@ TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
       right.at<std::uint8_t>(v, u) =
           cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
     }
-  for (StereoMatcherKind kind : {StereoMatcherKind::kSemiGlobal, StereoMatcherKind::kBlockSad}) {
-    SCOPED_TRACE(kind == StereoMatcherKind::kSemiGlobal ? "sgbm" : "sad");
-    StereoMatchingOptions o = baseOptions(kind);
+  // SGBM with either source of the right map (its own costs: one matcher run), the SAD matcher.
+  // SGBM's own right map is the weaker test (it keeps a left pixel whenever that map has no
+  // value there): measured 45 of 600 occluded pixels kept against <= 30 with the mirrored pair,
+  // hence its looser bounds (max_kept_per_mille, min_filled_bg_percent).
+  struct Variant {
+    const char* name;
+    StereoMatcherKind kind;
+    LeftRightSource lr;
+    SgbmMode mode;
+    int max_kept_per_mille;
+    int min_filled_bg_percent;
+  };
+  const Variant variants[] = {
+      {"sgbm mirrored", StereoMatcherKind::kSemiGlobal, LeftRightSource::kMirroredPair,
+       SgbmMode::kFivePath, 50, 90},
+      {"sgbm 3-way mirrored", StereoMatcherKind::kSemiGlobal, LeftRightSource::kMirroredPair,
+       SgbmMode::kThreeWay, 50, 90},
+      {"sgbm 3-way own costs", StereoMatcherKind::kSemiGlobal, LeftRightSource::kSemiGlobalCosts,
+       SgbmMode::kThreeWay, 100, 80},
+      {"sad", StereoMatcherKind::kBlockSad, LeftRightSource::kMirroredPair, SgbmMode::kFivePath, 50,
+       90},
+  };
+  for (const Variant& variant : variants) {
+    SCOPED_TRACE(variant.name);
+    StereoMatchingOptions o = baseOptions(variant.kind);
+    o.lr_source = variant.lr;
+    o.sgbm_mode = variant.mode;
     o.speckle_window_px = 0;
     auto r = computeDisparity(left, right, o);
     ASSERT_TRUE(r.isOk());
@@ -173,9 +269,9 @@ TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
         if (f == kDisparityFilled && std::abs(r->disparity_px.at<float>(v, u) - d_bg) <= 1.0)
           ++occluded_filled_bg;
       }
-    EXPECT_LE(occluded_measured, occluded / 20) << "of " << occluded;
+    EXPECT_LE(occluded_measured, occluded * variant.max_kept_per_mille / 1000) << "of " << occluded;
     // The fill takes the background (smaller) disparity.
-    EXPECT_GE(occluded_filled_bg, occluded * 9 / 10);
+    EXPECT_GE(occluded_filled_bg, occluded * variant.min_filled_bg_percent / 100);
     // The visible layers stay measured and correct away from the edges.
     int visible = 0, good = 0;
     for (int v = 10; v < h - 10; ++v)

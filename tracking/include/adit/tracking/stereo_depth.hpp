@@ -35,6 +35,31 @@ enum class SubpixelFit {
   kEquiangular,  // two lines of equal slope (exact for the V-shaped SAD curve of a shift)
 };
 
+// OpenCV's semi-global matching variants (cv::StereoSGBM modes), same cost and penalties.
+// Measured 2026-12-13 (bench/README.md, vo_speed): MODE_SGBM_3WAY is about twice as fast as
+// MODE_SGBM here and no less accurate (Middlebury Aloe bad-pixel rate 0.127 vs 0.136; the Edgar
+// map's RMS 1.8 vs 2.4 cm); the full-cost-volume modes are 3-6x slower.
+enum class SgbmMode {
+  kFivePath,   // MODE_SGBM: 5 paths in one pass (Hirschmueller's 8 need two passes)
+  kThreeWay,   // MODE_SGBM_3WAY: 4 paths, rows in parallel stripes, SIMD
+  kEightPath,  // MODE_HH: all 8 paths over a full W x H x D cost volume
+  kHH4,        // MODE_HH4: 4 paths over a full cost volume
+};
+
+// Where the right disparity map of the left-right check comes from.
+enum class LeftRightSource {
+  // A second run of the matcher on the mirrored pair (see computeRightDisparity), refined and
+  // speckle-filtered like the left map; both matchers. Twice the matching cost.
+  kMirroredPair,
+  // kSemiGlobal only: only SGBM's own test against the right map it derives from the same
+  // aggregated costs (disp12MaxDiff, whole pixels, tolerance max(1, ceil(lr_max_difference_px)));
+  // one matcher run, but a weaker test: it keeps a left pixel wherever that map has no value.
+  // Measured: about 40 % less tracker CPU, but 26 % of the Edgar map's samples beyond 0.3 m of
+  // the truth (5 % with kMirroredPair) -- not for fused depth. The SAD matcher ignores it and
+  // uses kMirroredPair.
+  kSemiGlobalCosts,
+};
+
 struct StereoMatchingOptions {
   StereoMatcherKind matcher = StereoMatcherKind::kSemiGlobal;
   // The horopter: disparities searched, both ends included. d_min < d_max.
@@ -70,6 +95,8 @@ struct StereoMatchingOptions {
   int sgbm_p1_per_pixel = 8;
   int sgbm_p2_per_pixel = 32;
   int sgbm_prefilter_cap = 63;
+  SgbmMode sgbm_mode = SgbmMode::kThreeWay;
+  LeftRightSource lr_source = LeftRightSource::kMirroredPair;
   // Dense matching at 1/downsample of the resolution (1, 2 or 4): both images are reduced by
   // Gaussian pyramid steps (cv::pyrDown), matched over the horopter divided alike (speckle
   // window by downsample^2), and the result is brought back to full size (disparities times
