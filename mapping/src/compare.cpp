@@ -934,7 +934,7 @@ StatusOr<TsdfDistanceResult> queryTsdf(const TsdfVolume& volume, std::span<const
   if (points_W.empty()) return Status::invalidArgument("points_W", "is empty");
 
   const TsdfVolume::Impl& impl = volume.impl();
-  const DistanceTree& tree = impl.distance->tree();
+  const VoxelTree& tree = impl.tree();
   const double vs = volume.voxelSize();
   const std::size_t n = points_W.size();
   std::vector<double> dist(n, kNaN);
@@ -942,7 +942,7 @@ StatusOr<TsdfDistanceResult> queryTsdf(const TsdfVolume& volume, std::span<const
   std::vector<std::uint8_t> unrefined(n, 0);
   tbb::parallel_for(tbb::blocked_range<std::size_t>(0, n, kQueryGrain),
                     [&](const tbb::blocked_range<std::size_t>& r) {
-                      openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
+                      ConstVoxelAccessor acc(tree);
                       for (std::size_t i = r.begin(); i != r.end(); ++i) {
                         const Eigen::Vector3d p = toDouble(points_W[i]);
                         if (!p.allFinite()) {

@@ -6,7 +6,7 @@
 #include <cmath>
 #include <limits>
 
-#if defined(__AVX2__)
+#if defined(__AVX2__) || defined(__SSE4_1__)
 #include <immintrin.h>
 #endif
 
@@ -67,6 +67,9 @@ void traverseCells(const Eigen::Vector3f& start, const Eigen::Vector3f& dir, flo
   }
 }
 
+// floor(x / 8) for grid coordinates, as the leaf-cell walk computes it.
+inline int floorToInt8(float x) { return static_cast<int>(std::floor(x / 8.0f)); }
+
 inline std::uint32_t leafOffset(int lx, int ly, int lz) {
   return static_cast<std::uint32_t>((lx << 6) | (ly << 3) | lz);  // OpenVDB LeafNode::coordToOffset
 }
@@ -77,8 +80,18 @@ struct MomentSample {
   std::uint16_t offset;
   Eigen::Vector3f d_m;
   float w;
-  std::uint32_t seq = 0;
 };
+
+// Per-thread scratch of LeafWriter::addMoments.
+struct MomentScratch {
+  MomentScratch() { index.fill(-1); }
+  std::array<std::int16_t, TsdfVolume::kLeafVoxels> index;  // offset -> moments index, or -1
+  std::vector<VoxelMoments> inserts;
+};
+MomentScratch& momentScratch() {
+  thread_local MomentScratch scratch;
+  return scratch;
+}
 
 inline void accumulate(VoxelMoments& m, const Eigen::Vector3f& d, float w) {
   m.weight += w;
@@ -91,13 +104,40 @@ inline void accumulate(VoxelMoments& m, const Eigen::Vector3f& d, float w) {
   m.sum_sq[5] += w * d.z() * d.z();
 }
 
+// Dense working copy of one leaf for the task that owns it: updates address voxels by offset
+// here, and LeafWriter::commit writes the observed ones back to the leaf's compact store.
+struct DenseLeaf {
+  std::array<float, TsdfVolume::kLeafVoxels> distance;
+  std::array<float, TsdfVolume::kLeafVoxels> weight;
+  std::array<std::uint16_t, TsdfVolume::kLeafVoxels> view_mask;
+};
+
+// One per thread: a task uses it for one leaf at a time (LeafWriter's lifetime).
+DenseLeaf& denseScratch() {
+  thread_local DenseLeaf dense;
+  return dense;
+}
+
+// Calls f(offset, k) for the active voxels of `mask` in offset order, k = 0, 1, ...
+template <class F>
+inline void forEachActive(const VoxelLeaf::NodeMaskType& mask, F&& f) {
+  std::uint32_t k = 0;
+  for (std::uint32_t w = 0; w < VoxelLeaf::NodeMaskType::WORD_COUNT; ++w) {
+    std::uint64_t bits = mask.getWord<std::uint64_t>(w);
+    while (bits) {
+      f(w * 64 + static_cast<std::uint32_t>(std::countr_zero(bits)), k++);
+      bits &= bits - 1;
+    }
+  }
+}
+
 class LeafWriter {
  public:
-  LeafWriter(DistanceLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight,
+  LeafWriter(VoxelLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight,
              float background)
       : leaf_(leaf),
         side_(side),
-        dist_(leaf.buffer().data()),
+        dense_(denseScratch()),
         view_(view),
         deint_(deintegrate),
         max_weight_(max_weight),
@@ -111,20 +151,18 @@ class LeafWriter {
   static constexpr float kResidualWeight = 1e-3f;
 
   // One weighted observation `sdf_m` of voxel `offset` (w > 0; de-integration negates it).
-  void update(std::uint32_t offset, float sdf_m, float w) {
+  [[gnu::always_inline]] void update(std::uint32_t offset, float sdf_m, float w) {
     if (w < kMinUpdateWeight) return;
-    if (!bit_resolved_) {
-      // The view takes a palette slot (possibly evicting one) only once it updates a voxel.
-      bit_ = deint_ ? paletteFindBit(side_, view_) : paletteSlotBit(side_, view_);
-      bit_resolved_ = true;
-    }
-    float& W = side_.weight[offset];
-    float& D = dist_[offset];
+    if (!loaded_) load();
+    float& W = dense_.weight[offset];
+    float& D = dense_.distance[offset];
+    std::uint16_t& mask = dense_.view_mask[offset];
     if (!deint_) {
       const float sum = W + w;
       D = (D * W + sdf_m * w) / sum;
       W = std::min(sum, max_weight_);
-      side_.view_mask[offset] = static_cast<std::uint16_t>(side_.view_mask[offset] | bit_);
+      slot_delta_[slot_] += (mask & bit_) != bit_;  // (bit_ == 0: adds 0)
+      mask = static_cast<std::uint16_t>(mask | bit_);
       leaf_.setValueOn(offset);
     } else {
       if (W <= 0) return;
@@ -132,52 +170,57 @@ class LeafWriter {
       if (rest <= std::max(kResidualWeight, W * 1e-5f)) {
         D = background_;
         W = 0;
-        side_.view_mask[offset] = 0;
+        for (unsigned m = mask; m; m &= m - 1) --slot_delta_[std::countr_zero(m)];
+        mask = 0;
         leaf_.setValueOff(offset);
       } else {
         D = (D * W - sdf_m * w) / rest;
         W = rest;
-        side_.view_mask[offset] = static_cast<std::uint16_t>(side_.view_mask[offset] & ~bit_);
+        slot_delta_[slot_] -= (mask & bit_) != 0;
+        mask = static_cast<std::uint16_t>(mask & ~bit_);
       }
     }
     changed_ = true;
   }
 
   // Adds (or removes) surface points to their voxels' moments; d_m is point - voxel centre.
-  // The batch is sorted by offset (ties in input order, so sums are deterministic).
-  void addMoments(std::vector<MomentSample>& batch) {
+  // Samples are applied in batch (input) order, so sums are deterministic. A per-thread
+  // offset -> index table finds a voxel's moments in O(1) (no sort, no binary search); new
+  // voxels are collected and merged into the sorted list once.
+  void addMoments(const std::vector<MomentSample>& batch) {
     if (batch.empty()) return;
-    // Sorted by (offset, input position): deterministic sums without stable_sort's buffer.
-    for (std::size_t i = 0; i < batch.size(); ++i) batch[i].seq = static_cast<std::uint32_t>(i);
-    std::sort(batch.begin(), batch.end(), [](const MomentSample& a, const MomentSample& b) {
-      return a.offset != b.offset ? a.offset < b.offset : a.seq < b.seq;
-    });
-    // Existing voxels are updated in place (binary search); new ones are merged in from the
-    // back, so a scan that adds none copies nothing.
     auto& ms = side_.moments;
-    std::vector<VoxelMoments> inserts;
+    MomentScratch& scratch = momentScratch();
+    auto& index = scratch.index;  // -1 between calls
+    auto& inserts = scratch.inserts;
+    inserts.clear();
+    const auto n_old = static_cast<std::int32_t>(ms.size());
+    for (std::int32_t i = 0; i < n_old; ++i)
+      index[ms[static_cast<std::size_t>(i)].offset] = static_cast<std::int16_t>(i);
     bool removed = false;
-    for (std::size_t j = 0; j < batch.size();) {
-      const std::uint16_t off = batch[j].offset;
-      auto it =
-          std::lower_bound(ms.begin(), ms.end(), off,
-                           [](const VoxelMoments& m, std::uint16_t o) { return m.offset < o; });
-      const bool existed = it != ms.end() && it->offset == off;
-      VoxelMoments fresh;
-      fresh.offset = off;
-      VoxelMoments& m = existed ? *it : fresh;
-      for (; j < batch.size() && batch[j].offset == off; ++j) {
-        if (deint_ && !existed) continue;
-        accumulate(m, batch[j].d_m, deint_ ? -batch[j].w : batch[j].w);
+    for (const MomentSample& sample : batch) {
+      std::int32_t i = index[sample.offset];
+      if (i < 0) {
+        if (deint_) continue;  // nothing to remove from
+        i = n_old + static_cast<std::int32_t>(inserts.size());
+        index[sample.offset] = static_cast<std::int16_t>(i);
+        VoxelMoments fresh;
+        fresh.offset = sample.offset;
+        inserts.push_back(fresh);
       }
-      if (existed) {
-        removed |= !(m.weight > 1e-6f);
-      } else if (m.weight > 1e-6f) {
-        inserts.push_back(m);  // batch is sorted, so inserts are too
-      }
+      VoxelMoments& m = i < n_old ? ms[static_cast<std::size_t>(i)]
+                                  : inserts[static_cast<std::size_t>(i - n_old)];
+      accumulate(m, sample.d_m, deint_ ? -sample.w : sample.w);
+      removed |= deint_ && !(m.weight > 1e-6f);
     }
+    for (const VoxelMoments& m : ms) index[m.offset] = -1;
+    for (const VoxelMoments& m : inserts) index[m.offset] = -1;
     if (removed) std::erase_if(ms, [](const VoxelMoments& m) { return !(m.weight > 1e-6f); });
+    std::erase_if(inserts, [](const VoxelMoments& m) { return !(m.weight > 1e-6f); });
     if (!inserts.empty()) {
+      std::sort(inserts.begin(), inserts.end(),
+                [](const VoxelMoments& x, const VoxelMoments& y) { return x.offset < y.offset; });
+      // Merge from the back, so a scan that adds none copies nothing.
       std::size_t i = ms.size(), k = inserts.size();
       ms.resize(ms.size() + inserts.size());
       for (std::size_t out = ms.size(); k > 0;) {
@@ -190,15 +233,59 @@ class LeafWriter {
     changed_ = true;
   }
 
+  // Writes the dense copy back to the leaf's compact store (the leaf's value mask already
+  // says which voxels are observed). Call once, after the last update.
+  void commit() {
+    if (!loaded_) return;
+    for (std::size_t i = 0; i < slot_delta_.size(); ++i)
+      side_.slot_refs[i] = static_cast<std::uint16_t>(side_.slot_refs[i] + slot_delta_[i]);
+    slot_delta_.fill(0);
+    CompactVoxels& v = side_.voxels;
+    const auto& mask = leaf_.getValueMask();
+    v.resizeDiscard(mask.countOn());
+    float* d = v.distance();
+    float* w = v.weight();
+    std::uint16_t* m = v.viewMask();
+    forEachActive(mask, [&](std::uint32_t off, std::uint32_t k) {
+      d[k] = dense_.distance[off];
+      w[k] = dense_.weight[off];
+      m[k] = dense_.view_mask[off];
+    });
+    loaded_ = false;
+  }
+
   bool changed() const { return changed_; }
 
  private:
-  DistanceLeaf& leaf_;
+  // Expands the leaf's compact store into the dense copy and resolves the view's bit: the
+  // view takes a palette slot (possibly evicting one) only once it updates a voxel.
+  void load() {
+    CompactVoxels& v = side_.voxels;
+    // The palette slot is resolved on the compact masks (the observed voxels only).
+    bit_ = deint_ ? paletteFindBit(side_.palette, view_) : paletteSlotBit(side_, view_);
+    slot_ = bit_ ? std::countr_zero(bit_) : 0;
+    dense_.distance.fill(background_);
+    dense_.weight.fill(0.0f);
+    dense_.view_mask.fill(0);
+    const float* d = v.distance();
+    const float* w = v.weight();
+    const std::uint16_t* m = v.viewMask();
+    forEachActive(leaf_.getValueMask(), [&](std::uint32_t off, std::uint32_t k) {
+      dense_.distance[off] = d[k];
+      dense_.weight[off] = w[k];
+      dense_.view_mask[off] = m[k];
+    });
+    loaded_ = true;
+  }
+
+  VoxelLeaf& leaf_;
   LeafSide& side_;
-  float* dist_;
+  DenseLeaf& dense_;
   ViewId view_;
   std::uint16_t bit_ = 0;
-  bool bit_resolved_ = false;
+  int slot_ = 0;                                          // index of bit_ (0 when bit_ is 0)
+  std::array<int, TsdfVolume::kViewSlots> slot_delta_{};  // changes of side_.slot_refs
+  bool loaded_ = false;
   bool deint_;
   float max_weight_;
   float background_;
@@ -211,13 +298,149 @@ inline float dropOff(float base_w, float sdf_m, bool enabled, float start_m, flo
   return base_w * std::max(0.0f, (trunc_m + sdf_m) / (trunc_m - start_m));
 }
 
+// The ray's surface point as a moment sample of the leaf at lo_i, when it falls in that leaf.
+inline void addMomentSample(const PointRay& ray, const Eigen::Vector3f& o_g,
+                            const Eigen::Vector3i& lo_i, float vs_m,
+                            std::vector<MomentSample>& batch) {
+  const Eigen::Vector3f p_g = o_g + ray.u * ray.r;
+  const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+  const Eigen::Vector3i lv = vox - lo_i;
+  if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
+    const Eigen::Vector3f d_m = (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_m;
+    batch.push_back({static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Band update of one ray inside one leaf without a voxel walk, for lateral kernels of at most
+// half a voxel and no carving (the default point path).
+//
+// A voxel takes the ray's update when its centre lies within the kernel radius rho of the ray
+// and its centre's projection t_c on the ray is in the band. For rho <= 0.5 these are exactly
+// the voxels the walk below updates: the ray passes within 0.5 of the centre, so it is inside
+// the voxel at t_c. Such a voxel, in its slice along the ray's dominant axis a, lies within
+// R = rho / |u_a| <= 0.87 voxel (per axis) of the point q where the ray crosses the slice's
+// centre plane: at most 2 x 2 candidates per slice, tested together in four SIMD lanes. Its
+// t_c differs from q's t by at most R sqrt(1 - u_a^2) < 0.75, which bounds the slices.
+// Replaces the walk's unpredictable per-voxel axis choice by a fixed amount of vector work.
+struct BandParams {
+  Eigen::Vector3f o;  // ray origin, grid space
+  float trunc_v = 0, trunc_m = 0, vs = 0, rho = 0, inv_kernel_sq = 0, drop_start_m = 0;
+  bool drop_off = false;
+};
+
+inline int floorToInt(float x) {
+  // Local coordinates stay within a few leaves of 0: shift to positive, truncate, shift back
+  // (std::floor is a library call on baseline x86-64).
+  return static_cast<int>(x + 64.0f) - 64;
+}
+
+// The dominant axis a is a template parameter so that every axis index and stride is a
+// constant (with a run-time axis they live on the stack and are reloaded per candidate).
+template <int a, class Writer>
+inline void sliceBandAxis(const PointRay& ray, const Eigen::Vector3f& ol, const BandParams& p,
+                          Writer& writer) {
+  constexpr int b = a == 0 ? 1 : 0, c = a == 2 ? 1 : 2;
+  const Eigen::Vector3f& u = ray.u;
+  const float ua = std::abs(u[a]);
+  const float r = ray.r;
+  const float t_lo = std::max(0.0f, r - p.trunc_v) - 0.75f, t_hi = r + p.trunc_v + 0.75f;
+  const float xa0 = ol[a] + u[a] * t_lo, xa1 = ol[a] + u[a] * t_hi;
+  // Slice i (centre plane i + 0.5) when min(xa0, xa1) <= i + 0.5 <= max(xa0, xa1).
+  const int i0 = std::max(0, floorToInt(std::min(xa0, xa1) - 0.5f) + 1);
+  const int i1 = std::min(kLeafDim - 1, floorToInt(std::max(xa0, xa1) - 0.5f));
+  const float R = p.rho / ua;
+  const float inv_ua = ray.inv_u[a];
+  constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
+#if defined(__SSE4_1__)
+  const __m128 ub = _mm_set1_ps(u[b]), uc = _mm_set1_ps(u[c]);
+  const __m128 lane_b = _mm_setr_ps(0.5f, 1.5f, 0.5f, 1.5f);
+  const __m128 lane_c = _mm_setr_ps(0.5f, 0.5f, 1.5f, 1.5f);
+  const __m128 r_v = _mm_set1_ps(r), vs_v = _mm_set1_ps(p.vs);
+  const __m128 trunc = _mm_set1_ps(p.trunc_m), neg_trunc = _mm_set1_ps(-p.trunc_m);
+  const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.0f);
+  const __m128 inv_k = _mm_set1_ps(p.inv_kernel_sq);
+#endif
+  for (int i = i0; i <= i1; ++i) {
+    const float rel_a = static_cast<float>(i) + 0.5f - ol[a];
+    const float ts = rel_a * inv_ua;
+    const int j0 = floorToInt(ol[b] + u[b] * ts - 0.5f - R) + 1;
+    const int k0 = floorToInt(ol[c] + u[c] * ts - 0.5f - R) + 1;
+    // Lanes (j0, k0), (j0 + 1, k0), (j0, k0 + 1), (j0 + 1, k0 + 1); those outside the leaf off.
+    unsigned inside = 0xf;
+    if (j0 < 0) inside &= 0xa;
+    if (j0 + 1 > kLeafDim - 1) inside &= 0x5;
+    if (j0 + 1 < 0) inside &= 0x5;
+    if (j0 > kLeafDim - 1) inside &= 0xa;
+    if (k0 < 0) inside &= 0xc;
+    if (k0 + 1 > kLeafDim - 1) inside &= 0x3;
+    if (k0 + 1 < 0) inside &= 0x3;
+    if (k0 > kLeafDim - 1) inside &= 0xc;
+    if (!inside) continue;
+    alignas(16) float sdf[4], kern[4];
+#if defined(__SSE4_1__)
+    const __m128 rb = _mm_add_ps(_mm_set1_ps(static_cast<float>(j0) - ol[b]), lane_b);
+    const __m128 rc = _mm_add_ps(_mm_set1_ps(static_cast<float>(k0) - ol[c]), lane_c);
+    const __m128 t_c = _mm_fmadd_ps(rc, uc, _mm_fmadd_ps(rb, ub, _mm_set1_ps(rel_a * u[a])));
+    const __m128 n2 = _mm_fmadd_ps(rc, rc, _mm_fmadd_ps(rb, rb, _mm_set1_ps(rel_a * rel_a)));
+    const __m128 lateral_sq = _mm_max_ps(zero, _mm_fnmadd_ps(t_c, t_c, n2));
+    const __m128 kernel = _mm_fnmadd_ps(lateral_sq, inv_k, one);
+    const __m128 s = _mm_mul_ps(_mm_sub_ps(r_v, t_c), vs_v);
+    __m128 ok = _mm_cmpgt_ps(kernel, zero);
+    ok = _mm_and_ps(ok, _mm_cmpge_ps(s, neg_trunc));
+    ok = _mm_and_ps(ok, _mm_cmple_ps(s, trunc));
+    ok = _mm_and_ps(ok, _mm_cmpge_ps(t_c, zero));
+    unsigned mask = inside & static_cast<unsigned>(_mm_movemask_ps(ok));
+    if (!mask) continue;
+    _mm_store_ps(sdf, s);
+    _mm_store_ps(kern, kernel);
+#else
+    unsigned mask = 0;
+    for (int q = 0; q < 4; ++q) {
+      const float rb = static_cast<float>(j0 + (q & 1)) + 0.5f - ol[b];
+      const float rc = static_cast<float>(k0 + (q >> 1)) + 0.5f - ol[c];
+      const float t_c = rel_a * u[a] + rb * u[b] + rc * u[c];
+      const float lateral_sq = std::max(0.0f, rel_a * rel_a + rb * rb + rc * rc - t_c * t_c);
+      kern[q] = 1.0f - lateral_sq * p.inv_kernel_sq;
+      sdf[q] = (r - t_c) * p.vs;
+      if (kern[q] > 0 && sdf[q] >= -p.trunc_m && sdf[q] <= p.trunc_m && t_c >= 0) mask |= 1u << q;
+    }
+    mask &= inside;
+#endif
+    while (mask) {
+      const int q = std::countr_zero(mask);
+      mask &= mask - 1;
+      const auto qi = static_cast<std::size_t>(q);
+      const float sdf_m = std::min(sdf[qi], p.trunc_m);
+      const float w = kern[qi] * dropOff(ray.w, sdf_m, p.drop_off, p.drop_start_m, p.trunc_m);
+      const int offset =
+          i * kStride[a] + (j0 + (q & 1)) * kStride[b] + (k0 + (q >> 1)) * kStride[c];
+      writer.update(static_cast<std::uint32_t>(offset), sdf_m, w);
+    }
+  }
+}
+
+template <class Writer>
+inline void sliceBand(const PointRay& ray, const Eigen::Vector3f& lo, const BandParams& p,
+                      Writer& writer) {
+  const Eigen::Vector3f ol = p.o - lo;  // origin relative to the leaf's min corner
+  const Eigen::Vector3f au = ray.u.cwiseAbs();
+  if (au.x() >= au.y() && au.x() >= au.z())
+    sliceBandAxis<0>(ray, ol, p, writer);
+  else if (au.y() >= au.z())
+    sliceBandAxis<1>(ray, ol, p, writer);
+  else
+    sliceBandAxis<2>(ray, ol, p, writer);
+}
+
 // ---------------------------------------------------------------------------------------------
 // Shared phases 2 and 4: allocate the leaves of a binned table, and afterwards remove leaves
 // left without observed voxels (new leaves the band missed, or leaves emptied by
 // de-integration). Both serial: they are the only places that change topology.
 
 struct LeafSlots {
-  std::vector<DistanceLeaf*> leaf;
+  std::vector<VoxelLeaf*> leaf;
+  std::vector<LeafSide*> side;
   std::vector<std::uint8_t> is_new;
   std::vector<std::uint8_t> changed;
 };
@@ -226,33 +449,55 @@ LeafSlots allocateLeaves(TsdfVolume::Impl& impl, const BlockTable& table, bool c
   LeafSlots slots;
   const std::size_t n = table.size();
   slots.leaf.assign(n, nullptr);
+  slots.side.assign(n, nullptr);
   slots.is_new.assign(n, 0);
   slots.changed.assign(n, 0);
   // Finding existing leaves only reads the tree: in parallel. Creating the missing ones
   // changes topology: serially.
-  DistanceTree& tree = impl.distance->tree();
+  VoxelTree& tree = impl.tree();
   parallelFor(n, 256, [&](std::size_t range_begin, std::size_t range_end) {
-    openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
-    for (std::size_t s = range_begin; s != range_end; ++s)
+    openvdb::tree::ValueAccessor<VoxelTree> acc(tree);
+    for (std::size_t s = range_begin; s != range_end; ++s) {
       slots.leaf[s] = acc.probeLeaf(blockOriginFromKey(table.key(s)));
+      if (slots.leaf[s]) slots.side[s] = &impl.side(*slots.leaf[s]);
+    }
   });
   if (!create) return slots;
-  openvdb::tree::ValueAccessor<DistanceTree> acc(tree);
+  openvdb::tree::ValueAccessor<VoxelTree> acc(tree);
   for (std::size_t s = 0; s < n; ++s) {
     if (slots.leaf[s]) continue;
-    DistanceLeaf* leaf = acc.touchLeaf(blockOriginFromKey(table.key(s)));
-    impl.attachSide(*leaf);
+    VoxelLeaf* leaf = acc.touchLeaf(blockOriginFromKey(table.key(s)));
+    slots.side[s] = &impl.attachSide(*leaf);  // deque: earlier addresses stay valid
     slots.is_new[s] = 1;
     slots.leaf[s] = leaf;
   }
   return slots;
 }
 
+// The update phases visit leaves in slot order, each leaf's data cold (a scan touches
+// thousands of leaves, megabytes apart). Prefetching the side block a few leaves ahead and
+// its voxels and moments one step later hides most of the memory latency.
+constexpr std::size_t kPrefetchSide = 4, kPrefetchData = 2;
+inline void prefetchLeaf(const LeafSlots& slots, std::size_t s, std::size_t end) {
+  if (s + kPrefetchSide < end && slots.side[s + kPrefetchSide]) {
+    __builtin_prefetch(slots.side[s + kPrefetchSide]);
+    __builtin_prefetch(reinterpret_cast<const std::byte*>(slots.leaf[s + kPrefetchSide]) + 64);
+  }
+  if (s + kPrefetchData < end && slots.side[s + kPrefetchData]) {
+    const LeafSide& side = *slots.side[s + kPrefetchData];
+    const std::byte* p = side.voxels.data();
+    for (std::size_t b = 0; b < side.voxels.heapBytes(); b += 64) __builtin_prefetch(p + b);
+    const auto* m = reinterpret_cast<const std::byte*>(side.moments.data());
+    const std::size_t m_bytes = side.moments.size() * sizeof(VoxelMoments);
+    for (std::size_t b = 0; b < m_bytes; b += 64) __builtin_prefetch(m + b);
+  }
+}
+
 ChangedBlocks finishLeaves(TsdfVolume::Impl& impl, const LeafSlots& slots) {
   ChangedBlocks changed;
   std::vector<openvdb::Coord> remove;
   for (std::size_t s = 0; s < slots.leaf.size(); ++s) {
-    DistanceLeaf* leaf = slots.leaf[s];
+    VoxelLeaf* leaf = slots.leaf[s];
     if (!leaf) continue;
     const bool empty = leaf->isEmpty();
     if (empty) remove.push_back(leaf->origin());
@@ -429,10 +674,10 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   rays.resize(n);
   const std::size_t n_chunks = (n + kChunk - 1) / kChunk;
   std::vector<ChunkBins> bins(n_chunks);
-  const DistanceTree& tree = impl.distance->tree();
+  const VoxelTree& tree = impl.tree();
   parallelForEach(n_chunks, [&](std::size_t c) {
     ChunkBins& out = bins[c];
-    openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
+    openvdb::tree::ValueAccessor<const VoxelTree> acc(tree);
     const std::size_t end = std::min(n, (c + 1) * kChunk);
     for (std::size_t k = c * kChunk; k < end; ++k) {
       PointRay& ray = rays[k];
@@ -454,6 +699,18 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
       const float t_band = std::max(0.0f, r - trunc_v);
       const float t_start = carve ? 0.0f : t_band;
       const Eigen::Vector3f start = o_g + ray.u * t_start;
+      if (!carve) {
+        // Most bands (6 voxels at the default truncation) lie in one leaf: then the leaf of
+        // both ends is the only one, without a cell walk.
+        const Eigen::Vector3f end = o_g + ray.u * (r + trunc_v);
+        const int x0 = floorToInt8(start.x()), y0 = floorToInt8(start.y()),
+                  z0 = floorToInt8(start.z());
+        if (x0 == floorToInt8(end.x()) && y0 == floorToInt8(end.y()) &&
+            z0 == floorToInt8(end.z())) {
+          out.add(blockKey(x0, y0, z0), static_cast<std::uint32_t>(k));
+          continue;
+        }
+      }
       traverseCells(start, ray.u, r + trunc_v - t_start, leaf_size,
                     [&](const Eigen::Vector3i& cell, float, float t_exit) {
                       const std::uint64_t key = blockKey(cell.x(), cell.y(), cell.z());
@@ -482,13 +739,28 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
   const float vs_f = static_cast<float>(vs);
   const float inv_kernel_sq =
       static_cast<float>(1.0 / (options.lateral_kernel_voxels * options.lateral_kernel_voxels));
-  parallelFor(table.size(), 4, [&](std::size_t range_begin, std::size_t range_end) {
+  // The slice kernel (sliceBand) covers the default point path; carving and wider kernels
+  // walk the voxels.
+  const bool slices = !carve && options.lateral_kernel_voxels <= 0.5;
+  BandParams band;
+  band.o = o_g;
+  band.trunc_v = trunc_v;
+  band.trunc_m = trunc_m;
+  band.vs = vs_f;
+  band.rho = static_cast<float>(options.lateral_kernel_voxels);
+  band.inv_kernel_sq = inv_kernel_sq;
+  band.drop_start_m = drop_start_m;
+  band.drop_off = options.weights.drop_off;
+  // Chunks of 16 leaves: enough for the prefetch (which stays inside a task's range) to run
+  // ahead, and still hundreds of chunks per scan for load balance.
+  parallelFor(table.size(), 16, [&](std::size_t range_begin, std::size_t range_end) {
     std::vector<MomentSample> moment_batch;
     for (std::size_t s = range_begin; s != range_end; ++s) {
-      DistanceLeaf* leaf = slots.leaf[s];
+      VoxelLeaf* leaf = slots.leaf[s];
       if (!leaf) continue;
-      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
-                        cfg.max_weight, background);
+      prefetchLeaf(slots, s, range_end);
+      LeafWriter writer(*leaf, *slots.side[s], options.view_id, options.deintegrate, cfg.max_weight,
+                        background);
       const openvdb::Coord origin = leaf->origin();
       const Eigen::Vector3i lo_i(origin.x(), origin.y(), origin.z());
       const Eigen::Vector3f lo = lo_i.cast<float>();
@@ -496,6 +768,11 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
       for (std::uint32_t e = begin[s]; e < begin[s + 1]; ++e) {
         const std::uint32_t k = items[e];
         const PointRay& ray = rays[k];
+        if (slices) {
+          sliceBand(ray, lo, band, writer);
+          if (moments) addMomentSample(ray, o_g, lo_i, vs_f, moment_batch);
+          continue;
+        }
         const Eigen::Vector3f& u = ray.u;
         const float r = ray.r;
         float t0 = carve ? 0.0f : std::max(0.0f, r - trunc_v);
@@ -567,19 +844,10 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
           t_c += static_cast<float>(step[a]) * u[a];
           t_max[a] += t_delta[a];
         }
-        if (moments) {
-          const Eigen::Vector3f p_g = o_g + u * r;
-          const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
-          const Eigen::Vector3i lv = vox - lo_i;
-          if ((lv.array() >= 0).all() && (lv.array() < kLeafDim).all()) {
-            const Eigen::Vector3f d_m =
-                (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
-            moment_batch.push_back(
-                {static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
-          }
-        }
+        if (moments) addMomentSample(ray, o_g, lo_i, vs_f, moment_batch);
       }
       writer.addMoments(moment_batch);
+      writer.commit();
       slots.changed[s] = writer.changed() ? 1 : 0;
     }
   });
@@ -864,10 +1132,11 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
   parallelFor(table.size(), 2, [&](std::size_t range_begin, std::size_t range_end) {
     std::vector<MomentSample> moment_batch;
     for (std::size_t s = range_begin; s != range_end; ++s) {
-      DistanceLeaf* leaf = slots.leaf[s];
+      VoxelLeaf* leaf = slots.leaf[s];
       if (!leaf) continue;
-      LeafWriter writer(*leaf, impl.side(*leaf), options.view_id, options.deintegrate,
-                        cfg.max_weight, background);
+      prefetchLeaf(slots, s, range_end);
+      LeafWriter writer(*leaf, *slots.side[s], options.view_id, options.deintegrate, cfg.max_weight,
+                        background);
       const openvdb::Coord origin = leaf->origin();
       const Eigen::Vector3f base =
           M * Eigen::Vector3f(static_cast<float>(origin.x()), static_cast<float>(origin.y()),
@@ -910,6 +1179,7 @@ StatusOr<ChangedBlocks> integrateDepth(TsdfVolume& volume, const DepthImageView&
         }
         writer.addMoments(moment_batch);
       }
+      writer.commit();
       slots.changed[s] = writer.changed() ? 1 : 0;
     }
   });

@@ -98,18 +98,18 @@ const std::array<bool, kEdgeSlots>& seamSlots() {
 // Gathers the footprint voxels of the block at `origin`; along axis a only span coordinates
 // >= lo[a] are read (lower coordinates are not needed by the parts being meshed and are left
 // unobserved). Returns false when no two valid voxels differ in sign (nothing to mesh).
-bool gatherFootprint(const TsdfVolume::Impl& impl,
-                     openvdb::tree::ValueAccessor<const DistanceTree>& acc,
+bool gatherFootprint(const TsdfVolume::Impl& impl, ConstVoxelAccessor& acc,
                      const openvdb::Coord& origin, const std::array<int, 3>& lo, float min_weight,
                      Footprint& fp) {
   fp.flags.fill(0);
   bool any_in = false, any_out = false;
   for (int n = 0; n < 8; ++n) {
     const int dx = n & 1, dy = (n >> 1) & 1, dz = (n >> 2) & 1;
-    const DistanceLeaf* leaf = acc.probeConstLeaf(origin.offsetBy(dx * kDim, dy * kDim, dz * kDim));
+    const VoxelLeaf* leaf = acc.probeConstLeaf(origin.offsetBy(dx * kDim, dy * kDim, dz * kDim));
     if (!leaf || leaf->transientData() == 0) continue;
-    const LeafSide& side = impl.side(*leaf);
-    const float* dist = leaf->buffer().data();
+    const CompactVoxels& voxels = impl.side(*leaf).voxels;
+    const float* dist = voxels.distance();
+    const float* weight = voxels.weight();
     const auto& mask = leaf->getValueMask();
     const int x0 = dx ? kDim : lo[0], x1 = dx ? kDim : kDim - 1;
     const int y0 = dy ? kDim : lo[1], y1 = dy ? kDim : kDim - 1;
@@ -118,11 +118,15 @@ bool gatherFootprint(const TsdfVolume::Impl& impl,
       for (int y = y0; y <= y1; ++y) {
         const int row = ((x & 7) << 6) | ((y & 7) << 3);
         int si = spanIndex(x, y, z0);
+        // Index of the row's first active voxel at z >= z0 in the compact store; it advances
+        // with every active voxel (offset order is the store's order).
+        std::uint32_t k = activeRank(mask, static_cast<std::uint32_t>(row | (z0 & 7)));
         for (int z = z0; z <= z1; ++z, ++si) {
           const int off = row | (z & 7);
           if (!mask.isOn(static_cast<openvdb::Index32>(off))) continue;
-          const float w = side.weight[static_cast<std::size_t>(off)];
-          const float d = dist[off];
+          const float w = weight[k];
+          const float d = dist[k];
+          ++k;
           std::uint8_t f = kObserved;
           if (d < 0) f |= kInside;
           if (w > 0 && w >= min_weight) {
@@ -555,11 +559,11 @@ void copyInto(const PartMesh& from, BlockGeometry& to) {
   to.triangles.assign(from.triangles.begin(), from.triangles.end());
 }
 
-std::vector<const DistanceLeaf*> sortedLeaves(const DistanceTree& tree) {
-  std::vector<const DistanceLeaf*> leaves;
+std::vector<const VoxelLeaf*> sortedLeaves(const VoxelTree& tree) {
+  std::vector<const VoxelLeaf*> leaves;
   leaves.reserve(tree.leafCount());
   for (auto it = tree.cbeginLeaf(); it; ++it) leaves.push_back(it.getLeaf());
-  std::sort(leaves.begin(), leaves.end(), [](const DistanceLeaf* a, const DistanceLeaf* b) {
+  std::sort(leaves.begin(), leaves.end(), [](const VoxelLeaf* a, const VoxelLeaf* b) {
     return toBlockIndex(a->origin()) < toBlockIndex(b->origin());
   });
   return leaves;
@@ -580,14 +584,14 @@ Status MesherConfig::validate() const {
 TriangleMesh extractMesh(const TsdfVolume& volume, const MesherConfig& config) {
   requireValid(config);
   const TsdfVolume::Impl& impl = volume.impl();
-  const DistanceTree& tree = impl.distance->tree();
-  const std::vector<const DistanceLeaf*> leaves = sortedLeaves(tree);
+  const VoxelTree& tree = impl.tree();
+  const std::vector<const VoxelLeaf*> leaves = sortedLeaves(tree);
   std::vector<BlockGeometry> geometry(leaves.size());
   const double vs = volume.voxelSize();
   tbb::parallel_for(
       tbb::blocked_range<std::size_t>(0, leaves.size(), 16),
       [&](const tbb::blocked_range<std::size_t>& range) {
-        openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
+        ConstVoxelAccessor acc(tree);
         Scratch& s = scratch();
         for (std::size_t i = range.begin(); i != range.end(); ++i) {
           const openvdb::Coord origin = leaves[i]->origin();
@@ -705,7 +709,7 @@ std::uint64_t IncrementalMesher::remesh(const TsdfVolume& volume, const ChangedB
   const auto start = std::chrono::steady_clock::now();
   State& st = *state_;
   const TsdfVolume::Impl& impl = volume.impl();
-  const DistanceTree& tree = impl.distance->tree();
+  const VoxelTree& tree = impl.tree();
 
   // 1. Targets: block N - d re-meshes the parts that read N, for every changed N and d.
   std::unordered_map<BlockIndex, int, BlockIndexHash> parts_of;
@@ -743,14 +747,13 @@ std::uint64_t IncrementalMesher::remesh(const TsdfVolume& volume, const ChangedB
   std::vector<TargetResult> results(targets.size());
   const double vs = volume.voxelSize();
   const MeshParams base_params{openvdb::Coord(), vs, config_.compute_normals};
-  auto meshTarget = [&](std::size_t i, openvdb::tree::ValueAccessor<const DistanceTree>& acc,
-                        Scratch& s) {
+  auto meshTarget = [&](std::size_t i, ConstVoxelAccessor& acc, Scratch& s) {
     const Target& target = targets[i];
     TargetResult& r = results[i];
     const auto old_it = st.blocks.find(target.block);
     const StoredBlock* old = old_it == st.blocks.end() ? nullptr : &old_it->second;
     const openvdb::Coord origin = toCoord(target.block);
-    const DistanceLeaf* leaf = acc.probeConstLeaf(origin);
+    const VoxelLeaf* leaf = acc.probeConstLeaf(origin);
     if (!leaf) {
       // No voxels, no cubes: the block has no mesh any more.
       r.touched = old != nullptr;
@@ -802,12 +805,12 @@ std::uint64_t IncrementalMesher::remesh(const TsdfVolume& volume, const ChangedB
     for (int m = 0; m < kParts; ++m) cube_estimate += ((t.parts >> m) & 1) ? partCubes(m) : 0;
   if (cube_estimate <= kSerialCubes) {
     // A few blocks: waking worker threads would cost more than it saves.
-    openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
+    ConstVoxelAccessor acc(tree);
     for (std::size_t i = 0; i < targets.size(); ++i) meshTarget(i, acc, scratch());
   } else {
     tbb::parallel_for(tbb::blocked_range<std::size_t>(0, targets.size(), 4),
                       [&](const tbb::blocked_range<std::size_t>& range) {
-                        openvdb::tree::ValueAccessor<const DistanceTree> acc(tree);
+                        ConstVoxelAccessor acc(tree);
                         Scratch& s = scratch();
                         for (std::size_t i = range.begin(); i != range.end(); ++i)
                           meshTarget(i, acc, s);

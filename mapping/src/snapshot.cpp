@@ -49,10 +49,11 @@ std::string keyframesPathFor(const std::string& vdb_path) {
 Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes,
                      const std::string& vdb_path, const SnapshotMetadata& metadata) {
   const auto& impl = volume.impl();
-  const auto xform = impl.distance->transformPtr();
-  // The distance grid is written as it is; the side data becomes grids of the same topology.
-  DistanceGrid::Ptr distance = impl.distance->deepCopy();
-  distance->setName("distance");
+  const auto xform = impl.grid->transformPtr();
+  // The distance becomes a standard level-set FloatGrid (unobserved voxels of a leaf read
+  // +truncation, inactive), the side data grids of the same topology.
+  auto distance = makeGrid<openvdb::FloatGrid>("distance", xform, impl.background());
+  distance->setGridClass(openvdb::GRID_LEVEL_SET);
   auto weight = makeGrid<openvdb::FloatGrid>("weight", xform, 0.0f);
   auto view_mask = makeGrid<Int32Grid>("view_mask", xform, 0);
   auto palette = makeGrid<Int64Grid>("view_palette", xform, 0);
@@ -61,6 +62,7 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes,
   auto m_sq_a = makeGrid<Vec3SGrid>("moment_sq_a", xform, openvdb::Vec3s(0.0f));
   auto m_sq_b = makeGrid<Vec3SGrid>("moment_sq_b", xform, openvdb::Vec3s(0.0f));
   {
+    openvdb::tree::ValueAccessor<openvdb::FloatTree> da(distance->tree());
     auto wa = weight->getAccessor();
     auto ma = view_mask->getAccessor();
     auto pa = palette->getAccessor();
@@ -68,12 +70,16 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes,
     auto msa = m_sum->getAccessor();
     auto mqa = m_sq_a->getAccessor();
     auto mqb = m_sq_b->getAccessor();
-    for (auto leaf = impl.distance->tree().cbeginLeaf(); leaf; ++leaf) {
+    for (auto leaf = impl.tree().cbeginLeaf(); leaf; ++leaf) {
       const LeafSide& side = impl.side(*leaf);
-      for (auto it = leaf->cbeginValueOn(); it; ++it) {
+      const CompactVoxels& voxels = side.voxels;
+      openvdb::FloatTree::LeafNodeType* dleaf = da.touchLeaf(leaf->origin());
+      std::uint32_t k = 0;
+      for (auto it = leaf->cbeginValueOn(); it; ++it, ++k) {
         const openvdb::Coord c = it.getCoord();
-        wa.setValue(c, side.weight[it.pos()]);
-        ma.setValue(c, static_cast<std::int32_t>(side.view_mask[it.pos()]));
+        dleaf->setValueOn(it.pos(), voxels.distance()[k]);
+        wa.setValue(c, voxels.weight()[k]);
+        ma.setValue(c, static_cast<std::int32_t>(voxels.viewMask()[k]));
       }
       const openvdb::Coord o = leaf->origin();
       for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
@@ -81,7 +87,7 @@ Status writeSnapshot(const TsdfVolume& volume, const KeyframeStore* keyframes,
           pa.setValue(paletteCoord(o, s),
                       static_cast<std::int64_t>(side.palette[static_cast<std::size_t>(s)]));
       for (const VoxelMoments& m : side.moments) {
-        const openvdb::Coord c = DistanceLeaf::offsetToLocalCoord(m.offset) + o;
+        const openvdb::Coord c = VoxelLeaf::offsetToLocalCoord(m.offset) + o;
         mwa.setValue(c, m.weight);
         msa.setValue(c, openvdb::Vec3s(m.sum[0], m.sum[1], m.sum[2]));
         mqa.setValue(c, openvdb::Vec3s(m.sum_sq[0], m.sum_sq[1], m.sum_sq[2]));
@@ -151,7 +157,7 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
   cfg.track_moments = tm->value();
   if (Status s = cfg.validate(); !s) return bad(s.message(), s.field());
 
-  auto distance = findGrid<DistanceGrid>(grids, "distance");
+  auto distance = findGrid<openvdb::FloatGrid>(grids, "distance");
   auto weight = findGrid<openvdb::FloatGrid>(grids, "weight");
   auto view_mask = findGrid<Int32Grid>(grids, "view_mask");
   auto palette = findGrid<Int64Grid>(grids, "view_palette");
@@ -173,8 +179,7 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
   Snapshot snap;
   snap.volume = std::make_unique<TsdfVolume>(cfg);
   auto& impl = snap.volume->impl();
-  impl.distance->setTree(distance->treePtr());
-  impl.distance->setTransform(distance->transformPtr());
+  impl.grid->setTransform(distance->transformPtr()->copy());
   auto wa = weight->getConstAccessor();
   auto ma = view_mask->getConstAccessor();
   auto pa = palette->getConstAccessor();
@@ -182,17 +187,25 @@ StatusOr<Snapshot> readSnapshot(const std::string& vdb_path) {
   auto msa = m_sum->getConstAccessor();
   auto mqa = m_sq_a->getConstAccessor();
   auto mqb = m_sq_b->getConstAccessor();
-  for (auto leaf = impl.distance->tree().beginLeaf(); leaf; ++leaf) {
+  VoxelAccessor va(impl.tree());
+  for (auto dleaf = distance->tree().cbeginLeaf(); dleaf; ++dleaf) {
+    const openvdb::Coord o = dleaf->origin();
+    VoxelLeaf* leaf = va.touchLeaf(o);
+    leaf->setValueMask(dleaf->getValueMask());
     LeafSide& side = impl.attachSide(*leaf);
-    const openvdb::Coord o = leaf->origin();
-    for (auto it = leaf->cbeginValueOn(); it; ++it) {
+    CompactVoxels& voxels = side.voxels;
+    voxels.resizeDiscard(static_cast<std::uint32_t>(dleaf->onVoxelCount()));
+    std::uint32_t k = 0;
+    for (auto it = dleaf->cbeginValueOn(); it; ++it, ++k) {
       const openvdb::Coord c = it.getCoord();
-      side.weight[it.pos()] = wa.getValue(c);
-      side.view_mask[it.pos()] = static_cast<std::uint16_t>(ma.getValue(c));
+      voxels.distance()[k] = *it;
+      voxels.weight()[k] = wa.getValue(c);
+      voxels.viewMask()[k] = static_cast<std::uint16_t>(ma.getValue(c));
     }
     for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
       side.palette[static_cast<std::size_t>(s)] =
           static_cast<ViewId>(pa.getValue(paletteCoord(o, s)));
+    recountSlotRefs(side);
     if (const auto* mleaf = m_weight->tree().probeConstLeaf(o)) {
       for (auto it = mleaf->cbeginValueOn(); it; ++it) {
         const openvdb::Coord c = it.getCoord();

@@ -42,7 +42,7 @@ Status VolumeConfig::validate() const {
   return Status::ok();
 }
 
-LeafSide& TsdfVolume::Impl::attachSide(DistanceLeaf& leaf) {
+LeafSide& TsdfVolume::Impl::attachSide(VoxelLeaf& leaf) {
   std::uint32_t index;
   if (!free_sides.empty()) {
     index = free_sides.back();
@@ -57,45 +57,58 @@ LeafSide& TsdfVolume::Impl::attachSide(DistanceLeaf& leaf) {
 }
 
 void TsdfVolume::Impl::removeLeaf(const openvdb::Coord& origin) {
-  auto& tree = distance->tree();
-  if (const DistanceLeaf* leaf = tree.probeConstLeaf(origin)) {
-    if (leaf->transientData() != 0) free_sides.push_back(leaf->transientData() - 1);
+  auto& t = tree();
+  if (const VoxelLeaf* leaf = t.probeConstLeaf(origin)) {
+    if (leaf->transientData() != 0) {
+      sides[leaf->transientData() - 1].reset();  // frees its storage now
+      free_sides.push_back(leaf->transientData() - 1);
+    }
   }
-  // Replacing the leaf by an inactive background tile deletes it.
-  tree.addTile(/*level=*/1, origin, distance->background(), /*active=*/false);
+  // Replacing the leaf by an inactive tile deletes it.
+  t.addTile(/*level=*/1, origin, false, /*active=*/false);
 }
 
-std::uint16_t paletteFindBit(const LeafSide& side, ViewId view) {
+std::uint16_t paletteFindBit(const std::array<ViewId, TsdfVolume::kViewSlots>& palette,
+                             ViewId view) {
   for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
-    if (side.palette[static_cast<std::size_t>(s)] == view)
-      return static_cast<std::uint16_t>(1u << s);
+    if (palette[static_cast<std::size_t>(s)] == view) return static_cast<std::uint16_t>(1u << s);
   return 0;
 }
 
 std::uint16_t paletteSlotBit(LeafSide& side, ViewId view) {
+  auto& palette = side.palette;
   if (view == kNoView) return 0;
-  if (const std::uint16_t bit = paletteFindBit(side, view)) return bit;
+  if (const std::uint16_t bit = paletteFindBit(palette, view)) return bit;
   for (int s = 0; s < TsdfVolume::kViewSlots; ++s) {
-    if (side.palette[static_cast<std::size_t>(s)] == kNoView) {
-      side.palette[static_cast<std::size_t>(s)] = view;
+    if (palette[static_cast<std::size_t>(s)] == kNoView) {
+      palette[static_cast<std::size_t>(s)] = view;
+      side.slot_refs[static_cast<std::size_t>(s)] = 0;
       return static_cast<std::uint16_t>(1u << s);
     }
   }
   // Full: evict the least referenced slot (ties: the oldest view id). See volume_impl.hpp.
-  std::array<int, TsdfVolume::kViewSlots> refs{};
-  for (const std::uint16_t mask : side.view_mask)
-    for (int s = 0; s < TsdfVolume::kViewSlots; ++s)
-      refs[static_cast<std::size_t>(s)] += (mask >> s) & 1;
   int victim = 0;
   for (int s = 1; s < TsdfVolume::kViewSlots; ++s) {
     const auto si = static_cast<std::size_t>(s), vi = static_cast<std::size_t>(victim);
-    if (refs[si] < refs[vi] || (refs[si] == refs[vi] && side.palette[si] < side.palette[vi]))
-      victim = s;
+    const auto& refs = side.slot_refs;
+    if (refs[si] < refs[vi] || (refs[si] == refs[vi] && palette[si] < palette[vi])) victim = s;
   }
   const auto bit = static_cast<std::uint16_t>(1u << victim);
-  for (std::uint16_t& mask : side.view_mask) mask = static_cast<std::uint16_t>(mask & ~bit);
-  side.palette[static_cast<std::size_t>(victim)] = view;
+  const auto keep = static_cast<std::uint16_t>(~bit);
+  std::uint16_t* masks = side.voxels.viewMask();
+  for (std::uint32_t i = 0; i < side.voxels.size(); ++i)
+    masks[i] = static_cast<std::uint16_t>(masks[i] & keep);
+  palette[static_cast<std::size_t>(victim)] = view;
+  side.slot_refs[static_cast<std::size_t>(victim)] = 0;
   return bit;
+}
+
+void recountSlotRefs(LeafSide& side) {
+  side.slot_refs.fill(0);
+  const std::uint16_t* masks = side.voxels.viewMask();
+  for (std::uint32_t i = 0; i < side.voxels.size(); ++i)
+    for (std::uint32_t m = masks[i]; m; m &= m - 1)
+      ++side.slot_refs[static_cast<std::size_t>(std::countr_zero(m))];
 }
 
 StatusOr<std::unique_ptr<TsdfVolume>> TsdfVolume::create(const VolumeConfig& config) {
@@ -107,16 +120,16 @@ TsdfVolume::TsdfVolume(const VolumeConfig& config)
     : config_(config), impl_(std::make_unique<Impl>()) {
   if (Status s = config.validate(); !s) throw std::invalid_argument(s.toString());
   initOpenVdbOnce();
-  impl_->distance = DistanceGrid::create(static_cast<float>(config.truncation_m));
-  impl_->distance->setTransform(
-      openvdb::math::Transform::createLinearTransform(config.voxel_size_m));
-  impl_->distance->setGridClass(openvdb::GRID_LEVEL_SET);
-  impl_->distance->setName("distance");
+  impl_->grid = VoxelGrid::create(false);
+  impl_->grid->setTransform(openvdb::math::Transform::createLinearTransform(config.voxel_size_m));
+  impl_->grid->setName("voxels");
+  impl_->background_distance = static_cast<float>(config.truncation_m);
 }
 
 TsdfVolume::TsdfVolume(const TsdfVolume& other)
     : config_(other.config_), impl_(std::make_unique<Impl>()) {
-  impl_->distance = other.impl_->distance->deepCopy();  // leaves keep their transient index
+  impl_->grid = other.impl_->grid->deepCopy();  // leaves keep their transient index
+  impl_->background_distance = other.impl_->background_distance;
   impl_->sides = other.impl_->sides;
   impl_->free_sides = other.impl_->free_sides;
 }
@@ -139,24 +152,25 @@ BlockIndex TsdfVolume::blockOf(const VoxelIndex& ijk) {
 
 std::optional<VoxelState> TsdfVolume::voxel(const VoxelIndex& ijk) const {
   const openvdb::Coord c(ijk.x(), ijk.y(), ijk.z());
-  const DistanceLeaf* leaf = impl_->distance->tree().probeConstLeaf(c);
+  const VoxelLeaf* leaf = impl_->tree().probeConstLeaf(c);
   if (!leaf) return std::nullopt;
-  const auto offset = DistanceLeaf::coordToOffset(c);
+  const auto offset = VoxelLeaf::coordToOffset(c);
   if (!leaf->isValueOn(offset)) return std::nullopt;
-  return VoxelState{leaf->getValue(offset), impl_->side(*leaf).weight[offset]};
+  const CompactVoxels& v = impl_->side(*leaf).voxels;
+  const std::uint32_t k = activeRank(leaf->getValueMask(), offset);
+  return VoxelState{v.distance()[k], v.weight()[k]};
 }
 
 std::optional<double> TsdfVolume::sampleDistance(const Eigen::Vector3d& p_W,
                                                  float min_weight) const {
-  const openvdb::tree::ValueAccessor<const DistanceTree> acc(impl_->distance->tree());
+  const ConstVoxelAccessor acc(impl_->tree());
   FieldSample sample;
   if (!sampleField(acc, *impl_, config_.voxel_size_m, min_weight, p_W, sample)) return std::nullopt;
   return sample.distance_m;
 }
 
-bool sampleField(const openvdb::tree::ValueAccessor<const DistanceTree>& acc,
-                 const TsdfVolume::Impl& impl, double voxel_size, float min_weight,
-                 const Eigen::Vector3d& p_W, FieldSample& out) {
+bool sampleField(const ConstVoxelAccessor& acc, const TsdfVolume::Impl& impl, double voxel_size,
+                 float min_weight, const Eigen::Vector3d& p_W, FieldSample& out) {
   const Eigen::Vector3d q = p_W / voxel_size;
   const Eigen::Vector3d f = q.array().floor();
   const Eigen::Vector3d t = q - f;
@@ -167,13 +181,15 @@ bool sampleField(const openvdb::tree::ValueAccessor<const DistanceTree>& acc,
   for (int corner = 0; corner < 8; ++corner) {
     const openvdb::Coord c(base.x() + ((corner >> 2) & 1), base.y() + ((corner >> 1) & 1),
                            base.z() + (corner & 1));
-    const DistanceLeaf* leaf = acc.probeConstLeaf(c);
+    const VoxelLeaf* leaf = acc.probeConstLeaf(c);
     if (!leaf) return false;
-    const openvdb::Index offset = DistanceLeaf::coordToOffset(c);
+    const openvdb::Index offset = VoxelLeaf::coordToOffset(c);
     if (!leaf->isValueOn(offset)) return false;
-    const float w = impl.side(*leaf).weight[offset];
+    const CompactVoxels& v = impl.side(*leaf).voxels;
+    const std::uint32_t k = activeRank(leaf->getValueMask(), offset);
+    const float w = v.weight()[k];
     if (!(w > 0) || w < min_weight) return false;
-    d[static_cast<std::size_t>(corner)] = leaf->getValue(offset);
+    d[static_cast<std::size_t>(corner)] = v.distance()[k];
   }
   auto at = [&](int x, int y, int z) {
     return d[static_cast<std::size_t>((x << 2) | (y << 1) | z)];
@@ -198,12 +214,12 @@ bool sampleField(const openvdb::tree::ValueAccessor<const DistanceTree>& acc,
 std::vector<ViewId> TsdfVolume::viewsAt(const VoxelIndex& ijk) const {
   std::vector<ViewId> views;
   const openvdb::Coord c(ijk.x(), ijk.y(), ijk.z());
-  const DistanceLeaf* leaf = impl_->distance->tree().probeConstLeaf(c);
+  const VoxelLeaf* leaf = impl_->tree().probeConstLeaf(c);
   if (!leaf) return views;
-  const auto offset = DistanceLeaf::coordToOffset(c);
+  const auto offset = VoxelLeaf::coordToOffset(c);
   if (!leaf->isValueOn(offset)) return views;
   const LeafSide& side = impl_->side(*leaf);
-  const std::uint16_t mask = side.view_mask[offset];
+  const std::uint16_t mask = side.voxels.viewMask()[activeRank(leaf->getValueMask(), offset)];
   for (int s = 0; s < kViewSlots; ++s)
     if ((mask >> s) & 1) views.push_back(side.palette[static_cast<std::size_t>(s)]);
   std::sort(views.begin(), views.end());
@@ -212,9 +228,9 @@ std::vector<ViewId> TsdfVolume::viewsAt(const VoxelIndex& ijk) const {
 
 std::optional<VoxelPlane> TsdfVolume::planeAt(const VoxelIndex& ijk) const {
   const openvdb::Coord c(ijk.x(), ijk.y(), ijk.z());
-  const DistanceLeaf* leaf = impl_->distance->tree().probeConstLeaf(c);
+  const VoxelLeaf* leaf = impl_->tree().probeConstLeaf(c);
   if (!leaf) return std::nullopt;
-  const auto offset = static_cast<std::uint16_t>(DistanceLeaf::coordToOffset(c));
+  const auto offset = static_cast<std::uint16_t>(VoxelLeaf::coordToOffset(c));
   const auto& moments = impl_->side(*leaf).moments;
   const auto it =
       std::lower_bound(moments.begin(), moments.end(), offset,
@@ -241,39 +257,47 @@ std::optional<VoxelPlane> TsdfVolume::planeAt(const VoxelIndex& ijk) const {
 }
 
 std::size_t TsdfVolume::observedVoxelCount() const {
-  return static_cast<std::size_t>(impl_->distance->tree().activeVoxelCount());
+  return static_cast<std::size_t>(impl_->tree().activeVoxelCount());
 }
 
-std::size_t TsdfVolume::blockCount() const { return impl_->distance->tree().leafCount(); }
+std::size_t TsdfVolume::blockCount() const { return impl_->tree().leafCount(); }
 
 std::vector<BlockIndex> TsdfVolume::blocks() const {
   std::vector<BlockIndex> out;
   out.reserve(blockCount());
-  for (auto it = impl_->distance->tree().cbeginLeaf(); it; ++it)
-    out.push_back(toBlockIndex(it->origin()));
+  for (auto it = impl_->tree().cbeginLeaf(); it; ++it) out.push_back(toBlockIndex(it->origin()));
   std::sort(out.begin(), out.end());
   return out;
 }
 
 MemoryUsage TsdfVolume::memoryUsage() const {
   MemoryUsage m;
-  m.tree_bytes = static_cast<std::size_t>(impl_->distance->tree().memUsage());
-  const std::size_t leaves = blockCount();
-  m.weight_bytes = leaves * sizeof(LeafSide::weight);
-  m.view_bank_bytes = leaves * (sizeof(LeafSide::view_mask) + sizeof(LeafSide::palette));
-  for (auto it = impl_->distance->tree().cbeginLeaf(); it; ++it)
-    m.moment_bytes += impl_->side(*it).moments.capacity() * sizeof(VoxelMoments) +
-                      sizeof(std::vector<VoxelMoments>);
+  // Topology tree, plus per leaf its side block's fixed part and the observed voxels'
+  // distances (the distance is what the tree stood for); weights and view masks separately.
+  m.tree_bytes = static_cast<std::size_t>(impl_->tree().memUsage());
+  // The allocator's per-block overhead (glibc: an 8-byte header, 16-byte granules).
+  constexpr std::size_t kMallocOverhead = 16;
+  for (auto it = impl_->tree().cbeginLeaf(); it; ++it) {
+    const LeafSide& side = impl_->side(*it);
+    const std::size_t cap = side.voxels.heapBytes() / CompactVoxels::kBytesPerVoxel;
+    m.tree_bytes += sizeof(CompactVoxels) + (cap ? kMallocOverhead : 0) + cap * sizeof(float);
+    m.weight_bytes += cap * sizeof(float);
+    m.view_bank_bytes +=
+        cap * sizeof(std::uint16_t) + sizeof(LeafSide::palette) + sizeof(LeafSide::slot_refs);
+    m.moment_bytes +=
+        side.moments.capacity() * sizeof(VoxelMoments) + sizeof(std::vector<VoxelMoments>);
+  }
   return m;
 }
 
 void TsdfVolume::forEachObservedVoxel(
     const std::function<void(const VoxelIndex&, const VoxelState&)>& f) const {
-  for (auto leaf = impl_->distance->tree().cbeginLeaf(); leaf; ++leaf) {
-    const LeafSide& side = impl_->side(*leaf);
-    for (auto v = leaf->cbeginValueOn(); v; ++v) {
+  for (auto leaf = impl_->tree().cbeginLeaf(); leaf; ++leaf) {
+    const CompactVoxels& voxels = impl_->side(*leaf).voxels;
+    std::uint32_t k = 0;
+    for (auto v = leaf->cbeginValueOn(); v; ++v, ++k) {
       const openvdb::Coord c = v.getCoord();
-      f(VoxelIndex(c.x(), c.y(), c.z()), VoxelState{*v, side.weight[v.pos()]});
+      f(VoxelIndex(c.x(), c.y(), c.z()), VoxelState{voxels.distance()[k], voxels.weight()[k]});
     }
   }
 }

@@ -46,7 +46,7 @@ StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume,
   std::vector<float> zbuf(static_cast<std::size_t>(cw) * static_cast<std::size_t>(ch),
                           std::numeric_limits<float>::infinity());
 
-  for (auto leaf = impl.distance->tree().cbeginLeaf(); leaf; ++leaf) {
+  for (auto leaf = impl.tree().cbeginLeaf(); leaf; ++leaf) {
     // Cull whole leaves by their bounding sphere against range and image.
     const openvdb::Coord o = leaf->origin();
     const Eigen::Vector3d centre_W =
@@ -62,9 +62,10 @@ StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume,
         continue;
     }
     const LeafSide& side = impl.side(*leaf);
-    for (auto it = leaf->cbeginValueOn(); it; ++it) {
-      const auto off = it.pos();
-      if (std::abs(*it) > band || side.weight[off] < q.min_weight) continue;
+    const CompactVoxels& voxels = side.voxels;
+    std::uint32_t k = 0;
+    for (auto it = leaf->cbeginValueOn(); it; ++it, ++k) {
+      if (std::abs(voxels.distance()[k]) > band || voxels.weight()[k] < q.min_weight) continue;
       const openvdb::Coord c = it.getCoord();
       const Eigen::Vector3d p_C = T_C_W * (Eigen::Vector3d(c.x(), c.y(), c.z()) * vs);
       if (p_C.z() < q.min_range_m || p_C.z() > q.max_range_m) continue;
@@ -76,7 +77,7 @@ StatusOr<std::vector<ViewVotes>> visibleViews(const TsdfVolume& volume,
       const auto z = static_cast<float>(p_C.z());
       float& zb = zbuf[static_cast<std::size_t>(cell)];
       zb = std::min(zb, z);
-      candidates.push_back({z, cell, side.view_mask[off], &side.palette});
+      candidates.push_back({z, cell, voxels.viewMask()[k], &side.palette});
     }
   }
 

@@ -172,6 +172,42 @@ TEST(Moments, PlaneFromSurfacePoints) {
   EXPECT_GT(p->weight, 3);
 }
 
+// Storage is sparse per leaf: weights and view masks cost their bytes per observed voxel (plus
+// at most 23 voxels of allocation slack per leaf), however full the leaves are, and
+// de-integration gives the storage back. Dense per-leaf arrays would cost 512 voxels' worth
+// per leaf.
+TEST(Memory, SideStorageScalesWithObservedVoxels) {
+  TsdfVolume volume(config5cm());
+  auto check = [&](const char* when) {
+    const MemoryUsage m = volume.memoryUsage();
+    const std::size_t observed = volume.observedVoxelCount(), leaves = volume.blockCount();
+    const std::size_t slack = 23 * leaves;
+    EXPECT_GE(m.weight_bytes, 4 * observed) << when;
+    EXPECT_LE(m.weight_bytes, 4 * (observed + slack)) << when;
+    EXPECT_LE(m.view_bank_bytes, 2 * (observed + slack) + leaves * (4 + 2) * TsdfVolume::kViewSlots)
+        << when;
+    EXPECT_LT(observed, leaves * TsdfVolume::kLeafVoxels / 2) << when << ": leaves not sparse";
+    return m;
+  };
+  const Eigen::Vector3d o1(3, 0, 0.5), o2(0.5, 3, 0.2);
+  PointIntegrationOptions a;
+  a.view_id = 1;
+  ASSERT_TRUE(
+      integratePoints(volume, Eigen::Isometry3d::Identity(), o1, sphereScan(o1, 20000, 1), a)
+          .isOk());
+  const MemoryUsage first = check("after view 1");
+  const auto scan2 = sphereScan(o2, 20000, 2);
+  PointIntegrationOptions b;
+  b.view_id = 2;
+  ASSERT_TRUE(integratePoints(volume, Eigen::Isometry3d::Identity(), o2, scan2, b).isOk());
+  const MemoryUsage both = check("after view 2");
+  EXPECT_GT(both.weight_bytes, first.weight_bytes);
+  b.deintegrate = true;
+  ASSERT_TRUE(integratePoints(volume, Eigen::Isometry3d::Identity(), o2, scan2, b).isOk());
+  const MemoryUsage back = check("after removing view 2");
+  EXPECT_LT(back.weight_bytes, both.weight_bytes);
+}
+
 // Run under ThreadSanitizer by .ci/tsan: a large scan and a depth image so that TBB spreads
 // the per-leaf phase over both cores; results must equal a single-threaded run bit for bit.
 TEST(Threading, ParallelIntegrationIsDeterministicAndRaceFree) {

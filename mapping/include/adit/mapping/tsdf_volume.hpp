@@ -3,15 +3,18 @@
 // the surface points that fell in them (002 Sect. III).
 //
 // Storage (the "one lookup per voxel update" rule of DESIGN.md):
-//   * the signed distance lives in an OpenVDB FloatTree (8^3 leaves), so OpenVDB's own tools,
-//     samplers and file format work on it unchanged;
-//   * each allocated leaf has a side block -- weight (float), a 16-bit view mask per voxel and
-//     a palette of 16 view ids, plus sparse per-voxel moments -- found through the leaf's
-//     transient data word, not through a second tree. One accessor lookup reaches the leaf and
-//     with it everything the voxel owns; integrators go further and resolve the leaf once per
-//     batch of updates, then index arrays directly.
-//   Two grids with shared topology would cost a second tree walk per leaf and could not hold
-//   the palette; a packed custom value type would break `vdb_print` and OpenVDB's samplers.
+//   * the topology -- which voxels are observed -- is an OpenVDB tree of value masks
+//     (8^3 leaves of 64 bytes of bits; internal nodes of 8^3 and 16^3 children);
+//   * each allocated leaf has a side block found through the leaf's transient data word, not
+//     through a second tree: the observed voxels' distance (float), weight (float) and 16-bit
+//     view mask, stored sparsely (10 bytes per observed voxel, in the order of the leaf's
+//     mask), a palette of 16 view ids, and sparse per-voxel moments. One accessor lookup
+//     reaches the leaf and with it everything the voxel owns; integrators resolve the leaf
+//     once per batch of updates, expand it into a dense per-thread copy, and write it back.
+//   Dense per-leaf arrays (an OpenVDB FloatTree for the distance plus dense weight and mask
+//   arrays) cost 39 bytes per observed voxel on a scanned tunnel, whose leaves are only 28 %
+//   full; the sparse layout costs 12. Snapshots write the distance as a standard level-set
+//   FloatGrid, so `vdb_print` and OpenVDB's tools read the files unchanged.
 //
 // Geometry: voxel (i, j, k) is centred at (i, j, k) * voxel_size_m in the world frame W.
 // A voxel is *observed* when its weight is positive; only observed voxels are active in the
@@ -64,9 +67,11 @@ struct VoxelPlane {
 };
 
 struct MemoryUsage {
-  std::size_t tree_bytes = 0;       // OpenVDB memUsage() of the distance tree
-  std::size_t weight_bytes = 0;     // weights of allocated leaves
-  std::size_t view_bank_bytes = 0;  // masks and palettes
+  // OpenVDB memUsage() of the topology tree, plus the observed voxels' distances and each
+  // leaf's side-block bookkeeping (allocation headers included).
+  std::size_t tree_bytes = 0;
+  std::size_t weight_bytes = 0;     // weights of observed voxels (allocated capacity)
+  std::size_t view_bank_bytes = 0;  // masks (allocated capacity), palettes, slot counts
   std::size_t moment_bytes = 0;     // sparse per-voxel moments
   std::size_t totalBytes() const {
     return tree_bytes + weight_bytes + view_bank_bytes + moment_bytes;
