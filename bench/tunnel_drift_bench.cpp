@@ -33,6 +33,7 @@
 #include <string>
 #include <vector>
 
+#include <Eigen/Geometry>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -79,6 +80,104 @@ struct Options {
   // --dump K DIR: frame set K's rectified left images, disparity and features per rig as PNGs.
   std::int64_t dump_frame = -1;
   fs::path dump_dir;
+  // --stop-after N: track only the first N frame sets of the (cached, full) dataset; unlike
+  // --frames it does not change the dataset key, so nothing is re-rendered.
+  std::int64_t stop_after = -1;
+  // --trace FILE: one CSV line per frame set, the error decomposed in the true body frame, the
+  // reference and its link error (diagnosis of where drift arises).
+  fs::path trace;
+  // --true-calibration: track with the simulator's true rigs instead of the manifest's
+  // perturbed ones (how much of the drift the calibration error alone explains).
+  bool true_calibration = false;
+  double reanchor_m = -1;  // --reanchor-m M: VisualOdometryConfig::reanchor_distance_m (0 = off)
+};
+
+// Rotation vector (axis * angle) of a rotation matrix.
+Eigen::Vector3d rotationVector(const Eigen::Matrix3d& R) {
+  const Eigen::AngleAxisd aa(R);
+  return aa.angle() * aa.axis();
+}
+
+// The calibration error's own effect on a rig's 3-D points (no image noise, no matching): points
+// of the true left camera's view at depths 1-8 m are projected by the TRUE models (the pixels
+// the simulator renders) and triangulated with the CALIBRATED ones (what the tracker does, up to
+// the rectifying rotation), both in the body frame. A similarity fitted to the pairs gives the
+// scale error (a baseline, focal or disparity-offset error scales every displacement alike, and
+// no odometry can remove it) and the rotation; the rest is a depth-dependent distortion.
+struct CalibrationEffect {
+  double scale_minus_1 = 0;
+  double rotation_deg = 0;
+  double residual_rms_m = 0;
+  double depth_error_rel_2m = 0, depth_error_rel_5m = 0;  // (Z' - Z) / Z on the optical axis
+};
+
+Eigen::Vector3d triangulateMidpoint(const StereoRig& rig, const Eigen::Vector2d& uL,
+                                    const Eigen::Vector2d& uR) {
+  const Eigen::Vector3d dL = rig.left.backproject(uL);
+  const Eigen::Vector3d dR = rig.T_L_R.linear() * rig.right.backproject(uR);
+  const Eigen::Vector3d oR = rig.T_L_R.translation();
+  // min |s dL - (oR + t dR)|: 2x2 normal equations.
+  const double a = dL.dot(dL), b = dL.dot(dR), c = dR.dot(dR), d = dL.dot(oR), e = dR.dot(oR);
+  const double den = a * c - b * b;
+  const double sL = (d * c - b * e) / den, tR = (b * d - a * e) / den;
+  return 0.5 * (sL * dL + oR + tR * dR);
+}
+
+CalibrationEffect calibrationEffect(const StereoRig& truth, const StereoRig& calibrated,
+                                    const Eigen::Isometry3d& T_B_L) {
+  std::vector<Eigen::Vector3d> x, y;
+  const auto pointAt = [&](const StereoRig& rig, const Eigen::Vector3d& p_L) {
+    const Eigen::Vector2d uL = truth.left.project(p_L);
+    const Eigen::Vector2d uR = truth.right.project(truth.T_L_R.inverse() * p_L);
+    return triangulateMidpoint(rig, uL, uR);
+  };
+  for (double depth : {1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0}) {
+    for (int iy = 1; iy < 8; ++iy) {
+      for (int ix = 1; ix < 8; ++ix) {
+        const Eigen::Vector2d px(truth.left.width_px * ix / 8.0, truth.left.height_px * iy / 8.0);
+        const Eigen::Vector3d p_L = truth.left.backproject(px) * depth;
+        const Eigen::Vector2d uR = truth.right.project(truth.T_L_R.inverse() * p_L);
+        if (uR.x() < 0 || uR.x() >= truth.right.width_px) continue;
+        x.push_back(T_B_L * p_L);
+        y.push_back(T_B_L * pointAt(calibrated, p_L));
+      }
+    }
+  }
+  CalibrationEffect out;
+  const auto n = static_cast<Eigen::Index>(x.size());
+  Eigen::MatrixXd X(3, n), Y(3, n);
+  for (Eigen::Index i = 0; i < n; ++i) {
+    X.col(i) = x[static_cast<std::size_t>(i)];
+    Y.col(i) = y[static_cast<std::size_t>(i)];
+  }
+  const Eigen::MatrixXd S = Eigen::umeyama(X, Y, true);
+  const Eigen::Matrix3d sR = S.topLeftCorner<3, 3>();
+  const double scale = std::cbrt(sR.determinant());
+  out.scale_minus_1 = scale - 1.0;
+  out.rotation_deg = Eigen::AngleAxisd(Eigen::Matrix3d(sR / scale)).angle() * 180.0 / M_PI;
+  double ss = 0;
+  for (Eigen::Index i = 0; i < n; ++i) {
+    const Eigen::Vector3d r = (sR * X.col(i) + S.topRightCorner<3, 1>()) - Y.col(i);
+    ss += r.squaredNorm();
+  }
+  out.residual_rms_m = std::sqrt(ss / static_cast<double>(std::max<Eigen::Index>(1, n)));
+  const auto axial = [&](double z) {
+    const Eigen::Vector3d p_L =
+        truth.left.backproject(Eigen::Vector2d(truth.left.cx_px, truth.left.cy_px)) * z;
+    return (pointAt(calibrated, p_L).z() - p_L.z()) / p_L.z();
+  };
+  out.depth_error_rel_2m = axial(2.0);
+  out.depth_error_rel_5m = axial(5.0);
+  return out;
+}
+
+// What the trace remembers of a fused view: frame index, leg, true and estimated body pose.
+struct ViewRecord {
+  std::size_t k = 0;
+  bool returning = false;
+  double true_distance_m = 0;
+  Eigen::Isometry3d T_W_B_true = Eigen::Isometry3d::Identity();
+  Eigen::Isometry3d T_W_B_est = Eigen::Isometry3d::Identity();
 };
 
 // What the tracker saw in one frame set, as images (--dump): per rig the rectified left image
@@ -256,6 +355,38 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     std::fprintf(stderr, "tunnel_drift: %s\n", body.status().toString().c_str());
     return 1;
   }
+  if (o.true_calibration) {
+    // The rigs the simulator rendered with (sim::makeVehicleRig at the dataset's size); the
+    // mounts T_V_L are the manifest's already (the simulator perturbs only the rigs).
+    sim::VehicleRigConfig vc;
+    vc.width_px = o.width;
+    vc.height_px = o.height;
+    const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+    if (truth_rigs.rigs.size() != body->rigs.size()) {
+      std::fprintf(stderr, "tunnel_drift: --true-calibration: rig count differs\n");
+      return 1;
+    }
+    for (std::size_t r = 0; r < body->rigs.size(); ++r) {
+      body->rigs[r].rig = truth_rigs.rigs[r];
+      body->rigs[r].T_B_L = truth_rigs.T_V_L[r];
+    }
+    bench::note("  --true-calibration: tracking with the simulator's true rigs");
+  }
+  {
+    sim::VehicleRigConfig vc;
+    vc.width_px = o.width;
+    vc.height_px = o.height;
+    const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+    for (std::size_t r = 0; r < std::min(truth_rigs.rigs.size(), body->rigs.size()); ++r) {
+      const CalibrationEffect ce =
+          calibrationEffect(truth_rigs.rigs[r], body->rigs[r].rig, truth_rigs.T_V_L[r]);
+      bench::note(
+          "  calibration error alone, rig %zu: scale %+.5f, rotation %.4f deg, residual %.4f m "
+          "rms; depth error on the axis %+.4f %% at 2 m, %+.4f %% at 5 m",
+          r, ce.scale_minus_1, ce.rotation_deg, ce.residual_rms_m, 100 * ce.depth_error_rel_2m,
+          100 * ce.depth_error_rel_5m);
+    }
+  }
   std::map<std::int64_t, Eigen::Isometry3d> truth;
   for (const GroundTruthPose& p : surveyGroundTruth(*reader, *body)) truth[p.stamp_ns] = p.T_W_S;
   auto source = SurveyFrameSource::create(&*reader, *body);
@@ -276,6 +407,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   config.stereo.fill_holes = false;  // holes are not measurements
   if (o.downsample > 0) config.stereo.downsample = o.downsample;
   if (o.max_fused_sigma_m > 0) config.max_fused_sigma_m = o.max_fused_sigma_m;
+  if (o.reanchor_m >= 0) config.reanchor_distance_m = o.reanchor_m;
   mapping::TsdfVolume volume(volumeConfig());
   mapping::KeyframeStore keyframes;
   LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
@@ -290,12 +422,32 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   std::vector<EvaluationView> views;
   double true_distance_m = 0;
   std::optional<Eigen::Isometry3d> previous_truth;
-  double turn_error_m = 0, turn_distance_m = 0;
+  double turn_error_m = 0, turn_distance_m = 0, turn_sigma_m = 0;
   bool came_back = false;
   Eigen::Isometry3d final_truth = config.T_W_B_start, final_estimate = config.T_W_B_start;
+  std::FILE* trace = nullptr;
+  if (!o.trace.empty()) {
+    // One file per run: with several speeds, FILE_<speed tag>.
+    const fs::path path = o.speeds.size() > 1 ? fs::path(o.trace.string() + "_" + tag) : o.trace;
+    trace = std::fopen(path.c_str(), "w");
+    if (!trace) {
+      std::fprintf(stderr, "tunnel_drift: cannot write %s\n", path.c_str());
+      return 1;
+    }
+    // Errors (estimate - truth) in the TRUE body frame: x along-track, y lateral (left), z
+    // up; rotation error R_true^T R_est as a rotation vector (roll x, pitch y, yaw z), deg.
+    // link_*: the registration's own error, (T_W_Br^-1 T_W_B) estimated vs true, in Br.
+    std::fprintf(trace,
+                 "k,returning,state,view,ref,switched,matched,inliers,ratio,inl_rig0,inl_rig1,"
+                 "window_px,true_dist_m,err_x,err_y,err_z,err_m,roll_deg,pitch_deg,yaw_deg,"
+                 "sigma_m,ref_k,ref_returning,ref_gap_m,link_x,link_y,link_z,link_rot_deg,"
+                 "ref_err_m\n");
+  }
+  std::map<mapping::ViewId, ViewRecord> view_records;
   const auto t0 = Clock::now();
   std::size_t k = 0;
   for (;; ++k) {
+    if (o.stop_after >= 0 && static_cast<std::int64_t>(k) >= o.stop_after) break;
     auto next = source->next();
     if (!next) {
       std::fprintf(stderr, "tunnel_drift: %s\n", next.status().toString().c_str());
@@ -330,8 +482,45 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     if (!returning) {  // the last outbound frame: the turn-around (002 scores drift there)
       turn_error_m = (tracked->T_W_B.translation() - T_W_B_true.translation()).norm();
       turn_distance_m = true_distance_m;
+      turn_sigma_m = (*vo)->drift().sigma_position_m;
     }
     final_estimate = tracked->T_W_B;
+    if (tracked->state != TrackingState::kLost)
+      view_records[tracked->view] = {k, returning, true_distance_m, T_W_B_true, tracked->T_W_B};
+    if (trace) {
+      const Eigen::Matrix3d R_true = T_W_B_true.linear();
+      const Eigen::Vector3d e =
+          R_true.transpose() * (tracked->T_W_B.translation() - T_W_B_true.translation());
+      const Eigen::Vector3d rot =
+          rotationVector(R_true.transpose() * tracked->T_W_B.linear()) * 180.0 / M_PI;
+      const auto inl = [&](std::size_t r) {
+        return r < tracked->inliers_per_rig.size() ? tracked->inliers_per_rig[r] : std::size_t{0};
+      };
+      std::fprintf(trace,
+                   "%zu,%d,%s,%u,%u,%d,%zu,%zu,%.4f,%zu,%zu,%.2f,%.4f,%.5f,%.5f,%.5f,%.5f,"
+                   "%.5f,%.5f,%.5f,%.5f",
+                   k, returning ? 1 : 0, trackingStateName(tracked->state), tracked->view,
+                   tracked->reference, tracked->reference_switched ? 1 : 0,
+                   tracked->features_matched, tracked->inliers, tracked->inlier_ratio, inl(0),
+                   inl(1), tracked->mean_search_window_px, true_distance_m, e.x(), e.y(), e.z(),
+                   e.norm(), rot.x(), rot.y(), rot.z(), (*vo)->drift().sigma_position_m);
+      const auto ref = view_records.find(tracked->reference);
+      if (tracked->state == TrackingState::kTracked && ref != view_records.end()) {
+        const ViewRecord& rv = ref->second;
+        const Eigen::Isometry3d link_est = rv.T_W_B_est.inverse() * tracked->T_W_B;
+        const Eigen::Isometry3d link_true = rv.T_W_B_true.inverse() * T_W_B_true;
+        const Eigen::Vector3d dl = link_est.translation() - link_true.translation();
+        const double dr =
+            rotationVector(link_true.linear().transpose() * link_est.linear()).norm() * 180.0 /
+            M_PI;
+        std::fprintf(trace, ",%zu,%d,%.4f,%.5f,%.5f,%.5f,%.5f,%.5f\n", rv.k, rv.returning ? 1 : 0,
+                     (T_W_B_true.translation() - rv.T_W_B_true.translation()).norm(), dl.x(),
+                     dl.y(), dl.z(), dr,
+                     (rv.T_W_B_est.translation() - rv.T_W_B_true.translation()).norm());
+      } else {
+        std::fprintf(trace, ",,,,,,,,\n");
+      }
+    }
     if (tracked->state != TrackingState::kLost) {
       Status s = fuseInto(returning ? inbound : outbound, *tracked, config.max_depth_m);
       if (s) s = fuseInto(at_truth, *tracked, config.max_depth_m, &T_W_B_true);
@@ -363,6 +552,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     }
   }
   const double track_s = seconds(t0, Clock::now());
+  if (trace) std::fclose(trace);
   const DriftStatistics& d = (*vo)->drift();
   const double actual_error_m = (final_estimate.translation() - final_truth.translation()).norm();
   const double drift_pct = true_distance_m > 0 ? 100.0 * actual_error_m / true_distance_m : 0;
@@ -378,8 +568,16 @@ int runOne(const Options& o, double speed, bench::Report& report) {
 
   report.info("distance_m_" + tag, true_distance_m, 2);
   report.atMost("drift_pct_" + tag, drift_pct, 1.0, 3);
-  if (came_back && turn_distance_m > 0)  // out and back: errors may cancel at the end
+  if (came_back && turn_distance_m > 0) {  // out and back: errors may cancel at the end
     report.atMost("drift_pct_at_turn_" + tag, 100.0 * turn_error_m / turn_distance_m, 1.0, 3);
+    // The predicted 1-sigma against the error at the turn too: at the end of a run whose return
+    // leg re-anchors to its outbound views the error is that of the first views (millimetres),
+    // and the factor there says little about the covariance of the chain.
+    report.info("predicted_sigma_at_turn_m_" + tag, turn_sigma_m, 4);
+    if (turn_sigma_m > 0 && turn_error_m > 0)
+      report.info("sigma_factor_at_turn_" + tag,
+                  std::max(turn_sigma_m / turn_error_m, turn_error_m / turn_sigma_m), 2);
+  }
   // A run's figures mean little when it was not tracked (a lost tracker coasting back to the
   // start can end near it).
   report.atLeast("tracked_share_" + tag,
@@ -553,6 +751,14 @@ int main(int argc, char** argv) {
       o.downsample = std::atoi(argv[++i]);
     else if (arg("--progress-every"))
       o.progress_every = std::max(1, std::atoi(argv[++i]));
+    else if (arg("--stop-after"))
+      o.stop_after = std::atoll(argv[++i]);
+    else if (arg("--reanchor-m"))
+      o.reanchor_m = std::atof(argv[++i]);
+    else if (arg("--trace"))
+      o.trace = argv[++i];
+    else if (std::strcmp(argv[i], "--true-calibration") == 0)
+      o.true_calibration = true;
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
     else {
@@ -561,7 +767,8 @@ int main(int argc, char** argv) {
           "usage: tunnel_drift_bench [--data DIR] [--cache DIR] [--keep DIR] [--scene "
           "NAME] [--speeds 0.3,0.4,0.5] [--frames N] [--length-m L] [--route-m M] [--width W] "
           "[--height H] [--seed S] [--progress-every N] [--dump K DIR] [--downsample 1|2|4] "
-          "[--max-fused-sigma M]\n");
+          "[--max-fused-sigma M] [--stop-after N] [--trace FILE.csv] [--true-calibration] "
+          "[--reanchor-m M]\n");
       return 2;
     }
   }

@@ -155,6 +155,12 @@ Status VisualOdometryConfig::validate() const {
   if (!(unknown_motion_sigma_rad > 0)) {
     return Status::invalidArgument("unknown_motion_sigma_rad", "must be positive");
   }
+  if (!(reanchor_distance_m >= 0)) {
+    return Status::invalidArgument("reanchor_distance_m", "must be >= 0");
+  }
+  if (!(reanchor_covariance_ratio > 0 && reanchor_covariance_ratio <= 1)) {
+    return Status::invalidArgument("reanchor_covariance_ratio", "in (0, 1]");
+  }
   if (!(sigma_disparity_offset_px >= 0)) {
     return Status::invalidArgument("sigma_disparity_offset_px", "must be >= 0");
   }
@@ -361,6 +367,7 @@ struct Registration {
   double ratio = 0;
   double scale_variance = 0;  // from the calibration's disparity offset (see the config)
   MatchStatistics stats;
+  std::vector<std::size_t> inliers_per_rig;
 };
 
 class VisualOdometryImpl final : public VisualOdometry {
@@ -415,6 +422,23 @@ class VisualOdometryImpl final : public VisualOdometry {
   PoseCovariance6d C_Br_Blast_ = PoseCovariance6d::Zero();
   // The chain covariance (002 Eq. (7), without the scale term) of this run's views.
   std::unordered_map<mapping::ViewId, PoseCovariance6d> chain_covariance_;
+  // This run's fused views (id, body pose, translation trace of the chain covariance), in
+  // order: the cheap test whether re-anchoring (config reanchor_distance_m) can find anything
+  // before the view bank is asked.
+  struct RunView {
+    mapping::ViewId id = mapping::kNoView;
+    Eigen::Isometry3d T_W_B = Eigen::Isometry3d::Identity();
+    double trace = 0;
+  };
+  std::vector<RunView> run_views_;
+  // The view bank's candidate for re-anchoring (see the config), nullopt when none.
+  StatusOr<std::optional<mapping::ViewId>> reanchorCandidate(
+      const std::vector<mapping::VisibleViewsQuery>& queries, const Eigen::Isometry3d& T_W_B_pred);
+  double chainTrace(mapping::ViewId id) const {
+    const auto it = chain_covariance_.find(id);
+    return it == chain_covariance_.end() ? std::numeric_limits<double>::infinity()
+                                         : it->second.topLeftCorner<3, 3>().trace();
+  }
   double scale_variance_sum_ = 0;
   std::size_t scale_variance_n_ = 0;
   // Cache of the deserialised reference features.
@@ -523,6 +547,45 @@ StatusOr<std::vector<RigFrame>> VisualOdometryImpl::perRig(const StereoFrameSet&
     }
   }
   return out;
+}
+
+StatusOr<std::optional<mapping::ViewId>> VisualOdometryImpl::reanchorCandidate(
+    const std::vector<mapping::VisibleViewsQuery>& queries, const Eigen::Isometry3d& T_W_B_pred) {
+  const double w = config_.reference_selection.rotation_weight_m_per_rad;
+  const double limit = config_.reanchor_covariance_ratio * chainTrace(reference_);
+  // A reference of another run (a server map) has no chain covariance here: left alone.
+  if (!std::isfinite(limit)) return std::optional<mapping::ViewId>{};
+  // In memory first: is any view of this run near enough and less uncertain?
+  bool any = false;
+  for (const RunView& v : run_views_) {
+    if (v.trace < limit &&
+        mapping::poseDistance(v.T_W_B, T_W_B_pred, w) <= config_.reanchor_distance_m) {
+      any = true;
+      break;
+    }
+  }
+  if (!any) return std::optional<mapping::ViewId>{};
+  // 002 Sect. IV-A: the views recorded in the surface voxels the predicted cameras should see.
+  std::map<mapping::ViewId, std::size_t> votes;
+  for (const auto& q : queries) {
+    auto v = map_->visibleViews(q);
+    if (!v) return v.status();
+    for (const auto& vv : *v) votes[vv.view] += vv.voxels;
+  }
+  std::optional<mapping::ViewId> best;
+  double best_trace = limit;
+  for (const auto& [id, n] : votes) {  // ascending ids: ties keep the older view
+    if (n < config_.reference_selection.min_votes || id == mapping::kNoView || id == reference_)
+      continue;
+    const double t = chainTrace(id);
+    if (!(t < best_trace)) continue;
+    const auto kf = map_->keyframe(id);
+    if (!kf || mapping::poseDistance(kf->T_W_S, T_W_B_pred, w) > config_.reanchor_distance_m)
+      continue;
+    best = id;
+    best_trace = t;
+  }
+  return best;
 }
 
 const FrameFeatures* VisualOdometryImpl::referenceFeatures(mapping::ViewId id,
@@ -655,6 +718,7 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
       sum[m.new_rig] += z / (rs.geometry.fx_px * rs.geometry.baseline_m);
       ++count[m.new_rig];
     }
+    reg.inliers_per_rig = count;
     double var = 0;
     for (std::size_t r = 0; r < rigs_.size(); ++r) {
       if (count[r] == 0) continue;
@@ -720,8 +784,46 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     const auto keepBest = [&](const Registration& r) {
       if (r.ok && (!best.ok || r.inliers > best.inliers)) best = r;
     };
+    std::vector<mapping::VisibleViewsQuery> queries;
+    for (const RigState& rs : rigs_) {
+      mapping::VisibleViewsQuery q;
+      q.T_W_C = T_W_B_pred * rs.T_B_Cr;
+      q.intrinsics = rs.intrinsics;
+      q.max_range_m = config_.max_depth_m;
+      q.min_weight = config_.reference_query_min_weight;
+      queries.push_back(q);
+    }
+    // 0. Re-anchoring to an older view of the same place (see the config).
+    if (config_.reanchor_distance_m > 0 && reference_ != mapping::kNoView &&
+        reference_ != kCoastedView && !switch_reference_ && !have_coast_) {
+      // The reference's pose: from this run's views (ascending ids), else from the map.
+      std::optional<Eigen::Isometry3d> T_W_Bref;
+      const auto it =
+          std::lower_bound(run_views_.begin(), run_views_.end(), reference_,
+                           [](const RunView& v, mapping::ViewId id) { return v.id < id; });
+      if (it != run_views_.end() && it->id == reference_) {
+        T_W_Bref = it->T_W_B;
+      } else if (auto kf = map_->keyframe(reference_)) {
+        T_W_Bref = kf->T_W_S;
+      }
+      if (T_W_Bref && mapping::poseDistance(*T_W_Bref, T_W_B_pred,
+                                            config_.reference_selection.rotation_weight_m_per_rad) >
+                          config_.reanchor_distance_m) {
+        auto candidate = reanchorCandidate(queries, T_W_B_pred);
+        if (!candidate) return candidate.status();
+        if (*candidate) {
+          Registration r = attempt(**candidate);
+          if (good(r)) {
+            reg = r;
+            switched = true;
+          } else {
+            keepBest(r);
+          }
+        }
+      }
+    }
     // 1. The current reference, kept while its inlier ratio stays >= 0.7 (002 Sect. V).
-    if (reference_ != mapping::kNoView && !switch_reference_) {
+    if (!reg.ok && reference_ != mapping::kNoView && !switch_reference_) {
       Registration r = attempt(reference_);
       if (good(r)) {
         reg = r;
@@ -731,15 +833,6 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     }
     // 2. A new reference through the view bank (002 Sect. IV-A), then the most recent view.
     if (!reg.ok) {
-      std::vector<mapping::VisibleViewsQuery> queries;
-      for (const RigState& rs : rigs_) {
-        mapping::VisibleViewsQuery q;
-        q.T_W_C = T_W_B_pred * rs.T_B_Cr;
-        q.intrinsics = rs.intrinsics;
-        q.max_range_m = config_.max_depth_m;
-        q.min_weight = config_.reference_query_min_weight;
-        queries.push_back(q);
-      }
       auto chosen =
           selectReferenceView(*map_, queries, T_W_B_pred, config_.reference_selection, tried);
       if (!chosen) return chosen.status();
@@ -796,6 +889,7 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     out.features_predicted = reg.stats.predicted_inside;
     out.features_correlated = reg.stats.correlated;
     out.mean_search_window_px = reg.stats.mean_window_px;
+    out.inliers_per_rig = reg.inliers_per_rig;
   } else {
     out.state = TrackingState::kLost;
     T_W_B = T_W_B_pred;
@@ -912,7 +1006,10 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
   C_W_B_ = C_W_B;
   last_stamp_ns_ = frames.stamp_ns;
   started_ = true;
-  if (out.state != TrackingState::kLost) chain_covariance_[out.view] = C_W_B;
+  if (out.state != TrackingState::kLost) {
+    chain_covariance_[out.view] = C_W_B;
+    run_views_.push_back({out.view, T_W_B, C_W_B.topLeftCorner<3, 3>().trace()});
+  }
   if (out.state == TrackingState::kTracked) {
     scale_variance_sum_ += reg.scale_variance;
     ++scale_variance_n_;

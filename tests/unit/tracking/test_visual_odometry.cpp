@@ -5,6 +5,7 @@
 // recovered, a corrupt reference keyframe handled without error).
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <map>
 #include <opencv2/core.hpp>
@@ -432,6 +433,90 @@ TEST(VisualOdometry, ABlankFrameIsLostNotFusedAndTrackingResumes) {
   EXPECT_EQ(keyframes.size(), 5u);
 }
 
+// Out and back along the corridor (the Edgar runs reverse back with the cameras facing out):
+// 8 cm per frame out for kOut frames along bodyPose's weave, then reversing along it 3 cm to
+// the left.
+constexpr int kOut = 16;
+constexpr double kOutStep_m = 0.08;
+Eigen::Isometry3d outAndBackPose(int k) {
+  const double s = kOutStep_m * (k <= kOut ? k : 2 * kOut - k);
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.translation() = Eigen::Vector3d(s, 0.1 * std::sin(3 * s) + (k <= kOut ? 0.0 : 0.03), 0);
+  T.linear() =
+      Eigen::AngleAxisd(0.02 * std::sin(4 * s), Eigen::Vector3d::UnitZ()).toRotationMatrix();
+  return T;
+}
+
+struct OutAndBackRun {
+  std::vector<TrackedFrame> frames;
+  std::map<mapping::ViewId, int> frame_of_view;
+};
+
+OutAndBackRun runOutAndBack(const VisualOdometryConfig& config) {
+  const Corridor scene;
+  OutAndBackRun run;
+  mapping::TsdfVolume volume(volumeConfig());
+  mapping::KeyframeStore keyframes;
+  LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
+  auto vo = VisualOdometry::create(config, &map);
+  EXPECT_TRUE(vo.isOk()) << vo.status().toString();
+  if (!vo) return run;
+  for (int k = 0; k <= 2 * kOut; ++k) {
+    auto f =
+        (*vo)->process(renderSet(scene, config.rigs[0], outAndBackPose(k), (k + 1) * kPeriod_ns));
+    EXPECT_TRUE(f.isOk()) << f.status().toString();
+    if (!f) return run;
+    if (f->view != mapping::kNoView) run.frame_of_view[f->view] = k;
+    run.frames.push_back(std::move(*f));
+  }
+  return run;
+}
+
+TEST(VisualOdometry, ReversingPastItsOutboundViewsReanchorsToThem) {
+  VisualOdometryConfig config = corridorConfig();
+  // Keep each reference as long as it overlaps (002's rule), so the out leg has few links and
+  // the return leg starts far from the views of the places it passes.
+  const OutAndBackRun run = runOutAndBack(config);
+  ASSERT_EQ(run.frames.size(), static_cast<std::size_t>(2 * kOut + 1));
+  std::size_t reanchored = 0;
+  for (int k = kOut + 1; k <= 2 * kOut; ++k) {
+    const TrackedFrame& f = run.frames[static_cast<std::size_t>(k)];
+    ASSERT_EQ(f.state, TrackingState::kTracked) << k;
+    const auto ref = run.frame_of_view.find(f.reference);
+    ASSERT_NE(ref, run.frame_of_view.end()) << k;
+    // Never registered to a view farther than the re-anchoring distance plus one step away
+    // (true poses) ...
+    const double gap =
+        (outAndBackPose(ref->second).translation() - outAndBackPose(k).translation()).norm();
+    EXPECT_LE(gap, config.reanchor_distance_m + kOutStep_m + 0.05)
+        << k << " ref frame " << ref->second;
+    // ... and, once the reference has receded, to a view of the out leg.
+    if (f.reference_switched && ref->second <= kOut) ++reanchored;
+    EXPECT_LT((f.T_W_B.translation() - outAndBackPose(k).translation()).norm(), 0.01) << k;
+  }
+  EXPECT_GE(reanchored, 3u);
+  // Back at the start, registered to the out leg's first views: the error is theirs.
+  const TrackedFrame& last = run.frames.back();
+  EXPECT_LE(run.frame_of_view.at(last.reference), 5);
+  EXPECT_LT((last.T_W_B.translation() - outAndBackPose(2 * kOut).translation()).norm(), 0.005);
+
+  // Without re-anchoring (002's rule alone), the return leg keeps registering to a receding
+  // reference.
+  const double reanchor_m = config.reanchor_distance_m;
+  config.reanchor_distance_m = 0;
+  const OutAndBackRun plain = runOutAndBack(config);
+  ASSERT_EQ(plain.frames.size(), run.frames.size());
+  double max_gap_m = 0;
+  for (int k = kOut + 1; k <= 2 * kOut; ++k) {
+    const auto ref = plain.frame_of_view.find(plain.frames[static_cast<std::size_t>(k)].reference);
+    ASSERT_NE(ref, plain.frame_of_view.end()) << k;
+    max_gap_m = std::max(
+        max_gap_m,
+        (outAndBackPose(ref->second).translation() - outAndBackPose(k).translation()).norm());
+  }
+  EXPECT_GT(max_gap_m, reanchor_m + kOutStep_m + 0.05);
+}
+
 // A map whose keyframes come back with corrupted payloads (a damaged store).
 class CorruptingMap : public TrackingMap {
  public:
@@ -524,6 +609,12 @@ TEST(VisualOdometry, ValidatesConfigAndInputAndKeepsItsStateOnRejection) {
   bad = c;
   bad.matching.template_radius_px = 9;
   EXPECT_EQ(bad.validate().field(), "matching.template_radius_px");
+  bad = c;
+  bad.reanchor_distance_m = -0.1;
+  EXPECT_EQ(bad.validate().field(), "reanchor_distance_m");
+  bad = c;
+  bad.reanchor_covariance_ratio = 1.5;
+  EXPECT_EQ(bad.validate().field(), "reanchor_covariance_ratio");
   bad = c;
   bad.first_view_id = mapping::kNoView;
   EXPECT_EQ(bad.validate().field(), "first_view_id");

@@ -97,6 +97,8 @@ struct TrackedFrame {
   std::size_t features_predicted = 0;
   std::size_t features_correlated = 0;
   double mean_search_window_px = 0;
+  // RANSAC inliers per rig of the new frame (index = rig; empty when nothing was registered).
+  std::vector<std::size_t> inliers_per_rig;
   std::vector<RigDepth> depth;  // one per rig (empty when kLost)
   // The keyframe the map should store under `view` (payload = features, see features.hpp).
   std::optional<mapping::Keyframe> keyframe;
@@ -262,6 +264,22 @@ struct VisualOdometryConfig {
   double sigma_disparity_offset_px = 0.42;
   // World up axis, for DriftStatistics::sigma_heading_deg (the simulator's W is z up).
   Eigen::Vector3d up_W = Eigen::Vector3d::UnitZ();
+  // Re-anchoring to older views of the same place (beyond 002, which keeps a reference while
+  // its inlier ratio is >= 0.7): once the predicted pose is farther than this from the current
+  // reference (mapping::poseDistance with reference_selection.rotation_weight_m_per_rad), the
+  // view bank's views within this distance of the predicted pose whose accumulated covariance
+  // (002 Eq. (7)) is below reanchor_covariance_ratio x the reference's are candidates, and the
+  // frame registers to the one with the smallest (an older view; kept only if the registration
+  // is good, else the current reference goes on). Driving forward, the nearby views are younger
+  // than the reference and this never fires; on a return leg (the Edgar runs reverse back past
+  // their outbound views) the reference would otherwise recede while its features shrink,
+  // one rig's inliers drop to none and the registration rests on 50-110 points of one wall
+  // seen by the other, with an inlier ratio still above 0.9: those links put 0.05-0.25 m and
+  // 0.5-1.4 degrees into the chain (bench tunnel_drift --trace, 0.4 m/s, frames 535-552).
+  // Registered to the outbound views, the return leg inherits the outbound leg's error at that
+  // place instead of adding its own. 0 = off.
+  double reanchor_distance_m = 0.3;
+  double reanchor_covariance_ratio = 0.9;
 
   // Names the bad field ("rigs[1].rig.left.fx_px", "reference_min_inlier_ratio", ...).
   Status validate() const;
