@@ -36,9 +36,12 @@ enum class SubpixelFit {
 };
 
 // OpenCV's semi-global matching variants (cv::StereoSGBM modes), same cost and penalties.
-// Measured 2026-12-13 (bench/README.md, vo_speed): MODE_SGBM_3WAY is about twice as fast as
-// MODE_SGBM here and no less accurate (Middlebury Aloe bad-pixel rate 0.127 vs 0.136; the Edgar
-// map's RMS 1.8 vs 2.4 cm); the full-cost-volume modes are 3-6x slower.
+// Measured 2026-12-13 (bench/README.md, vo_speed, tunnel_drift): MODE_SGBM_3WAY is about twice
+// as fast as MODE_SGBM here, and its maps are no worse (Middlebury Aloe bad-pixel rate 0.127 vs
+// 0.136; the Edgar map at the true poses 1.7 vs 2.5 cm RMS), but the visual odometry drifts more
+// on them: Edgar at 0.4 m/s, 26 m to the turn, 1.36 % against 0.88 % with MODE_SGBM on the same
+// dataset. Drift is what a survey is judged by, so MODE_SGBM stays the default; the
+// full-cost-volume modes are 3-6x slower.
 enum class SgbmMode {
   kFivePath,   // MODE_SGBM: 5 paths in one pass (Hirschmueller's 8 need two passes)
   kThreeWay,   // MODE_SGBM_3WAY: 4 paths, rows in parallel stripes, SIMD
@@ -95,7 +98,7 @@ struct StereoMatchingOptions {
   int sgbm_p1_per_pixel = 8;
   int sgbm_p2_per_pixel = 32;
   int sgbm_prefilter_cap = 63;
-  SgbmMode sgbm_mode = SgbmMode::kThreeWay;
+  SgbmMode sgbm_mode = SgbmMode::kFivePath;
   LeftRightSource lr_source = LeftRightSource::kMirroredPair;
   // Dense matching at 1/downsample of the resolution (1, 2 or 4): both images are reduced by
   // Gaussian pyramid steps (cv::pyrDown), matched over the horopter divided alike (speckle
