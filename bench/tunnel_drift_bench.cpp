@@ -31,7 +31,6 @@
 #include <optional>
 #include <sstream>
 #include <string>
-#include <string_view>
 #include <vector>
 
 #include <Eigen/Geometry>
@@ -52,6 +51,7 @@
 #include "adit/tracking/sources/survey.hpp"
 #include "adit/tracking/visual_odometry.hpp"
 #include "report.hpp"
+#include "stereo_flags.hpp"
 
 namespace {
 
@@ -75,10 +75,10 @@ struct Options {
   int width = 1280, height = 1024;
   double fps = 7.0;
   std::uint64_t seed = 1;
-  int progress_every = 20;        // a progress line every N frame sets
-  int downsample = -1;            // dense disparity resolution divisor; < 0 = the tracker's default
-  std::string sgbm_mode;          // --sgbm-mode 5path|3way|8path|hh4; empty = the tracker's default
-  double max_fused_sigma_m = -1;  // < 0: the tracker's default
+  int progress_every = 20;  // a progress line every N frame sets
+  int downsample = -1;      // dense disparity resolution divisor; < 0 = the tracker's default
+  std::optional<SgbmMode> sgbm_mode;  // --sgbm-mode 5path|3way|8path|hh4; none = the default
+  double max_fused_sigma_m = -1;      // < 0: the tracker's default
   // --dump K DIR: frame set K's rectified left images, disparity and features per rig as PNGs.
   std::int64_t dump_frame = -1;
   fs::path dump_dir;
@@ -408,10 +408,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   // The horopter comes from each rig's geometry and [min_depth_m, max_depth_m] (defaults).
   config.stereo.fill_holes = false;  // holes are not measurements
   if (o.downsample > 0) config.stereo.downsample = o.downsample;
-  if (o.sgbm_mode == "5path") config.stereo.sgbm_mode = SgbmMode::kFivePath;
-  if (o.sgbm_mode == "3way") config.stereo.sgbm_mode = SgbmMode::kThreeWay;
-  if (o.sgbm_mode == "8path") config.stereo.sgbm_mode = SgbmMode::kEightPath;
-  if (o.sgbm_mode == "hh4") config.stereo.sgbm_mode = SgbmMode::kHH4;
+  if (o.sgbm_mode) config.stereo.sgbm_mode = *o.sgbm_mode;
   if (o.max_fused_sigma_m > 0) config.max_fused_sigma_m = o.max_fused_sigma_m;
   if (o.reanchor_m >= 0) config.reanchor_distance_m = o.reanchor_m;
   mapping::TsdfVolume volume(volumeConfig());
@@ -755,10 +752,8 @@ int main(int argc, char** argv) {
       o.max_fused_sigma_m = std::atof(argv[++i]);
     else if (arg("--downsample"))
       o.downsample = std::atoi(argv[++i]);
-    else if (arg("--sgbm-mode") &&
-             (std::string_view(argv[i + 1]) == "5path" || std::string_view(argv[i + 1]) == "3way" ||
-              std::string_view(argv[i + 1]) == "8path" || std::string_view(argv[i + 1]) == "hh4"))
-      o.sgbm_mode = argv[++i];
+    else if (arg("--sgbm-mode") && bench::sgbmModeFromName(argv[i + 1]))
+      o.sgbm_mode = bench::sgbmModeFromName(argv[++i]);
     else if (arg("--progress-every"))
       o.progress_every = std::max(1, std::atoi(argv[++i]));
     else if (arg("--stop-after"))

@@ -35,6 +35,7 @@
 #include "adit/tracking/stereo_depth.hpp"
 #include "adit/tracking/visual_odometry.hpp"
 #include "report.hpp"
+#include "stereo_flags.hpp"
 
 namespace {
 
@@ -167,18 +168,12 @@ int main(int argc, char** argv) {
     }
   }
   if (sgbm_mode != nullptr) {
-    if (std::strcmp(sgbm_mode, "5path") == 0)
-      config.stereo.sgbm_mode = SgbmMode::kFivePath;
-    else if (std::strcmp(sgbm_mode, "3way") == 0)
-      config.stereo.sgbm_mode = SgbmMode::kThreeWay;
-    else if (std::strcmp(sgbm_mode, "8path") == 0)
-      config.stereo.sgbm_mode = SgbmMode::kEightPath;
-    else if (std::strcmp(sgbm_mode, "hh4") == 0)
-      config.stereo.sgbm_mode = SgbmMode::kHH4;
-    else {
+    const auto mode = bench::sgbmModeFromName(sgbm_mode);
+    if (!mode) {
       std::fprintf(stderr, "vo_speed: --sgbm-mode must be 5path, 3way, 8path or hh4\n");
       return 2;
     }
+    config.stereo.sgbm_mode = *mode;
   }
   mapping::VolumeConfig vc;
   vc.voxel_size_m = 0.0625;  // 002 Sect. III
