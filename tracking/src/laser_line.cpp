@@ -95,6 +95,10 @@ Status LineExtractionOptions::validate() const {
   if (row_begin < 0) return Status::invalidArgument("row_begin", "must be >= 0");
   if (row_end < 0 || (row_end != 0 && row_end <= row_begin))
     return Status::invalidArgument("row_end", "must be 0 or > row_begin");
+  if (noise != Noise::kPerImage && noise != Noise::kPerRow)
+    return Status::invalidArgument("noise", "must be kPerImage or kPerRow");
+  if (noise_row_stride < 1 || noise_row_stride > 4096)
+    return Status::invalidArgument("noise_row_stride", "must be in [1, 4096]");
   return Status::ok();
 }
 
@@ -150,32 +154,82 @@ RowKernel rowKernel(const LineExtractionOptions& opt, int width) {
   return k;
 }
 
-// Responses at 4 consecutive columns lo..lo+3 from w = the (reflected) row samples at
-// lo - half .. lo + 3 + half, each summed over j ascending. Both sources call this one
-// (not inlined) function, so the windowed path computes the same numbers bit for bit.
+// Responses at the kLanes * NB consecutive columns lo.. from w = the (reflected) row samples
+// at lo - half .., each column summed over j ascending (fused multiply-adds where the target
+// has them). The columns are independent lanes: NB of them at once only hides the FMA
+// latency (the single-block version was latency-bound, 4 cycles per tap) and changes no
+// column's arithmetic. Both sources compute through dogRange, so the windowed path computes
+// the same numbers bit for bit.
 constexpr int kLanes = 4;
-__attribute__((noinline)) void dogLanes(const double* w, const RowKernel& k, double* out) {
-  double acc[kLanes] = {};
+template <int NB>
+void dogBlocks(const double* w, const RowKernel& k, double* out) {
+#if defined(__AVX2__) && defined(__FMA__)
+  __m256d acc[NB];
+  for (int i = 0; i < NB; ++i) acc[i] = _mm256_setzero_pd();
+  const double* src = w;
+  for (int j = -k.half; j <= k.half; ++j, ++src) {
+    const __m256d kv = _mm256_set1_pd(k.tap(j));
+    for (int i = 0; i < NB; ++i)
+      acc[i] = _mm256_fmadd_pd(kv, _mm256_loadu_pd(src + kLanes * i), acc[i]);
+  }
+  for (int i = 0; i < NB; ++i) _mm256_storeu_pd(out + kLanes * i, acc[i]);
+#else
+  double acc[NB * kLanes] = {};
   const double* src = w;
   for (int j = -k.half; j <= k.half; ++j, ++src) {
     const double kv = k.tap(j);
-    for (int i = 0; i < kLanes; ++i) acc[i] += kv * src[i];
+    for (int i = 0; i < NB * kLanes; ++i) acc[i] += kv * src[i];
   }
-  for (int i = 0; i < kLanes; ++i) out[i] = acc[i];
+  for (int i = 0; i < NB * kLanes; ++i) out[i] = acc[i];
+#endif
 }
 
-// The samples dogLanes needs for columns lo..lo+3 of a row (0 past the reflectable range;
-// those lanes are dropped).
+// nb blocks of kLanes responses into out from the samples w (kLanes * nb + 2 half of them).
+void dogRange(const double* w, const RowKernel& k, int nb, double* out) {
+  constexpr int kMax = 8;  // 8 accumulators cover the FMA latency x throughput
+  for (; nb >= kMax; nb -= kMax, w += kMax * kLanes, out += kMax * kLanes)
+    dogBlocks<kMax>(w, k, out);
+  switch (nb) {
+    case 7:
+      dogBlocks<7>(w, k, out);
+      break;
+    case 6:
+      dogBlocks<6>(w, k, out);
+      break;
+    case 5:
+      dogBlocks<5>(w, k, out);
+      break;
+    case 4:
+      dogBlocks<4>(w, k, out);
+      break;
+    case 3:
+      dogBlocks<3>(w, k, out);
+      break;
+    case 2:
+      dogBlocks<2>(w, k, out);
+      break;
+    case 1:
+      dogBlocks<1>(w, k, out);
+      break;
+    default:
+      break;
+  }
+}
+
+// The samples dogRange needs for the n columns from lo of a row: w[i] = row[lo - half + i]
+// reflected (0 past the reflectable range; those columns are dropped).
 template <typename T>
-void laneWindow(const T* row, int width, int lo, int half, std::vector<double>& w) {
-  w.resize(static_cast<std::size_t>(kLanes + 2 * half));
-  if (lo - half >= 0 && lo + kLanes + half <= width) {
-    for (int i = 0; i < kLanes + 2 * half; ++i) w[static_cast<std::size_t>(i)] = row[lo - half + i];
+void sampleWindow(const T* row, int width, int lo, int n, int half, std::vector<double>& w) {
+  const int m = n + 2 * half;
+  w.resize(static_cast<std::size_t>(m));
+  double* out = w.data();
+  if (lo - half >= 0 && lo + n + half <= width) {
+    const T* src = row + (lo - half);
+    for (int i = 0; i < m; ++i) out[i] = src[i];
   } else {
-    for (int i = 0; i < kLanes + 2 * half; ++i) {
+    for (int i = 0; i < m; ++i) {
       const int c = lo - half + i;
-      w[static_cast<std::size_t>(i)] =
-          c > -width && c < 2 * width - 1 ? row[reflect(c, width)] : 0.0;
+      out[i] = c > -width && c < 2 * width - 1 ? row[reflect(c, width)] : 0.0;
     }
   }
 }
@@ -189,10 +243,12 @@ double noiseSigma(double mad) {
 // the same way.
 class FullRowSource {
  public:
-  FullRowSource(const double* row, int width, const RowKernel& kernel)
-      : row_(row), width_(width), k_(kernel) {}
+  // fixed_sigma_n >= 0: the image's noise (LineExtractionOptions::Noise::kPerImage).
+  FullRowSource(const double* row, int width, const RowKernel& kernel, double fixed_sigma_n = -1)
+      : row_(row), width_(width), k_(kernel), fixed_sigma_n_(fixed_sigma_n) {}
   double at(int x) const { return row_[x]; }
   double sigmaN() const {
+    if (fixed_sigma_n_ >= 0) return fixed_sigma_n_;
     const auto n = static_cast<std::size_t>(width_);
     std::vector<double> diffs(n - 1);
     for (std::size_t i = 0; i + 1 < n; ++i) diffs[i] = row_[i + 1] - row_[i];
@@ -203,15 +259,11 @@ class FullRowSource {
   // The first strongest response; `level` is unused here (the windowed source may skip
   // columns whose response is provably below it).
   void findPeak(double /*level*/, int& peak, double& r_peak) {
-    resp_.resize(static_cast<std::size_t>(width_));
+    const int nb = (width_ + kLanes - 1) / kLanes;
+    resp_.resize(static_cast<std::size_t>(nb * kLanes));
     std::vector<double> w;
-    for (int lo = 0; lo < width_; lo += kLanes) {
-      double out[kLanes];
-      laneWindow(row_, width_, lo, k_.half, w);
-      dogLanes(w.data(), k_, out);
-      for (int i = 0; i < kLanes && lo + i < width_; ++i)
-        resp_[static_cast<std::size_t>(lo + i)] = out[i];
-    }
+    sampleWindow(row_, width_, 0, nb * kLanes, k_.half, w);
+    dogRange(w.data(), k_, nb, resp_.data());
     peak = 0;
     for (int x = 1; x < width_; ++x)
       if (resp_[static_cast<std::size_t>(x)] > resp_[static_cast<std::size_t>(peak)]) peak = x;
@@ -237,6 +289,7 @@ class FullRowSource {
   const double* row_;
   int width_;
   const RowKernel& k_;
+  double fixed_sigma_n_;
   std::vector<double> resp_;
 };
 
@@ -248,15 +301,17 @@ class FullRowSource {
 //    #(x <= t) > m. One pass over the row (32 bytes at a time) gets its extremes and confirms
 //    the previous row's three medians as guesses (#(x <= g - 1) <= m < #(x <= g)); a miss
 //    searches by more counting passes, and a value the 8-bit lanes cannot represent exactly
-//    falls back to the sort.
+//    falls back to the sort. Under the image's noise (Noise::kPerImage) the pass counts only
+//    the values (extremes and the background's two counts): one cheap pass per row.
 //  - DoG responses are computed per block of kBlock columns, only where they can matter. The
 //    response at x is at most pos_sum * (brightest pixel under the positive taps, |j| <=
 //    pos_reach) - neg_sum * (darkest pixel of the row), so a block whose bound is below the
 //    level in question (the best response so far or the contrast rule's level, for the peak;
 //    ambiguity_ratio * peak for the second peak) cannot change the answer and is skipped. The
-//    blocks around the brightest pixel are bounded one by one, the rest of the row at once by
-//    its brightest pixel; only if that fails (a second bright structure) is every block
-//    bounded. Rows without a stripe thus still cost the full-row DoG.
+//    window around the brightest pixel (a stripe width plus the positive taps' reach each
+//    side) is computed in one wide pass, the rest of the row is bounded at once by its
+//    brightest pixel; only if that fails (a second bright structure, or no stripe) is every
+//    block bounded. Rows without a stripe thus still cost about the full-row DoG.
 constexpr int kBlock = kLanes;
 
 enum class CountMode { kValue, kDiff, kAbsDev };
@@ -354,7 +409,7 @@ bool selectRank(const std::uint8_t* row, int width, CountMode mode, int med, std
 struct WindowScratch {
   std::vector<double> resp;
   std::vector<std::uint8_t> done;  // per block
-  std::vector<double> window;      // reflected row samples of one block, in double
+  std::vector<double> window;      // reflected row samples of some blocks, in double
   int guess_background = 0, guess_diff = 0, guess_mad = 1;
 };
 
@@ -370,7 +425,28 @@ struct Prescan {
 // gb in [0, 255], gd in [-60, 60], gm in [0, 60] (exact in the 8-bit lanes; see countGreater).
 // Two loops (values; differences) so each keeps its counters and thresholds in registers; the
 // last partial vector is done on the final 32 (33) bytes with the lanes already counted masked.
-Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm) {
+#if defined(__AVX2__)
+// Horizontal maximum / minimum of 32 unsigned bytes.
+int hmaxU8(__m256i v) {
+  __m128i m = _mm_max_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+  m = _mm_max_epu8(m, _mm_srli_si128(m, 8));
+  m = _mm_max_epu8(m, _mm_srli_si128(m, 4));
+  m = _mm_max_epu8(m, _mm_srli_si128(m, 2));
+  m = _mm_max_epu8(m, _mm_srli_si128(m, 1));
+  return _mm_cvtsi128_si32(m) & 0xff;
+}
+int hminU8(__m256i v) {
+  __m128i m = _mm_min_epu8(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+  m = _mm_min_epu8(m, _mm_srli_si128(m, 8));
+  m = _mm_min_epu8(m, _mm_srli_si128(m, 4));
+  m = _mm_min_epu8(m, _mm_srli_si128(m, 2));
+  m = _mm_min_epu8(m, _mm_srli_si128(m, 1));
+  return _mm_cvtsi128_si32(m) & 0xff;
+}
+#endif
+
+// with_noise = false (the image's noise is given): the differences are not counted.
+Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm, bool with_noise) {
   Prescan s;
   int x = 0, xd = 0;  // next value / difference not counted
 #if defined(__AVX2__)
@@ -416,14 +492,10 @@ Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm) {
       x = width;
     }
     if (gb == 0) s.value_gt[0] = items;  // every value is > -1
-    alignas(32) std::uint8_t hi[32], lo[32];
-    _mm256_store_si256(reinterpret_cast<__m256i*>(hi), vmax);
-    _mm256_store_si256(reinterpret_cast<__m256i*>(lo), vmin);
-    for (int i = 0; i < 32; ++i) {
-      s.max = std::max<int>(s.max, hi[i]);
-      s.min = std::min<int>(s.min, lo[i]);
-    }
+    s.max = hmaxU8(vmax);
+    s.min = hminU8(vmin);
     // Differences row[i + 1] - row[i], i < width - 1: the noise's two medians.
+    if (!with_noise) xd = width - 1;
     const __m256i m127 = _mm256_set1_epi8(-127);
     const __m256i med8 = _mm256_set1_epi8(static_cast<char>(gd));
     const __m256i td0 = _mm256_set1_epi8(static_cast<char>(gd - 1));
@@ -441,7 +513,7 @@ Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm) {
       c[3] = _mm256_sub_epi8(c[3], _mm256_and_si256(valid, _mm256_cmpgt_epi8(e, tm1)));
     };
     const int nd = width - 1;
-    while (xd + 32 <= nd) {
+    while (with_noise && xd + 32 <= nd) {
       __m256i c[4] = {zero, zero, zero, zero};
       for (int step = 0; step < 255 && xd + 32 <= nd; ++step, xd += 32) diffs(xd, all, c);
       s.diff_gt[0] += sum(c[0]);
@@ -449,7 +521,7 @@ Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm) {
       s.absdev_gt[0] += sum(c[2]);
       s.absdev_gt[1] += sum(c[3]);
     }
-    if (xd < nd) {
+    if (with_noise && xd < nd) {
       const int x0 = nd - 32;
       const __m256i valid =
           _mm256_cmpgt_epi8(lane, _mm256_set1_epi8(static_cast<char>(xd - x0 - 1)));
@@ -470,7 +542,7 @@ Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm) {
     s.value_gt[0] += v > gb - 1 ? 1 : 0;
     s.value_gt[1] += v > gb ? 1 : 0;
   }
-  for (; xd + 1 < width; ++xd) {
+  for (; with_noise && xd + 1 < width; ++xd) {
     const int d = row[xd + 1] - row[xd];
     s.diff_gt[0] += d > gd - 1 ? 1 : 0;
     s.diff_gt[1] += d > gd ? 1 : 0;
@@ -485,6 +557,42 @@ bool confirms(std::int64_t n, std::int64_t m, const std::int64_t gt[2]) {
   return n - gt[0] <= m && n - gt[1] > m;
 }
 
+// First i with v[i] == t (n if none). Vector compares: v was just written by 256-bit stores,
+// which scalar loads of single lanes would wait on.
+int firstEqualD(const double* v, int n, double t) {
+  int i = 0;
+#if defined(__AVX2__)
+  const __m256d tv = _mm256_set1_pd(t);
+  for (; i + 4 <= n; i += 4) {
+    const int mask = _mm256_movemask_pd(_mm256_cmp_pd(_mm256_loadu_pd(v + i), tv, _CMP_EQ_OQ));
+    if (mask != 0) return i + __builtin_ctz(static_cast<unsigned>(mask));
+  }
+#endif
+  for (; i < n; ++i)
+    if (v[i] == t) return i;
+  return n;
+}
+
+// Largest of v[0, n) (-inf for n = 0); the responses are finite.
+double rangeMaxD(const double* v, int n) {
+  double m = -std::numeric_limits<double>::infinity();
+  int i = 0;
+#if defined(__AVX2__)
+  if (n >= 8) {
+    __m256d a = _mm256_loadu_pd(v), b = _mm256_loadu_pd(v + 4);
+    for (i = 8; i + 8 <= n; i += 8) {
+      a = _mm256_max_pd(a, _mm256_loadu_pd(v + i));
+      b = _mm256_max_pd(b, _mm256_loadu_pd(v + i + 4));
+    }
+    alignas(32) double l[4];
+    _mm256_store_pd(l, _mm256_max_pd(a, b));
+    m = std::max(std::max(l[0], l[1]), std::max(l[2], l[3]));
+  }
+#endif
+  for (; i < n; ++i) m = std::max(m, v[i]);
+  return m;
+}
+
 // Largest value of row[lo, hi).
 int rangeMax(const std::uint8_t* row, int lo, int hi) {
   int x = lo;
@@ -494,9 +602,10 @@ int rangeMax(const std::uint8_t* row, int lo, int hi) {
     __m256i v = _mm256_setzero_si256();
     for (; x + 32 <= hi; x += 32)
       v = _mm256_max_epu8(v, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x)));
-    alignas(32) std::uint8_t b[32];
-    _mm256_store_si256(reinterpret_cast<__m256i*>(b), v);
-    for (int i = 0; i < 32; ++i) m = std::max<int>(m, b[i]);
+    // The last partial vector as the final 32 bytes (overlap is harmless for a maximum).
+    if (x < hi)
+      v = _mm256_max_epu8(v, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + hi - 32)));
+    return hmaxU8(v);
   }
 #endif
   for (; x < hi; ++x) m = std::max<int>(m, row[x]);
@@ -521,23 +630,27 @@ int firstEqual(const std::uint8_t* row, int width, std::uint8_t v) {
 
 class WindowedSource {
  public:
+  // fixed_sigma_n >= 0: the image's noise (LineExtractionOptions::Noise::kPerImage).
   WindowedSource(const std::uint8_t* row, int width, const RowKernel& kernel,
-                 double stripe_width_px, WindowScratch& s)
-      : row_(row), width_(width), k_(kernel), s_(s) {
+                 double stripe_width_px, WindowScratch& s, double fixed_sigma_n = -1)
+      : row_(row), width_(width), k_(kernel), s_(s), fixed_sigma_n_(fixed_sigma_n) {
     nb_ = (width + kBlock - 1) / kBlock;
-    s_.resp.resize(static_cast<std::size_t>(width));
+    s_.resp.resize(static_cast<std::size_t>(nb_ * kBlock));
     s_.done.assign(static_cast<std::size_t>(nb_), 0);
     gb_ = std::clamp(s_.guess_background, 0, 255);
     gd_ = std::clamp(s_.guess_diff, -60, 60);
     gm_ = std::clamp(s_.guess_mad, 0, 60);
-    pre_ = prescan(row, width, gb_, gd_, gm_);
+    pre_ = prescan(row, width, gb_, gd_, gm_, fixed_sigma_n < 0);
     // The stripe's neighbourhood around the brightest pixel: the positive taps' reach plus
-    // twice the stripe width each side (the stripe's own extent), so the positive taps of the
-    // responses outside it do not see the stripe.
-    margin_ = k_.pos_reach + static_cast<int>(std::ceil(2.0 * stripe_width_px));
+    // one stripe width each side, so the positive taps of the responses outside it see the
+    // stripe's tails at most (at a stripe width from its centre a Gaussian profile of that FWHM
+    // is down to 6 %; the rest bound below covers them, and anything it cannot exclude is
+    // computed).
+    margin_ = k_.pos_reach + static_cast<int>(std::ceil(stripe_width_px));
   }
   double at(int x) const { return row_[x]; }
   double sigmaN() const {
+    if (fixed_sigma_n_ >= 0) return fixed_sigma_n_;
     const std::int64_t n = width_ - 1, m = (width_ - 1) / 2;  // median() of width - 1 diffs
     int med = gd_;
     if (!confirms(n, m, pre_.diff_gt) && !selectRank(row_, width_, CountMode::kDiff, 0, m, med))
@@ -557,9 +670,9 @@ class WindowedSource {
     const int p = firstEqual(row_, width_, static_cast<std::uint8_t>(pre_.max));
     w_lo_ = std::max(0, p - margin_) / kBlock;
     w_hi_ = std::min(width_ - 1, p + margin_) / kBlock;
-    computeBlock(p / kBlock);
-    for (int b = w_lo_; b <= w_hi_; ++b)
-      if (!done(b) && bound(b) >= std::max(best_, level)) computeBlock(b);
+    // The whole window at once: the stripe's blocks all pass their bounds, and one wide pass
+    // costs less than bounding the rest one by one.
+    computeBlocks(w_lo_, w_hi_);
     // Every response outside the window: its positive taps see only columns outside
     // [a + pos_reach, z - pos_reach).
     const int a = w_lo_ * kBlock, z = std::min(width_, (w_hi_ + 1) * kBlock);
@@ -570,11 +683,15 @@ class WindowedSource {
     rest_bound_ = a == 0 && z == width_
                       ? -std::numeric_limits<double>::infinity()
                       : marginBound(k_.pos_sum * rest_max - k_.neg_sum * pre_.min);
-    if (rest_bound_ >= std::max(best_, level)) {
-      // Something else is bright: every block that could matter, by its own bound.
-      for (int b = 0; b < nb_; ++b)
-        if (!done(b) && bound(b) >= std::max(best_, level)) computeBlock(b);
+    if (!(rest_bound_ >= std::max(best_, level))) {
+      // The usual case: the window's first maximum (everything else is below it).
+      r_peak = best_;
+      peak = firstEqualD(s_.resp.data() + a, z - a, r_peak) + a;
+      return;
     }
+    // Something else is bright: every block that could matter, by its own bound.
+    for (int b = 0; b < nb_; ++b)
+      if (!done(b) && bound(b) >= std::max(best_, level)) computeBlock(b);
     // First strongest among the computed blocks (the skipped ones are all below it).
     peak = -1;
     r_peak = -std::numeric_limits<double>::infinity();
@@ -604,8 +721,12 @@ class WindowedSource {
     double second = 0;
     for (int b = first_; b <= last_; ++b) {
       if (!done(b)) continue;
-      for (int x = std::max(1, b * kBlock); x < std::min(width_ - 1, (b + 1) * kBlock); ++x) {
-        if (std::abs(x - peak) <= k_.half) continue;
+      const int hi = std::min(width_ - 1, (b + 1) * kBlock);
+      for (int x = std::max(1, b * kBlock); x < hi; ++x) {
+        if (std::abs(x - peak) <= k_.half) {
+          x = peak + k_.half;  // past the kernel support around the peak
+          continue;
+        }
         const double r = s_.resp[static_cast<std::size_t>(x)];
         if (r > second && r >= response(x - 1) && r >= response(x + 1)) second = r;
       }
@@ -636,27 +757,28 @@ class WindowedSource {
     std::vector<double> row(row_, row_ + width_);
     return FullRowSource(row.data(), width_, k_).sigmaN();
   }
-  // The responses of one block, each summed in the reference's order (j ascending) so they
-  // are the same numbers; lanes past the row end are computed on zeros and dropped.
-  void computeBlock(int b) {
-    const int lo = b * kBlock;
-    const int n = std::min(width_ - lo, kBlock);
-    double acc[kBlock];
-    laneWindow(row_, width_, lo, k_.half, s_.window);
-    dogLanes(s_.window.data(), k_, acc);
-    for (int i = 0; i < n; ++i) {
-      s_.resp[static_cast<std::size_t>(lo + i)] = acc[i];
-      best_ = std::max(best_, acc[i]);
-    }
-    s_.done[static_cast<std::size_t>(b)] = 1;
-    first_ = std::min(first_, b);
-    last_ = std::max(last_, b);
+  // The responses of blocks b0..b1, by the reference's arithmetic (dogRange) so they are the
+  // same numbers; lanes past the row end are computed on zeros and dropped. Blocks already
+  // done are computed again (the same values).
+  void computeBlocks(int b0, int b1) {
+    const int lo = b0 * kBlock;
+    const int nb = b1 - b0 + 1;
+    sampleWindow(row_, width_, lo, nb * kBlock, k_.half, s_.window);
+    double* resp = s_.resp.data() + lo;  // sized to whole blocks
+    dogRange(s_.window.data(), k_, nb, resp);
+    const int n = std::min(width_ - lo, nb * kBlock);
+    best_ = std::max(best_, rangeMaxD(resp, n));
+    for (int b = b0; b <= b1; ++b) s_.done[static_cast<std::size_t>(b)] = 1;
+    first_ = std::min(first_, b0);
+    last_ = std::max(last_, b1);
   }
+  void computeBlock(int b) { computeBlocks(b, b); }
 
   const std::uint8_t* row_;
   int width_;
   const RowKernel& k_;
   WindowScratch& s_;
+  double fixed_sigma_n_;
   int nb_ = 0;
   int gb_ = 0, gd_ = 0, gm_ = 0;
   Prescan pre_;
@@ -750,9 +872,14 @@ RowResult extractRowWith(Source& src, int width, int row_index, double saturatio
     // Least-squares parabola y = a + b t + c t^2 (t = x - peak) over the window (000, Sect.
     // 2.2.1); the vertex -b / (2c) is the centre.
     const int k = std::min({opt.parabola_half_window_px, peak, width - 1 - peak});
-    Eigen::Vector3d Atb = Eigen::Vector3d::Zero();
-    for (int t = -k; t <= k; ++t)
-      Atb += Eigen::Vector3d(1.0, t, double(t) * t) * src.response(peak + t);
+    double s0 = 0, s1 = 0, s2 = 0;  // A^T b, accumulated in scalars (no temporaries)
+    for (int t = -k; t <= k; ++t) {
+      const double r = src.response(peak + t), td = t;
+      s0 += r;
+      s1 += td * r;
+      s2 += td * td * r;
+    }
+    const Eigen::Vector3d Atb(s0, s1, s2);
     const Eigen::Matrix3d AtA_inv =
         k == kernel.parabola_k ? kernel.parabola_inv : parabolaNormalInverse(k);
     const Eigen::Vector3d coef = AtA_inv * Atb;
@@ -883,18 +1010,12 @@ Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& optio
     else
       ++out.rejected[static_cast<std::size_t>(rr.reason)];
   };
-  if (image.type() == CV_8UC1 && options.windowed) {
-    // Per thread, reused across images (its guesses only steer the search, never the answer).
-    thread_local WindowScratch scratch;
-    for (int r = options.row_begin; r < row_end; ++r) {
-      WindowedSource src(image.ptr<std::uint8_t>(r), image.cols, kernel, options.stripe_width_px,
-                         scratch);
-      add(extractRowWith(src, image.cols, r, sat, kernel, options));
-    }
-    return Status::ok();
-  }
-  std::vector<double> buf(static_cast<std::size_t>(image.cols));
-  for (int r = options.row_begin; r < row_end; ++r) {
+  const bool windowed = image.type() == CV_8UC1 && options.windowed;
+  // Per thread, reused across images (its guesses only steer the search, never the answer).
+  thread_local WindowScratch scratch;
+  thread_local std::vector<double> buf, row_sigmas;
+  buf.resize(static_cast<std::size_t>(image.cols));
+  const auto toDouble = [&](int r) {
     if (image.type() == CV_8UC1) {
       const auto* src = image.ptr<std::uint8_t>(r);
       for (int c = 0; c < image.cols; ++c) buf[static_cast<std::size_t>(c)] = src[c];
@@ -902,7 +1023,37 @@ Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& optio
       const auto* src = image.ptr<std::uint16_t>(r);
       for (int c = 0; c < image.cols; ++c) buf[static_cast<std::size_t>(c)] = src[c];
     }
-    FullRowSource src(buf.data(), image.cols, kernel);
+  };
+  // Noise::kPerImage: the median of the sampled rows' own estimates (each exact, so both
+  // sources agree on it).
+  double sigma_n = -1;
+  if (options.noise == LineExtractionOptions::Noise::kPerImage) {
+    const int rows = row_end - options.row_begin;
+    const int stride = std::max(1, std::min(options.noise_row_stride, rows / 16));
+    row_sigmas.clear();
+    for (int r = options.row_begin; r < row_end; r += stride) {
+      if (windowed) {
+        row_sigmas.push_back(WindowedSource(image.ptr<std::uint8_t>(r), image.cols, kernel,
+                                            options.stripe_width_px, scratch)
+                                 .sigmaN());
+      } else {
+        toDouble(r);
+        row_sigmas.push_back(FullRowSource(buf.data(), image.cols, kernel).sigmaN());
+      }
+    }
+    sigma_n = median(row_sigmas);
+  }
+  if (windowed) {
+    for (int r = options.row_begin; r < row_end; ++r) {
+      WindowedSource src(image.ptr<std::uint8_t>(r), image.cols, kernel, options.stripe_width_px,
+                         scratch, sigma_n);
+      add(extractRowWith(src, image.cols, r, sat, kernel, options));
+    }
+    return Status::ok();
+  }
+  for (int r = options.row_begin; r < row_end; ++r) {
+    toDouble(r);
+    FullRowSource src(buf.data(), image.cols, kernel, sigma_n);
     add(extractRowWith(src, image.cols, r, sat, kernel, options));
   }
   return Status::ok();
@@ -937,63 +1088,82 @@ namespace {
 struct PixelRay {
   Eigen::Vector3d ray = Eigen::Vector3d::UnitZ();
   Eigen::Vector3d d_ray_dx = Eigen::Vector3d::Zero();
+  Eigen::Vector2d d_ray_dy = Eigen::Vector2d::Zero();  // along the column (x, y of the ray)
 };
 
-// distortNormalised and its Jacobian (Brown-Conrady, OpenCV's order).
-Eigen::Vector2d distortWithJacobian(const Distortion& d, const Eigen::Vector2d& xy,
-                                    Eigen::Matrix2d& J) {
-  const double x = xy.x(), y = xy.y();
+// distortNormalised and its Jacobian (Brown-Conrady, OpenCV's order), in scalars: the
+// undistortion runs 2-3 of these per centre, three centres per 3-D point.
+struct Distorted {
+  double x, y;                // distorted normalised coordinates
+  double j00, j01, j10, j11;  // d distorted / d undistorted
+};
+inline Distorted distortWithJacobian(const Distortion& d, double x, double y) {
   const double r2 = x * x + y * y;
   const double radial = 1 + r2 * (d.k1 + r2 * (d.k2 + r2 * d.k3));
   const double dradial = d.k1 + r2 * (2 * d.k2 + 3 * r2 * d.k3);  // d radial / d r2
-  J(0, 0) = radial + 2 * x * x * dradial + 2 * d.p1 * y + 6 * d.p2 * x;
-  J(0, 1) = 2 * x * y * dradial + 2 * d.p1 * x + 2 * d.p2 * y;
-  J(1, 0) = 2 * x * y * dradial + 2 * d.p1 * x + 2 * d.p2 * y;
-  J(1, 1) = radial + 2 * y * y * dradial + 6 * d.p1 * y + 2 * d.p2 * x;
-  return {x * radial + 2 * d.p1 * x * y + d.p2 * (r2 + 2 * x * x),
-          y * radial + d.p1 * (r2 + 2 * y * y) + 2 * d.p2 * x * y};
+  Distorted o;
+  o.j00 = radial + 2 * x * x * dradial + 2 * d.p1 * y + 6 * d.p2 * x;
+  o.j01 = 2 * x * y * dradial + 2 * d.p1 * x + 2 * d.p2 * y;
+  o.j10 = o.j01;
+  o.j11 = radial + 2 * y * y * dradial + 6 * d.p1 * y + 2 * d.p2 * x;
+  o.x = x * radial + 2 * d.p1 * x * y + d.p2 * (r2 + 2 * x * x);
+  o.y = y * radial + d.p1 * (r2 + 2 * y * y) + 2 * d.p2 * x * y;
+  return o;
 }
 
 // CameraModel::backproject (Gauss-Newton on distort(x) = x_d to the same 1e-12 tolerance)
 // with an analytic Jacobian, a starting guess (a neighbouring centre's solution converges in
 // one or two steps) and the derivative of the ray along the row, d ray / d u = J^-1 (1/fx, 0).
+// The Jacobian of the converging evaluation is the one at the solution (no extra evaluation).
 PixelRay backprojectRay(const CameraModel& cam, const Eigen::Vector2d& px,
                         const Eigen::Vector2d* guess = nullptr) {
-  const Eigen::Vector2d xd((px.x() - cam.cx_px) / cam.fx_px, (px.y() - cam.cy_px) / cam.fy_px);
+  const double xdx = (px.x() - cam.cx_px) / cam.fx_px, xdy = (px.y() - cam.cy_px) / cam.fy_px;
   PixelRay out;
   if (cam.distortion.isZero()) {
-    out.ray = Eigen::Vector3d(xd.x(), xd.y(), 1.0);
+    out.ray = Eigen::Vector3d(xdx, xdy, 1.0);
     out.d_ray_dx = Eigen::Vector3d(1.0 / cam.fx_px, 0, 0);
+    out.d_ray_dy = Eigen::Vector2d(0, 1.0 / cam.fy_px);
     return out;
   }
-  Eigen::Vector2d xy = guess && guess->allFinite() ? *guess : xd;
-  Eigen::Matrix2d J;
+  const Distortion& dist = cam.distortion;
+  double x = xdx, y = xdy;
+  if (guess && guess->allFinite()) {
+    x = guess->x();
+    y = guess->y();
+  }
+  Distorted e{};
   bool converged = false;
   for (int attempt = 0; attempt < 2 && !converged; ++attempt) {
-    if (attempt == 1) xy = xd;  // a far guess that did not converge: from x_d, as the camera
+    if (attempt == 1) {  // a far guess that did not converge: from x_d, as the camera
+      x = xdx;
+      y = xdy;
+    }
     for (int i = 0; i < 20; ++i) {
-      const Eigen::Vector2d err = distortWithJacobian(cam.distortion, xy, J) - xd;
-      if (err.squaredNorm() < 1e-24) {
+      e = distortWithJacobian(dist, x, y);
+      const double ex = e.x - xdx, ey = e.y - xdy;
+      if (ex * ex + ey * ey < 1e-24) {
         converged = true;
         break;
       }
-      xy -= J.inverse() * err;
+      const double inv_det = 1.0 / (e.j00 * e.j11 - e.j01 * e.j10);
+      x -= (e.j11 * ex - e.j01 * ey) * inv_det;
+      y -= (e.j00 * ey - e.j10 * ex) * inv_det;
     }
   }
-  distortWithJacobian(cam.distortion, xy, J);
-  const Eigen::Vector2d d = J.inverse().col(0) / cam.fx_px;
-  out.ray = Eigen::Vector3d(xy.x(), xy.y(), 1.0);
-  out.d_ray_dx = Eigen::Vector3d(d.x(), d.y(), 0.0);
+  if (!converged) e = distortWithJacobian(dist, x, y);
+  const double inv_det = 1.0 / (e.j00 * e.j11 - e.j01 * e.j10);
+  out.ray = Eigen::Vector3d(x, y, 1.0);
+  const double sx = inv_det / cam.fx_px, sy = inv_det / cam.fy_px;
+  out.d_ray_dx = Eigen::Vector3d(e.j11 * sx, -e.j10 * sx, 0.0);
+  out.d_ray_dy = Eigen::Vector2d(-e.j01 * sy, e.j00 * sy);
   return out;
 }
 
 // Midpoint of the shortest segment between the two rays (003, Sect. 3.3: "the best 3D location
-// that serves as an intersection of the pixel rays ... in the least-squares sense"); ray_r and
-// the right centre o2 in L.
-bool midpoint(const Eigen::Vector3d& ray_l, const Eigen::Vector3d& ray_r, const Eigen::Vector3d& o2,
-              Eigen::Vector3d& p_L) {
-  const Eigen::Vector3d d1 = ray_l.normalized();
-  const Eigen::Vector3d d2 = ray_r.normalized();
+// that serves as an intersection of the pixel rays ... in the least-squares sense"), from their
+// unit directions d1 (through the origin of L) and d2 (through the right centre o2, in L).
+bool midpointUnit(const Eigen::Vector3d& d1, const Eigen::Vector3d& d2, const Eigen::Vector3d& o2,
+                  Eigen::Vector3d& p_L) {
   // Minimise |s d1 - (o2 + t d2)|^2.
   const double a = d1.dot(d1), b = d1.dot(d2), c = d2.dot(d2);
   const double d = d1.dot(o2), e = d2.dot(o2);
@@ -1016,8 +1186,10 @@ Outcome triangulateOne(const StereoRig& rig, const Eigen::Isometry3d& T_R_L,
                        const StereoCorrespondence& c, const PixelRay& l, const PixelRay& r_L,
                        const TriangulationOptions& options, StripePoint3& sp) {
   const Eigen::Vector3d o2 = rig.T_L_R.translation();
+  // Each direction normalised once for the midpoint and its four differences.
+  const Eigen::Vector3d dl = l.ray.normalized(), dr = r_L.ray.normalized();
   Eigen::Vector3d p_L;
-  if (!midpoint(l.ray, r_L.ray, o2, p_L)) return Outcome::kDepth;
+  if (!midpointUnit(dl, dr, o2, p_L)) return Outcome::kDepth;
   const Eigen::Vector3d p_R = T_R_L * p_L;
   if (p_L.z() < options.min_depth_m || p_R.z() < options.min_depth_m) return Outcome::kDepth;
   // 003, Sect. 3.3: back-project into both cameras and drop the point if either pixel error
@@ -1031,12 +1203,12 @@ Outcome triangulateOne(const StereoRig& rig, const Eigen::Isometry3d& T_R_L,
   constexpr double kStep = 0.05;
   Eigen::Matrix<double, 3, 2> J;
   Eigen::Vector3d pp, pm;
-  if (!midpoint(l.ray + kStep * l.d_ray_dx, r_L.ray, o2, pp) ||
-      !midpoint(l.ray - kStep * l.d_ray_dx, r_L.ray, o2, pm))
+  if (!midpointUnit((l.ray + kStep * l.d_ray_dx).normalized(), dr, o2, pp) ||
+      !midpointUnit((l.ray - kStep * l.d_ray_dx).normalized(), dr, o2, pm))
     return Outcome::kDepth;
   J.col(0) = (pp - pm) / (2 * kStep);
-  if (!midpoint(l.ray, r_L.ray + kStep * r_L.d_ray_dx, o2, pp) ||
-      !midpoint(l.ray, r_L.ray - kStep * r_L.d_ray_dx, o2, pm))
+  if (!midpointUnit(dl, (r_L.ray + kStep * r_L.d_ray_dx).normalized(), o2, pp) ||
+      !midpointUnit(dl, (r_L.ray - kStep * r_L.d_ray_dx).normalized(), o2, pm))
     return Outcome::kDepth;
   J.col(1) = (pp - pm) / (2 * kStep);
   const Eigen::Vector2d var(c.left_sigma_px * c.left_sigma_px, c.right_sigma_px * c.right_sigma_px);
@@ -1102,16 +1274,24 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
   if (Status s = rectification.validate(); !s) return s;
   if (Status s = options.validate(); !s) return s;
   // Every centre is undistorted once (rows in order, each starting from the previous row's
-  // solution) and only the centres are rectified: rectifyPoints' arithmetic, KR * ray.
+  // solution moved by its first-order change, J^-1 times the pixel step: the Gauss-Newton then
+  // converges in one step) and only the centres are rectified: rectifyPoints' arithmetic,
+  // KR * ray.
   auto rays = [](const CameraModel& cam, const LineExtractionResult& r, const Eigen::Matrix3d& KR,
                  std::vector<PixelRay>& ray, std::vector<Eigen::Vector2d>& rect) {
     ray.resize(r.points.size());
     rect.resize(r.points.size());
+    Eigen::Vector2d prev_px = Eigen::Vector2d::Zero();
     for (std::size_t i = 0; i < r.points.size(); ++i) {
       const Eigen::Vector2d px(r.points[i].col_px, static_cast<double>(r.points[i].row));
-      Eigen::Vector2d prev = Eigen::Vector2d::Zero();
-      if (i > 0) prev = ray[i - 1].ray.head<2>();
-      ray[i] = backprojectRay(cam, px, i > 0 ? &prev : nullptr);
+      Eigen::Vector2d guess = Eigen::Vector2d::Zero();
+      if (i > 0) {
+        const PixelRay& q = ray[i - 1];
+        guess = q.ray.head<2>() + q.d_ray_dx.head<2>() * (px.x() - prev_px.x()) +
+                q.d_ray_dy * (px.y() - prev_px.y());
+      }
+      prev_px = px;
+      ray[i] = backprojectRay(cam, px, i > 0 ? &guess : nullptr);
       const Eigen::Vector3d h = KR * ray[i].ray;
       rect[i] = Eigen::Vector2d(h.x() / h.z(), h.y() / h.z());
     }

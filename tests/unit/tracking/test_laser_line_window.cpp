@@ -260,6 +260,178 @@ TEST(LaserLineWindowed, ReusedResultsEqualFreshOnes) {
   EXPECT_EQ(out.rows_processed, 0u);
 }
 
+// ----- The image's noise (LineExtractionOptions::Noise::kPerImage, the default) -----
+//
+// The only rule that changed against the previous path (full-row source, each row's own noise
+// estimate): the noise sigma_n of the contrast rule is the median of the sampled rows' own
+// estimates. Centres, backgrounds and every other check are the same computations, so a row
+// the previous path accepted with margin must give the same centre (the task asks 1e-6 px),
+// and the rows it rejected for a reason other than contrast must keep that reason.
+
+LineExtractionOptions previousPath(LineExtractionOptions o) {
+  o.windowed = false;
+  o.noise = LineExtractionOptions::Noise::kPerRow;
+  return o;
+}
+
+struct NoiseTally {
+  int compared = 0, same_reason = 0, flipped_near_threshold = 0;
+};
+
+// Every row of `im` through the default path and the previous one.
+void compareWithPreviousPath(const cv::Mat& im, const LineExtractionOptions& opt,
+                             const std::string& what, NoiseTally& tally) {
+  auto now = extractLaserLine(im, opt);
+  auto before = extractLaserLine(im, previousPath(opt));
+  ASSERT_TRUE(now.isOk() && before.isOk()) << what;
+  // The per-row results of the previous path, with their snr, for the margin.
+  for (int r = 0; r < im.rows; ++r) {
+    const std::uint8_t* p = im.ptr<std::uint8_t>(r);
+    std::vector<double> d(p, p + im.cols);
+    const RowResult old = extractRow(d.data(), im.cols, r, 255.0, opt);
+    const auto it = std::find_if(now->points.begin(), now->points.end(),
+                                 [r](const LinePoint& q) { return q.row == r; });
+    const bool found_now = it != now->points.end();
+    const bool margin = old.point.snr >= 2.0 * opt.min_snr;
+    if (old.found && margin) {
+      ++tally.compared;
+      ASSERT_TRUE(found_now) << what << " row " << r << " (snr " << old.point.snr << ")";
+      EXPECT_NEAR(it->col_px, old.point.col_px, 1e-9) << what << " row " << r;
+      EXPECT_EQ(it->background_dn, old.point.background_dn);
+      EXPECT_EQ(it->peak_dn, old.point.peak_dn);
+      EXPECT_NEAR(it->width_px, old.point.width_px, 1e-12);
+    } else if (!old.found && old.reason != RejectReason::kLowContrast && margin) {
+      ++tally.compared;
+      EXPECT_FALSE(found_now) << what << " row " << r << " was " << rejectReasonName(old.reason);
+      ++tally.same_reason;
+    } else if (old.found != found_now) {
+      ++tally.flipped_near_threshold;
+    }
+  }
+  // The previous path's image result is the per-row one.
+  std::size_t old_found = 0;
+  for (int r = 0; r < im.rows; ++r) {
+    const std::uint8_t* p = im.ptr<std::uint8_t>(r);
+    std::vector<double> d(p, p + im.cols);
+    old_found += extractRow(d.data(), im.cols, r, 255.0, opt).found ? 1 : 0;
+  }
+  EXPECT_EQ(before->points.size(), old_found) << what;
+}
+
+TEST(LaserLinePerImageNoise, SameCentresAsThePreviousPathOnRenderedFrames) {
+  NoiseTally tally;
+  for (const std::string scene_name : {"plate", "bunny"}) {
+    auto named = sim::makeNamedScene(scene_name, ADIT_SHARED_DATA_DIR);
+    ASSERT_TRUE(named.isOk()) << named.status().toString();
+    auto scene = sim::Scene::create(named->description);
+    ASSERT_TRUE(scene.isOk());
+    sim::HandheldScannerConfig hc;
+    auto scanner = sim::makeHandheldScanner(hc, 3);
+    ASSERT_TRUE(scanner.isOk());
+    sim::ScannerMotionConfig mc;
+    auto motion = sim::makeScannerMotion(**scene, "sweep", mc);
+    ASSERT_TRUE(motion.isOk()) << motion.status().toString();
+    sim::StripeRenderConfig sc;
+    sc.scene_light_dn_at_1m = named->render.light_dn_at_1m;
+    const sim::LineScannerRenderer renderer(*scene, sc);
+    for (double f : {0.3, 0.6}) {
+      const auto step = static_cast<std::size_t>(f * double(motion->T_W_S.size()));
+      sim::LaserProjector projector;
+      projector.T_W_P = motion->T_W_S[step];
+      projector.config = scanner->laser;
+      auto img =
+          renderer.render(scanner->rig.left, motion->T_W_S[step] * scanner->T_S_L, projector, 17);
+      ASSERT_TRUE(img.isOk()) << img.status().toString();
+      for (LineMethod m :
+           {LineMethod::kDogParabola, LineMethod::kDogGaussian, LineMethod::kGrayCentroid}) {
+        LineExtractionOptions opt;
+        opt.method = m;
+        compareWithPreviousPath(img->image, opt, scene_name, tally);
+        if (::testing::Test::HasFatalFailure()) return;
+      }
+    }
+  }
+  std::printf("rows compared %d (kept their rejection %d), flipped near min_snr %d\n",
+              tally.compared, tally.same_reason, tally.flipped_near_threshold);
+  EXPECT_GT(tally.compared, 2000);
+}
+
+// Synthetic image with known answers: stripes with known centres, rows without a stripe (read
+// noise, a darker and a much noisier band), two equal stripes, a saturated flare. Under the
+// image's noise the stripes are found where they are, and none of the other rows is.
+TEST(LaserLinePerImageNoise, RejectionsStaySensible) {
+  std::mt19937 rng(21);
+  std::normal_distribution<double> n01(0.0, 1.0);
+  const int width = 1296, rows = 240;
+  cv::Mat im(rows, width, CV_8UC1);
+  std::vector<double> truth(rows, -1);
+  std::vector<std::string> kind(rows);
+  for (int r = 0; r < rows; ++r) {
+    double noise = 1.5, bg = 20;
+    const int band = r % 8;
+    std::vector<double> v(static_cast<std::size_t>(width), bg);
+    if (band < 4) {  // a stripe (FWHM 5 px) with a known centre
+      const double c = 200.0 + 3.7 * r + 0.13 * band;
+      const double s = 5.0 / 2.354820045;
+      for (int x = 0; x < width; ++x)
+        v[static_cast<std::size_t>(x)] += 150.0 * std::exp(-0.5 * (x - c) * (x - c) / (s * s));
+      truth[static_cast<std::size_t>(r)] = c;
+      kind[static_cast<std::size_t>(r)] = "stripe";
+    } else if (band == 4) {
+      kind[static_cast<std::size_t>(r)] = "noise";
+    } else if (band == 5) {
+      noise = r < rows / 2 ? 0.6 : 8.0;  // a darker / a much noisier sensor area, no stripe
+      kind[static_cast<std::size_t>(r)] = "noise band";
+    } else if (band == 6) {
+      const double s = 5.0 / 2.354820045;
+      for (double c : {300.0, 900.0})
+        for (int x = 0; x < width; ++x)
+          v[static_cast<std::size_t>(x)] += 120.0 * std::exp(-0.5 * (x - c) * (x - c) / (s * s));
+      kind[static_cast<std::size_t>(r)] = "twins";
+    } else {
+      for (int x = 600; x < 640; ++x) v[static_cast<std::size_t>(x)] = 300;
+      kind[static_cast<std::size_t>(r)] = "flare";
+    }
+    for (int x = 0; x < width; ++x)
+      im.at<std::uint8_t>(r, x) = static_cast<std::uint8_t>(
+          std::clamp(std::round(v[static_cast<std::size_t>(x)] + noise * n01(rng)), 0.0, 255.0));
+  }
+  for (bool windowed : {true, false}) {
+    LineExtractionOptions opt;
+    opt.windowed = windowed;
+    auto res = extractLaserLine(im, opt);
+    ASSERT_TRUE(res.isOk());
+    std::vector<const LinePoint*> by_row(rows, nullptr);
+    for (const LinePoint& p : res->points) by_row[static_cast<std::size_t>(p.row)] = &p;
+    for (int r = 0; r < rows; ++r) {
+      const auto ri = static_cast<std::size_t>(r);
+      if (kind[ri] == "stripe") {
+        ASSERT_NE(by_row[ri], nullptr) << "row " << r;
+        EXPECT_NEAR(by_row[ri]->col_px, truth[ri], 0.05) << "row " << r;
+        EXPECT_GT(by_row[ri]->snr, 50.0);
+      } else {
+        EXPECT_EQ(by_row[ri], nullptr) << kind[ri] << " row " << r;
+      }
+    }
+    EXPECT_EQ(res->points.size(), static_cast<std::size_t>(rows / 2));
+    // The twins; and the much noisier band's rows, whose noise peaks clear the contrast rule
+    // under the image's (quieter) noise, fail on the ambiguity of their many noise peaks.
+    EXPECT_GE(res->rejectedCount(RejectReason::kAmbiguous), static_cast<std::size_t>(rows / 8));
+    EXPECT_EQ(res->rejectedCount(RejectReason::kSaturated), static_cast<std::size_t>(rows / 8));
+  }
+  // The image's noise is the sampled rows' median, so one quiet row does not lower it: the same
+  // snr for a stripe row whatever the stride.
+  LineExtractionOptions a, b;
+  b.noise_row_stride = 3;
+  auto ra = extractLaserLine(im, a), rb = extractLaserLine(im, b);
+  ASSERT_TRUE(ra.isOk() && rb.isOk());
+  ASSERT_FALSE(ra->points.empty());
+  EXPECT_NEAR(ra->points[0].snr / rb->points[0].snr, 1.0, 0.35);
+  LineExtractionOptions bad;
+  bad.noise_row_stride = 0;
+  EXPECT_EQ(extractLaserLine(im, bad).status().field(), "noise_row_stride");
+}
+
 // ----- Triangulation with cached rays vs an oracle written from the definitions -----
 
 CameraModel distortedCamera(const std::string& name, double fx) {

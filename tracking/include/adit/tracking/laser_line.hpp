@@ -12,10 +12,11 @@
 // Rows without one clear stripe are rejected with a reason (never guessed); see RejectReason.
 //
 // Detecting on raw rows and rectifying only the detected points (rectifyPoints) is much cheaper
-// than remapping whole images (bench/run line_speed: about 4 ms per 5 MP pair for the whole
-// path on one core, cv::remap of the two images alone about eight times that). For 8-bit images the
-// rows are searched by the windowed path (LineExtractionOptions::windowed, extractRowWindowed): the
-// same answers as the full-row DoG, computed only where they can matter. triangulateStripe pairs
+// than remapping whole images (bench/run line_speed: cv::remap of the two images alone costs
+// more than ten times the whole path). For 8-bit images the rows are searched by the windowed
+// path (LineExtractionOptions::windowed, extractRowWindowed): the same answers as the full-row
+// DoG, computed only where they can matter, in about one pass over each row's bytes when the
+// noise is the image's (LineExtractionOptions::noise, the default). triangulateStripe pairs
 // left/right centres on the same rectified row and triangulates them with the reprojection-error
 // check of 003_7c45f54f13022bde.txt, Sect. 3.3.
 //
@@ -71,6 +72,7 @@ struct LineExtractionOptions {
   // Contrast rule. The row's noise sigma_n is estimated robustly as 1.4826 * MAD of the first
   // differences / sqrt(2) (the stripe occupies few pixels, so the median ignores it), floored at
   // the quantisation noise 1/sqrt(12) DN; the DoG response noise is sigma_n * ||kernel||_2.
+  // extractLaserLine takes sigma_n per image by default (see `noise` below).
   double min_snr = 8.0;                     // pure noise peaks at ~4-4.5 sigma on 640 columns
   double min_peak_above_background = 10.0;  // DN; background = median of the row
   double max_width_px = 15.0;               // FWHM limit
@@ -89,6 +91,17 @@ struct LineExtractionOptions {
   // where a response could decide the peak or the ambiguity check (extractRowWindowed). Same
   // centres, sigmas and rejections as the full-row path (false), which is the reference.
   bool windowed = true;
+  // Where extractLaserLine takes the noise sigma_n of the contrast rule (and of sigma_px) from:
+  // kPerImage (default): the median over every noise_row_stride-th processed row (at least 16
+  // rows, or all) of each row's estimate above. The read and shot noise are properties of the
+  // sensor and the exposure, not of one row, and the median of ~120 rows is steadier than any
+  // one row's MAD; it also spares the per-row pass over the first differences, the largest
+  // cost per byte of the extraction (bench/run line_speed). Centres and every other rule are
+  // unchanged; only the rows whose snr is near min_snr can flip. kPerRow: each row's own
+  // estimate (what extractRow / extractRowWindowed always use, having one row).
+  enum class Noise { kPerImage, kPerRow };
+  Noise noise = Noise::kPerImage;
+  int noise_row_stride = 16;
 
   Status validate() const;  // names the bad field
 };
@@ -101,7 +114,7 @@ struct LinePoint {
   double response = 0;  // DoG response at the integer peak
   double width_px = 0;  // FWHM of the raw profile above background
   double snr = 0;       // response / response noise
-  // Standard deviation of col_px from the row noise: parabola: sigma_b / (2 |c|) with b, c the
+  // Standard deviation of col_px from the noise sigma_n: parabola: sigma_b / (2 |c|) with b, c the
   // fitted slope and curvature (neighbouring-sample correlation ignored); centroid:
   // sigma_n * sqrt(sum (x_i - x0)^2) / sum w_i.
   double sigma_px = 0;
