@@ -426,6 +426,9 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   double true_distance_m = 0;
   std::optional<Eigen::Isometry3d> previous_truth;
   double turn_error_m = 0, turn_distance_m = 0, turn_sigma_m = 0;
+  // The same 1-sigma from the a priori chain (TrackedFrame::a_priori_chain_covariance plus the
+  // scale term: the reported figure before VisualOdometryConfig::a_posteriori_variance).
+  double turn_sigma_prior_m = 0, sigma_prior_m = 0;
   bool came_back = false;
   Eigen::Isometry3d final_truth = config.T_W_B_start, final_estimate = config.T_W_B_start;
   std::FILE* trace = nullptr;
@@ -444,7 +447,9 @@ int runOne(const Options& o, double speed, bench::Report& report) {
                  "k,returning,state,view,ref,switched,matched,inliers,ratio,inl_rig0,inl_rig1,"
                  "window_px,true_dist_m,err_x,err_y,err_z,err_m,roll_deg,pitch_deg,yaw_deg,"
                  "sigma_m,ref_k,ref_returning,ref_gap_m,link_x,link_y,link_z,link_rot_deg,"
-                 "ref_err_m\n");
+                 "ref_err_m,link_nees_t,link_nees_r,link_nees_6,link_sigma_t_m,variance_factor,"
+                 "chain_sx,chain_sy,chain_sz,scale_sx,scale_sy,scale_sz,chain_nees_t,"
+                 "chain_roll_deg,chain_pitch_deg,chain_yaw_deg,sigma_prior_m,link_nees_t_post\n");
   }
   std::map<mapping::ViewId, ViewRecord> view_records;
   const auto t0 = Clock::now();
@@ -471,6 +476,10 @@ int runOne(const Options& o, double speed, bench::Report& report) {
       std::fprintf(stderr, "tunnel_drift: frame %zu: %s\n", k, tracked.status().toString().c_str());
       return 1;
     }
+    sigma_prior_m = std::sqrt(std::max(
+        0.0, (tracked->a_priori_chain_covariance + tracked->covariance - tracked->chain_covariance)
+                 .topLeftCorner<3, 3>()
+                 .trace()));
     (*vo)->setGroundTruth(T_W_B_true);
     // Outbound while the vehicle moves along its own +x, return while it reverses.
     bool returning = false;
@@ -486,6 +495,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
       turn_error_m = (tracked->T_W_B.translation() - T_W_B_true.translation()).norm();
       turn_distance_m = true_distance_m;
       turn_sigma_m = (*vo)->drift().sigma_position_m;
+      turn_sigma_prior_m = sigma_prior_m;
     }
     final_estimate = tracked->T_W_B;
     if (tracked->state != TrackingState::kLost)
@@ -508,6 +518,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
                    inl(1), tracked->mean_search_window_px, true_distance_m, e.x(), e.y(), e.z(),
                    e.norm(), rot.x(), rot.y(), rot.z(), (*vo)->drift().sigma_position_m);
       const auto ref = view_records.find(tracked->reference);
+      double nees_post = std::nan("");
       if (tracked->state == TrackingState::kTracked && ref != view_records.end()) {
         const ViewRecord& rv = ref->second;
         const Eigen::Isometry3d link_est = rv.T_W_B_est.inverse() * tracked->T_W_B;
@@ -516,13 +527,47 @@ int runOne(const Options& o, double speed, bench::Report& report) {
         const double dr =
             rotationVector(link_true.linear().transpose() * link_est.linear()).norm() * 180.0 /
             M_PI;
-        std::fprintf(trace, ",%zu,%d,%.4f,%.5f,%.5f,%.5f,%.5f,%.5f\n", rv.k, rv.returning ? 1 : 0,
+        std::fprintf(trace, ",%zu,%d,%.4f,%.5f,%.5f,%.5f,%.5f,%.5f", rv.k, rv.returning ? 1 : 0,
                      (T_W_B_true.translation() - rv.T_W_B_true.translation()).norm(), dl.x(),
                      dl.y(), dl.z(), dr,
                      (rv.T_W_B_est.translation() - rv.T_W_B_true.translation()).norm());
+        // The link error against the registration's own covariance (002 Eq. (5)), in the
+        // absoluteOrientation convention (left perturbation in Br): normalised errors
+        // e^T C^-1 e, about 3 / 3 / 6 on average when the covariance is right.
+        Eigen::Matrix<double, 6, 1> el;
+        el.head<3>() = dl;
+        el.tail<3>() = rotationVector(link_est.linear() * link_true.linear().transpose());
+        const Eigen::Matrix<double, 6, 6>& Cl = tracked->link_covariance;
+        const double nt = dl.dot(Cl.topLeftCorner<3, 3>().ldlt().solve(dl));
+        const double nr = el.tail<3>().dot(Cl.bottomRightCorner<3, 3>().ldlt().solve(el.tail<3>()));
+        const double n6 = el.dot(Cl.ldlt().solve(el));
+        // Against the reported link: sigma_0^2 C plus the scale term on the link's translation.
+        const Eigen::Vector3d tl = link_est.translation();
+        const Eigen::Matrix3d Cp =
+            tracked->variance_factor * Cl.topLeftCorner<3, 3>() +
+            tracked->scale_sigma * tracked->scale_sigma * tl * tl.transpose();
+        nees_post = dl.dot(Cp.ldlt().solve(dl));
+        std::fprintf(trace, ",%.4f,%.4f,%.4f,%.6f,%.4f", nt, nr, n6,
+                     std::sqrt(std::max(0.0, Cl.topLeftCorner<3, 3>().trace())),
+                     tracked->variance_factor);
       } else {
-        std::fprintf(trace, ",,,,,,,,\n");
+        std::fprintf(trace, ",,,,,,,,,,,,,");
       }
+      // The chain (002 Eq. (7)) and the scale term per axis of the true body frame, and the
+      // error's normalised size against the chain alone.
+      const Eigen::Matrix3d Cc =
+          R_true.transpose() * tracked->chain_covariance.topLeftCorner<3, 3>() * R_true;
+      const Eigen::Vector3d dp =
+          R_true.transpose() * (tracked->T_W_B.translation() - config.T_W_B_start.translation());
+      const Eigen::Vector3d ss = tracked->scale_sigma * dp.cwiseAbs();
+      const Eigen::Matrix3d Cr =
+          R_true.transpose() * tracked->chain_covariance.bottomRightCorner<3, 3>() * R_true;
+      const double nc = Cc.trace() > 0 ? e.dot(Cc.ldlt().solve(e)) : 0.0;
+      std::fprintf(trace, ",%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.4f,%.4f,%.4f,%.4f,%.5f,%.4f\n",
+                   std::sqrt(Cc(0, 0)), std::sqrt(Cc(1, 1)), std::sqrt(Cc(2, 2)), ss.x(), ss.y(),
+                   ss.z(), nc, std::sqrt(Cr(0, 0)) * 180.0 / M_PI,
+                   std::sqrt(Cr(1, 1)) * 180.0 / M_PI, std::sqrt(Cr(2, 2)) * 180.0 / M_PI,
+                   sigma_prior_m, nees_post);
     }
     if (tracked->state != TrackingState::kLost) {
       Status s = fuseInto(returning ? inbound : outbound, *tracked, config.max_depth_m);
@@ -580,6 +625,12 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     if (turn_sigma_m > 0 && turn_error_m > 0)
       report.info("sigma_factor_at_turn_" + tag,
                   std::max(turn_sigma_m / turn_error_m, turn_error_m / turn_sigma_m), 2);
+    // The a priori chain's figure (before the a posteriori variance factor), same poses.
+    report.info("predicted_sigma_a_priori_at_turn_m_" + tag, turn_sigma_prior_m, 4);
+    if (turn_sigma_prior_m > 0 && turn_error_m > 0)
+      report.info("sigma_factor_a_priori_at_turn_" + tag,
+                  std::max(turn_sigma_prior_m / turn_error_m, turn_error_m / turn_sigma_prior_m),
+                  2);
   }
   // A run's figures mean little when it was not tracked (a lost tracker coasting back to the
   // start can end near it).
@@ -589,6 +640,10 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   report.info("predicted_sigma_m_" + tag, predicted, 4);
   report.info("actual_error_m_" + tag, actual_error_m, 4);
   report.atMost("sigma_factor_" + tag, factor, 2.0, 2);
+  report.info("predicted_sigma_a_priori_m_" + tag, sigma_prior_m, 4);
+  if (sigma_prior_m > 0 && actual_error_m > 0)
+    report.info("sigma_factor_a_priori_" + tag,
+                std::max(sigma_prior_m / actual_error_m, actual_error_m / sigma_prior_m), 2);
   report.info("lost_frames_" + tag, static_cast<double>(d.lost), 0);
   if (d.error_pct_of_distance)  // the tracker's own figure (over its estimated path length)
     report.info("tracker_reported_error_pct_" + tag, *d.error_pct_of_distance, 3);

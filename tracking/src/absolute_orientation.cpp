@@ -334,6 +334,41 @@ StatusOr<PoseCovariance6d> poseCovariance(const Eigen::Isometry3d& T_A_B,
   return PoseCovariance6d(0.5 * (C + C.transpose()));
 }
 
+namespace {
+// Chi-square CDFs with 3 and 5 degrees of freedom (closed forms for odd dof).
+double chi2Cdf3(double x) {
+  if (!(x > 0)) return 0.0;
+  if (x > 200) return 1.0;  // 1 - 1e-42: and (x/2)^1.5 exp(-x/2) below stays finite
+  return std::erf(std::sqrt(0.5 * x)) - std::sqrt(2.0 * x / M_PI) * std::exp(-0.5 * x);
+}
+double chi2Cdf5(double x) {
+  if (!(x > 0)) return 0.0;
+  if (x > 200) return 1.0;
+  // P(chi2_{k+2} <= x) = P(chi2_k <= x) - (x/2)^(k/2) exp(-x/2) / Gamma(k/2 + 1), k = 3.
+  return chi2Cdf3(x) - std::pow(0.5 * x, 1.5) * std::exp(-0.5 * x) / std::tgamma(2.5);
+}
+}  // namespace
+
+double aPosterioriVarianceFactor(double residual_chi2, std::size_t num_points, double gate_chi2) {
+  if (num_points < 3 || !std::isfinite(residual_chi2) || residual_chi2 < 0) return 0.0;
+  const double m = residual_chi2 / static_cast<double>(3 * num_points - 6);
+  if (!(m > 0) || !(gate_chi2 > 0) || !std::isfinite(gate_chi2)) return m;
+  // m = k rho(g / k) with rho(x) = F5(x) / F3(x), the truncated chi-square's mean over 3;
+  // k -> m / rho(g / k) increases monotonically to the root from k = m.
+  const double cap = 1e3 * m;
+  double k = m;
+  for (int it = 0; it < 100; ++it) {
+    const double x = gate_chi2 / k;
+    const double f3 = chi2Cdf3(x);
+    if (!(f3 > 1e-300)) return cap;
+    const double next = std::min(cap, m * f3 / chi2Cdf5(x));
+    if (!std::isfinite(next)) return cap;
+    if (std::abs(next - k) <= 1e-10 * k) return next;
+    k = next;
+  }
+  return k;
+}
+
 PoseCovariance6d composePoseCovariance(const Eigen::Isometry3d& T_1, const PoseCovariance6d& C_1,
                                        const Eigen::Isometry3d& T_2, const PoseCovariance6d& C_2) {
   // T_1' T_2' = (Exp(θ1) R1 Exp(θ2) R2, Exp(θ1) R1 (t2 + δt2) + t1 + δt1); to first order the

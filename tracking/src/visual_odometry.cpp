@@ -12,6 +12,10 @@
 // with C_W_Br the reference keyframe's stored covariance and C_Br_Bk the registration's own
 // covariance (Eq. (5)); frames that share a reference do not chain through each other, so the
 // covariance grows only with the number of reference switches, as the error does.
+// Two such chains are kept: one over the links' a priori Eq. (5) covariances (search windows,
+// motion model, re-anchoring) and the reported one over their a posteriori covariances
+// (sigma_0^2 C_Br_Bk, VisualOdometryConfig::a_posteriori_variance), to which the calibration
+// scale term is added.
 #include "adit/tracking/visual_odometry.hpp"
 
 #include <tbb/parallel_for.h>
@@ -163,6 +167,9 @@ Status VisualOdometryConfig::validate() const {
   }
   if (!(sigma_disparity_offset_px >= 0)) {
     return Status::invalidArgument("sigma_disparity_offset_px", "must be >= 0");
+  }
+  if (!(sigma_stereo_yaw_rad >= 0)) {
+    return Status::invalidArgument("sigma_stereo_yaw_rad", "must be >= 0");
   }
   if (!up_W.allFinite() || up_W.norm() < 1e-9) {
     return Status::invalidArgument("up_W", "must be a finite non-zero vector");
@@ -327,6 +334,13 @@ StatusOr<PoseRefinement> refinePoseMahalanobis(
     return Status::invalidArgument("points_b", "degenerate point set");
   out.T_A_B = T;
   out.num_inliers = static_cast<std::size_t>(std::count(inliers.begin(), inliers.end(), true));
+  for (std::size_t i = 0; i < n; ++i) {
+    if (!inliers[i]) continue;
+    const Eigen::Vector3d r = points_a[i] - T * points_b[i];
+    const Eigen::Matrix3d Cy = cov_a[i] + T.linear() * cov_b[i] * T.linear().transpose();
+    const double d2 = r.dot(Cy.ldlt().solve(r));
+    if (std::isfinite(d2)) out.residual_chi2 += d2;
+  }
   out.inliers = std::move(inliers);
   return out;
 }
@@ -366,6 +380,10 @@ struct Registration {
   std::size_t matched = 0, inliers = 0;
   double ratio = 0;
   double scale_variance = 0;  // from the calibration's disparity offset (see the config)
+  // The registration's a posteriori variance factor sigma_0^2 (1 when not estimated) and the
+  // reference's reported chain covariance (see VisualOdometryConfig::a_posteriori_variance).
+  double variance_factor = 1;
+  PoseCovariance6d C_W_Br_reported = PoseCovariance6d::Zero();
   MatchStatistics stats;
   std::vector<std::size_t> inliers_per_rig;
 };
@@ -414,14 +432,24 @@ class VisualOdometryImpl final : public VisualOdometry {
   Eigen::Isometry3d step_ = Eigen::Isometry3d::Identity();
   double step_dt_s_ = 0;
   PoseCovariance6d C_velocity_ = PoseCovariance6d::Zero();
+  // The same from the registration's a posteriori covariance: what a lost frame's prediction
+  // adds to the reported chain (the coasted poses' share of the reported covariance).
+  PoseCovariance6d C_velocity_reported_ = PoseCovariance6d::Zero();
   PoseCovariance6d C_innovation_ = PoseCovariance6d::Zero();
   // Current reference: its id and the last frame's pose relative to it.
   mapping::ViewId reference_ = mapping::kNoView;
   bool switch_reference_ = false;
   Eigen::Isometry3d T_Br_Blast_ = Eigen::Isometry3d::Identity();
   PoseCovariance6d C_Br_Blast_ = PoseCovariance6d::Zero();
-  // The chain covariance (002 Eq. (7), without the scale term) of this run's views.
+  // The chain covariance (002 Eq. (7), without the scale term) of this run's views, over the
+  // links' a priori Eq. (5) covariances: what the search windows, the motion model and
+  // re-anchoring use. reported_chain_ is the same chain over the links' a posteriori
+  // covariances (config a_posteriori_variance), what TrackedFrame::covariance reports;
+  // C_W_B_reported_ / coast_reported_ the last frame's and the coasted frame's.
   std::unordered_map<mapping::ViewId, PoseCovariance6d> chain_covariance_;
+  std::unordered_map<mapping::ViewId, PoseCovariance6d> reported_chain_;
+  PoseCovariance6d C_W_B_reported_ = PoseCovariance6d::Zero();
+  PoseCovariance6d coast_reported_ = PoseCovariance6d::Zero();
   // This run's fused views (id, body pose, translation trace of the chain covariance), in
   // order: the cheap test whether re-anchoring (config reanchor_distance_m) can find anything
   // before the view bank is asked.
@@ -622,6 +650,10 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
   reg.T_W_Br = kf.T_W_S;
   const auto chain = chain_covariance_.find(reference);
   reg.C_W_Br = chain != chain_covariance_.end() ? chain->second : kf.covariance;
+  const auto reported = reported_chain_.find(reference);
+  reg.C_W_Br_reported = reference == kCoastedView           ? coast_reported_
+                        : reported != reported_chain_.end() ? reported->second
+                                                            : kf.covariance;
   const Eigen::Isometry3d T_Br_B_pred = kf.T_W_S.inverse() * T_W_B_pred;
 
   // The predicted pose relative to the reference and its covariance (in Br).
@@ -704,6 +736,20 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
     C = *pc;
   }
   if (!C.allFinite() || !T.matrix().allFinite()) return reg;
+  // A posteriori variance factor of this registration (see the config): the inliers' squared
+  // Mahalanobis residuals over 3 n - 6, corrected for the inlier gate's truncation.
+  if (config_.a_posteriori_variance) {
+    double chi2 = 0;
+    for (std::size_t i = 0; i < a.size(); ++i) {
+      if (!inl[i]) continue;
+      const Eigen::Vector3d r = a[i] - T * b[i];
+      const Eigen::Matrix3d Cy = ro.cov_a[i] + T.linear() * ro.cov_b[i] * T.linear().transpose();
+      chi2 += r.dot(Cy.ldlt().solve(r));
+    }
+    const double f = aPosterioriVarianceFactor(chi2, n_inliers, ro.mahalanobis_threshold_sq);
+    // Exact (noise-free) points give 0: the a priori covariance stays (never a zero link).
+    if (f > 0 && std::isfinite(f)) reg.variance_factor = f;
+  }
   // Scale uncertainty from the rigs' disparity offset errors: dZ/Z = offset / (d + doffs)
   // = offset z / (f b) for a point at depth z; per rig the mean over its inliers, weighted by
   // the rig's share of the inliers (independent offsets of the rigs).
@@ -723,7 +769,11 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
     for (std::size_t r = 0; r < rigs_.size(); ++r) {
       if (count[r] == 0) continue;
       const double w = static_cast<double>(count[r]) / static_cast<double>(n_inliers);
-      const double rel = config_.sigma_disparity_offset_px * sum[r] / static_cast<double>(count[r]);
+      const double f_sigma_yaw = rigs_[r].geometry.fx_px * config_.sigma_stereo_yaw_rad;
+      const double sigma_offset =
+          std::sqrt(config_.sigma_disparity_offset_px * config_.sigma_disparity_offset_px +
+                    f_sigma_yaw * f_sigma_yaw);
+      const double rel = sigma_offset * sum[r] / static_cast<double>(count[r]);
       var += w * w * rel * rel;
     }
     reg.scale_variance = var;
@@ -762,6 +812,12 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
         config_.process_noise_translation_m2_per_s * dt * Eigen::Matrix3d::Identity();
     C_step.bottomRightCorner<3, 3>() +=
         config_.process_noise_rotation_rad2_per_s * dt * Eigen::Matrix3d::Identity();
+  }
+  // The reported chain's step covariance: the velocity's share from the a posteriori link.
+  PoseCovariance6d C_step_reported = C_step;
+  if (started_ && have_velocity_ && step_dt_s_ > 0) {
+    const double s = dt / step_dt_s_;
+    C_step_reported += s * s * (C_velocity_reported_ - C_velocity_);
   }
   const Eigen::Isometry3d T_W_B_pred = started_ ? T_W_B_ * T_step : config_.T_W_B_start;
   const PoseCovariance6d C_W_B_pred =
@@ -872,6 +928,7 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
   // Compose the state of this frame.
   Eigen::Isometry3d T_W_B;
   PoseCovariance6d C_W_B;
+  PoseCovariance6d C_W_B_reported = PoseCovariance6d::Zero();
   if (!started_) {
     out.state = TrackingState::kInitialised;
     T_W_B = config_.T_W_B_start;
@@ -881,6 +938,8 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     T_W_B = reg.T_W_Br * reg.T_Br_B;
     // 002 Eq. (6)-(7): the reference's accumulated covariance and this registration's.
     C_W_B = symmetrised(composePoseCovariance(reg.T_W_Br, reg.C_W_Br, reg.T_Br_B, reg.C_Br_B));
+    C_W_B_reported = symmetrised(composePoseCovariance(reg.T_W_Br, reg.C_W_Br_reported, reg.T_Br_B,
+                                                       reg.variance_factor * reg.C_Br_B));
     out.reference = reg.reference == kCoastedView ? mapping::kNoView : reg.reference;
     out.reference_switched = switched;
     out.features_matched = reg.matched;
@@ -890,10 +949,14 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     out.features_correlated = reg.stats.correlated;
     out.mean_search_window_px = reg.stats.mean_window_px;
     out.inliers_per_rig = reg.inliers_per_rig;
+    out.link_covariance = reg.C_Br_B;
+    out.variance_factor = reg.variance_factor;
   } else {
     out.state = TrackingState::kLost;
     T_W_B = T_W_B_pred;
     C_W_B = C_W_B_pred;
+    C_W_B_reported =
+        symmetrised(composePoseCovariance(T_W_B_, C_W_B_reported_, T_step, C_step_reported));
     out.features_matched = reg.matched;
     out.inliers = reg.inliers;
     out.inlier_ratio = reg.ratio;
@@ -906,8 +969,11 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     scale_variance = reg.scale_variance;
   }
   const Eigen::Vector3d dp = T_W_B.translation() - config_.T_W_B_start.translation();
-  out.covariance = C_W_B;
+  out.covariance = C_W_B_reported;
   out.covariance.topLeftCorner<3, 3>() += scale_variance * dp * dp.transpose();
+  out.chain_covariance = C_W_B_reported;
+  out.a_priori_chain_covariance = C_W_B;
+  out.scale_sigma = std::sqrt(std::max(0.0, scale_variance));
   for (const RigFrame& rf : rig_frames) out.features_detected += rf.features.features.size();
 
   if (out.state != TrackingState::kLost) {
@@ -961,6 +1027,7 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
           2.0 *
           rotateCovariance(reg.reference == reference_ ? R_Blast_Br : Eigen::Matrix3d::Identity(),
                            reg.C_Br_B);
+      C_velocity_reported_ = reg.variance_factor * C_velocity_;
       step_ = step;
       step_dt_s_ = dt;
       have_velocity_ = true;
@@ -994,6 +1061,7 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
     coast_keyframe_.id = kCoastedView;
     coast_keyframe_.T_W_S = T_W_B;
     coast_keyframe_.covariance = C_W_B;
+    coast_reported_ = C_W_B_reported;
     coast_features_.rigs.clear();
     for (RigFrame& rf : rig_frames) coast_features_.rigs.push_back(std::move(rf.features));
     have_coast_ = true;
@@ -1006,8 +1074,10 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
   C_W_B_ = C_W_B;
   last_stamp_ns_ = frames.stamp_ns;
   started_ = true;
+  C_W_B_reported_ = C_W_B_reported;
   if (out.state != TrackingState::kLost) {
     chain_covariance_[out.view] = C_W_B;
+    reported_chain_[out.view] = C_W_B_reported;
     run_views_.push_back({out.view, T_W_B, C_W_B.topLeftCorner<3, 3>().trace()});
   }
   if (out.state == TrackingState::kTracked) {

@@ -334,6 +334,41 @@ TEST(PoseCovariance, IsotropicClosedFormAndErrors) {
   EXPECT_EQ(poseCovariance(bad, b, {}, {}).status().field(), "T_A_B");
 }
 
+// The a posteriori variance factor: per-point squared Mahalanobis residuals drawn as
+// k chi-square(3) (true noise k x the model's), those beyond the 95 % gate dropped as the
+// inlier test drops them. The gate-corrected factor recovers k; the plain mean over the dof
+// is biased low by the truncation (2.63 / 3 = 0.88 at k = 1), which is what the correction is
+// for. Without a gate it is exactly chi2 / (3 n - 6).
+TEST(AbsoluteOrientationVarianceFactor, RecoversTheNoiseScaleUnderTheInlierGate) {
+  std::mt19937_64 rng(41);
+  std::normal_distribution<double> n01(0.0, 1.0);
+  const double gate = 7.815;
+  for (const double k : {0.25, 1.0, 2.0}) {
+    double chi2 = 0;
+    std::size_t kept = 0;
+    for (int i = 0; i < 40000; ++i) {
+      const double q = k * (std::pow(n01(rng), 2) + std::pow(n01(rng), 2) + std::pow(n01(rng), 2));
+      if (q > gate) continue;
+      chi2 += q;
+      ++kept;
+    }
+    const double corrected = aPosterioriVarianceFactor(chi2, kept, gate);
+    const double plain = chi2 / static_cast<double>(3 * kept - 6);
+    EXPECT_NEAR(corrected / k, 1.0, 0.03) << k;
+    if (k >= 1.0) {
+      EXPECT_LT(plain / k, 0.9) << k;  // the uncorrected mean is off
+    }
+  }
+  EXPECT_DOUBLE_EQ(aPosterioriVarianceFactor(12.0, 4), 2.0);  // 12 / (3 * 4 - 6)
+  EXPECT_EQ(aPosterioriVarianceFactor(1.0, 2), 0.0);
+  EXPECT_EQ(aPosterioriVarianceFactor(std::nan(""), 10), 0.0);
+  EXPECT_EQ(aPosterioriVarianceFactor(0.0, 10, gate), 0.0);
+  // Residuals bunched at the gate cannot come from a truncated chi-square: capped, finite.
+  const double capped = aPosterioriVarianceFactor(7.8 * 100, 100, gate);
+  EXPECT_TRUE(std::isfinite(capped));
+  EXPECT_GT(capped, 7.8 * 100 / 294.0);
+}
+
 // 002 Eq. (6)-(7): covariance of T_1 * T_2 vs Monte Carlo of composed exact perturbations.
 TEST(ComposePoseCovariance, MatchesMonteCarlo) {
   std::mt19937_64 rng(31);

@@ -167,6 +167,79 @@ TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
   EXPECT_LT(ml_var, horn_var);
 }
 
+// The a posteriori covariance (VisualOdometryConfig::a_posteriori_variance): the same
+// stereo-like points, their TRUE noise k times the model's covariances (k = 0.25: the model's
+// sigmas twice the truth, as the Edgar runs' feature disparities; k = 2: the model too small).
+// Over noise realisations the mean normalised pose error e^T C^-1 e (6 dof) must be about 6:
+// with C = H^-1 alone (002 Eq. (5) with the model's C_y) it is 6 k, so the a priori covariance
+// fails for k != 1; with C = sigma_0^2 H^-1 (the inliers' residuals, gate-corrected) it holds
+// for every k, gate included (95 %, 3 dof, as the tracker's).
+TEST(VisualOdometryCovariance, APosterioriIsCalibratedWhateverTheNoiseScale) {
+  std::mt19937_64 rng(5);
+  std::normal_distribution<double> n01(0, 1);
+  std::uniform_real_distribution<double> u(-1, 1);
+  const int n = 60;
+  PointList3d b;
+  PointCovList3d ca, cb;
+  for (int i = 0; i < n; ++i) {
+    const Eigen::Vector3d p(2 * u(rng), u(rng), 5 + 3 * u(rng));
+    b.push_back(p);
+    const Eigen::Vector3d dir = p.normalized();
+    const double sz = 0.002 * p.z() * p.z(), sx = 0.002;
+    const Eigen::Matrix3d C =
+        sx * sx * Eigen::Matrix3d::Identity() + (sz * sz - sx * sx) * dir * dir.transpose();
+    ca.push_back(C);
+    cb.push_back(0.7 * C);
+  }
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() =
+      Eigen::AngleAxisd(0.05, Eigen::Vector3d(0.1, 1, 0.2).normalized()).toRotationMatrix();
+  T.translation() = Eigen::Vector3d(0.1, 0.0, 0.6);
+  const auto sample = [&](const Eigen::Matrix3d& C) {
+    const Eigen::Matrix3d L = C.llt().matrixL();
+    return Eigen::Vector3d(L * Eigen::Vector3d(n01(rng), n01(rng), n01(rng)));
+  };
+  const int trials = 800;
+  struct Case {
+    double k, gate;
+  };
+  // The tracker's 95 % gate where the model is right or too large; no gate where it is too
+  // small (there the gate drops good points and the gated pose error outgrows even k H^-1:
+  // 14.5 instead of 12 at k = 2 in this set-up, which no variance factor repairs).
+  for (const Case c : {Case{0.25, 7.815}, Case{0.5, 7.815}, Case{1.0, 7.815}, Case{2.0, 1e9}}) {
+    const double k = c.k;
+    double nees_prior = 0, nees_post = 0, factor = 0;
+    for (int t = 0; t < trials; ++t) {
+      PointList3d a_noisy, b_noisy;
+      for (int i = 0; i < n; ++i) {
+        a_noisy.push_back(T * b[static_cast<std::size_t>(i)] +
+                          sample(k * ca[static_cast<std::size_t>(i)]));
+        b_noisy.push_back(b[static_cast<std::size_t>(i)] +
+                          sample(k * cb[static_cast<std::size_t>(i)]));
+      }
+      auto horn = absoluteOrientation(a_noisy, b_noisy);
+      ASSERT_TRUE(horn.isOk());
+      auto r = refinePoseMahalanobis(a_noisy, b_noisy, ca, cb, horn->T_A_B, {}, c.gate);
+      ASSERT_TRUE(r.isOk()) << r.status().toString();
+      const double f = aPosterioriVarianceFactor(r->residual_chi2, r->num_inliers, c.gate);
+      ASSERT_GT(f, 0);
+      const Eigen::Matrix<double, 6, 1> e = poseDifference(r->T_A_B, T);
+      const double q = e.dot(r->covariance.ldlt().solve(e));
+      nees_prior += q / trials;
+      nees_post += q / f / trials;
+      factor += f / trials;
+    }
+    // 800 trials: the mean of a 6-dof chi-square is good to about +-0.25 (2 sigma); the gate
+    // itself adds about 8 % at k = 1 (6.5: good points dropped, the selection's own error).
+    EXPECT_NEAR(nees_post, 6.0, 0.75) << k;
+    EXPECT_NEAR(factor, k, 0.05 * k) << k;
+    EXPECT_NEAR(nees_prior, 6.0 * k, 0.75 * std::max(k, 1.0)) << k;
+    if (k != 1.0) {
+      EXPECT_GT(std::abs(nees_prior - 6.0), 2.5) << k;  // the a priori covariance fails
+    }
+  }
+}
+
 TEST(RefinePoseMahalanobis, RejectsOutliersAndNamesBadInput) {
   std::mt19937_64 rng(4);
   std::uniform_real_distribution<double> u(-1, 1);
@@ -311,6 +384,7 @@ VisualOdometryConfig corridorConfig() {
   // queries below.
   c.stereo.downsample = 1;
   c.sigma_disparity_offset_px = 0;  // exact calibration here
+  c.sigma_stereo_yaw_rad = 0;
   return c;
 }
 
@@ -470,6 +544,69 @@ OutAndBackRun runOutAndBack(const VisualOdometryConfig& config) {
     run.frames.push_back(std::move(*f));
   }
   return run;
+}
+
+// The reported covariance's bookkeeping (002 Eq. (7) over a posteriori links): with
+// a_posteriori_variance the poses are those without it (the search windows keep the a priori
+// chain), every tracked frame's reported chain is its reference's reported covariance (the
+// reference keyframe's) composed with sigma_0^2 x its link covariance, and the a priori chain
+// is what the covariance was without it. With calibration terms set, covariance = chain +
+// s^2 dp dp^T.
+TEST(VisualOdometry, ReportsTheAPosterioriChainWithoutChangingThePoses) {
+  const Corridor scene;
+  const int frames = 8;
+  std::vector<TrackedFrame> runs[2];
+  for (int on = 0; on < 2; ++on) {
+    VisualOdometryConfig config = corridorConfig();
+    config.a_posteriori_variance = on == 1;
+    config.sigma_disparity_offset_px = 0.42;
+    mapping::TsdfVolume volume(volumeConfig());
+    mapping::KeyframeStore keyframes;
+    LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
+    auto vo = VisualOdometry::create(config, &map);
+    ASSERT_TRUE(vo.isOk()) << vo.status().toString();
+    for (int k = 0; k < frames; ++k) {
+      auto f = (*vo)->process(renderSet(scene, config.rigs[0], bodyPose(k), (k + 1) * kPeriod_ns));
+      ASSERT_TRUE(f.isOk()) << f.status().toString();
+      ASSERT_NE(f->state, TrackingState::kLost) << k;
+      const Eigen::Vector3d dp = f->T_W_B.translation() - config.T_W_B_start.translation();
+      const PoseCovariance6d scale = [&] {
+        PoseCovariance6d c = PoseCovariance6d::Zero();
+        c.topLeftCorner<3, 3>() = f->scale_sigma * f->scale_sigma * dp * dp.transpose();
+        return c;
+      }();
+      EXPECT_LT((f->covariance - f->chain_covariance - scale).norm(),
+                1e-12 * (1 + f->covariance.norm()))
+          << k;
+      if (k > 0) {
+        EXPECT_GT(f->scale_sigma, 0) << k;
+        const auto ref = keyframes.get(f->reference);
+        ASSERT_TRUE(ref.has_value()) << k;
+        // The reference keyframe holds its reported covariance, chain + its scale term.
+        const Eigen::Isometry3d T_Br_B = ref->T_W_S.inverse() * f->T_W_B;
+        const auto& prev = runs[on][static_cast<std::size_t>(f->reference - config.first_view_id)];
+        EXPECT_LT((ref->covariance - prev.covariance).norm(), 1e-15) << k;
+        const PoseCovariance6d expected = composePoseCovariance(
+            ref->T_W_S, prev.chain_covariance, T_Br_B, f->variance_factor * f->link_covariance);
+        EXPECT_LT((f->chain_covariance - expected).norm(), 1e-9 * expected.norm()) << k;
+        if (on == 1) {
+          EXPECT_GT(f->variance_factor, 0) << k;
+          EXPECT_NE(f->variance_factor, 1.0) << k;
+        } else {
+          EXPECT_EQ(f->variance_factor, 1.0) << k;
+          EXPECT_EQ(f->chain_covariance, f->a_priori_chain_covariance) << k;
+        }
+      }
+      runs[on].push_back(*f);
+    }
+  }
+  for (int k = 0; k < frames; ++k) {
+    const auto K = static_cast<std::size_t>(k);
+    EXPECT_EQ(runs[0][K].T_W_B.matrix(), runs[1][K].T_W_B.matrix()) << k;
+    EXPECT_EQ(runs[0][K].reference, runs[1][K].reference) << k;
+    EXPECT_EQ(runs[0][K].a_priori_chain_covariance, runs[1][K].a_priori_chain_covariance) << k;
+    EXPECT_EQ(runs[0][K].a_priori_chain_covariance, runs[0][K].chain_covariance) << k;
+  }
 }
 
 TEST(VisualOdometry, ReversingPastItsOutboundViewsReanchorsToThem) {

@@ -106,6 +106,22 @@ StatusOr<PoseCovariance6d> poseCovariance(const Eigen::Isometry3d& T_A_B,
                                           const PointCovList3d& cov_b,
                                           const std::vector<double>& weights = {});
 
+// The a posteriori variance factor sigma_0^2 of a pose fitted to n point pairs (beyond 002,
+// which takes C_y directly as the sample covariance of the matched features' residuals, Sect.
+// IV-B; here the stereo model's anisotropic C_y keeps its shape and the residuals give its
+// scale): with chi2 = sum_i r_i^T C_y,i^-1 r_i over the inliers at the fitted pose,
+// E[chi2] = sigma_0^2 (3 n - 6) when the points' true noise is sigma_0^2 C_y,i. When the
+// inliers were selected by the per-point gate r_i^T C_y,i^-1 r_i <= gate (chi-square, 3 dof),
+// the gate truncates the sum: each term's mean is then sigma_0^2 3 F5(g) / F3(g) with
+// g = gate / sigma_0^2 and F_k the chi-square CDF with k dof (2.63 instead of 3 at the 95 %
+// gate), and sigma_0^2 is the solution of that equation (fixed-point iteration; gate = +inf:
+// no truncation, chi2 / (3 n - 6)). Multiplying the Eq. (5) covariance by it gives the
+// covariance the residuals support (a posteriori covariance of least squares). 0 when n < 3
+// or chi2 is not finite; the result is capped where the truncated mean cannot reach the data
+// (residuals bunched at the gate: the model is unusable there, the cap is 1e3 x chi2/dof).
+double aPosterioriVarianceFactor(double residual_chi2, std::size_t num_points,
+                                 double gate_chi2 = 1e300);
+
 // Covariance of T_1 * T_2 (002 Eq. (6)-(7)): C = J_1 C_1 J_1^T + J_2 C_2 J_2^T with, in the
 // perturbation convention above, J_1 = [[I, -[R_1 t_2]x], [0, I]] and J_2 = Ad(R_1) =
 // blockdiag(R_1, R_1). Independent errors of the two poses are assumed.

@@ -99,6 +99,19 @@ struct TrackedFrame {
   double mean_search_window_px = 0;
   // RANSAC inliers per rig of the new frame (index = rig; empty when nothing was registered).
   std::vector<std::size_t> inliers_per_rig;
+  // Covariance diagnostics (additions): the accepted registration's a priori covariance C_Br_B
+  // (002 Eq. (5), absoluteOrientation convention, in the reference's body frame Br; kTracked
+  // only, else zero) and its a posteriori variance factor sigma_0^2 (1 when not estimated, 0
+  // when not tracked; the link enters the reported chain as sigma_0^2 C_Br_B, see
+  // VisualOdometryConfig::a_posteriori_variance); the reported chain covariance of Eq. (7)
+  // without the calibration scale term (covariance = chain_covariance + s^2 dp dp^T) and the
+  // scale term's relative 1-sigma s; and the a priori chain (over the links' C_Br_B, what the
+  // search windows use; the reported covariance before a_posteriori_variance).
+  PoseCovariance6d link_covariance = PoseCovariance6d::Zero();
+  double variance_factor = 0;
+  PoseCovariance6d chain_covariance = PoseCovariance6d::Zero();
+  double scale_sigma = 0;
+  PoseCovariance6d a_priori_chain_covariance = PoseCovariance6d::Zero();
   std::vector<RigDepth> depth;  // one per rig (empty when kLost)
   // The keyframe the map should store under `view` (payload = features, see features.hpp).
   std::optional<mapping::Keyframe> keyframe;
@@ -179,6 +192,9 @@ struct PoseRefinement {
   PoseCovariance6d covariance = PoseCovariance6d::Zero();
   std::vector<bool> inliers;
   std::size_t num_inliers = 0;
+  // sum_i r_i^T C_y,i^-1 r_i over the final inliers at T_A_B (chi-square with 3 n - 6 dof when
+  // the point covariances are right, before the gate truncates it).
+  double residual_chi2 = 0;
 };
 StatusOr<PoseRefinement> refinePoseMahalanobis(
     const PointList3d& points_a, const PointList3d& points_b, const PointCovList3d& cov_a,
@@ -262,6 +278,25 @@ struct VisualOdometryConfig {
   // displacement since the start, TrackedFrame::covariance += s^2 dp dp^T (translation block);
   // the chain of Eq. (7) itself stays free of it so it is not counted once per link.
   double sigma_disparity_offset_px = 0.42;
+  // 1-sigma of the calibration error of the rotation between a rig's two cameras about their
+  // vertical axis: it shifts every disparity by f theta, so each rig's offset 1-sigma is
+  // sqrt(sigma_disparity_offset_px^2 + (f sigma_stereo_yaw_rad)^2) (the simulator's 0.01 degree
+  // per axis of T_L_R: 0.15 px at f = 880 px, 640x512; 0.42 -> 0.45 px). 0 = left out.
+  double sigma_stereo_yaw_rad = 1.7453292519943295e-4;  // 0.01 degree
+  // A posteriori covariance of each registration: its Eq. (5) covariance H^-1 times the
+  // registration's variance factor sigma_0^2 (aPosterioriVarianceFactor: the inliers' squared
+  // Mahalanobis residuals over 3 n - 6, corrected for the inlier gate). 002 Sect. IV-B takes
+  // C_y as the sample covariance of the matched features' residuals; the stereo model
+  // (noise.sigma_disparity_px 0.25, sigma_pixel_px 0.5) keeps C_y's anisotropic shape and the
+  // residuals give its scale. On the Edgar runs sigma_0^2 is about 0.25 (the features'
+  // refined disparities are better than the model's 0.25 px), so H^-1 alone made the chain 3x
+  // too wide at the turn (bench/README.md, tunnel_drift). A lost frame's prediction enters the
+  // reported chain with the velocity uncertainty of the a posteriori link (2 sigma_0^2 C_Br_B
+  // instead of 2 C_Br_B; the innovation and process terms as they are). Only the REPORTED
+  // covariance (TrackedFrame::covariance, keyframes, DriftStatistics) uses it: the search
+  // windows, the motion model and re-anchoring keep the a priori chain, so the poses do not
+  // change.
+  bool a_posteriori_variance = true;
   // World up axis, for DriftStatistics::sigma_heading_deg (the simulator's W is z up).
   Eigen::Vector3d up_W = Eigen::Vector3d::UnitZ();
   // Re-anchoring to older views of the same place (beyond 002, which keeps a reference while
