@@ -11,7 +11,9 @@
 // opencv_sgbm_pairs_per_s = cv::StereoSGBM (MODE_SGBM, the tracker's horopter, block 5, P1/P2 =
 // 8/32 b^2, uniqueness 10, speckle 100/32) compute() per rectified pair, serially.
 // A/B switches for the tracker's dense matching (defaults: StereoMatchingOptions' own):
-// --matcher sgbm|sad, --sgbm-mode 5path|3way|8path|hh4, --lr-source mirrored|sgbm;
+// --matcher sgbm|sad, --sgbm-mode 5path|3way|8path|hh4, --lr-source mirrored|sgbm,
+// --probe-range / --narrow-right / --lazy-right-refine on|off (StereoMatchingOptions'
+// probe_search_range, lr_narrow_right_search, lr_refine_where_decisive);
 // --no-peer skips the peer (for perf record of the tracker alone).
 #include <tbb/global_control.h>
 
@@ -55,6 +57,9 @@ int main(int argc, char** argv) {
   std::string scene_name = "edgar";
   int frames = 60, warmup = 5, width = 640, height = 480;
   bool peer = true;
+  // Switches of computeDisparity's speed-ups (defaults: StereoMatchingOptions' own).
+  int probe = -1, narrow_right = -1, lazy_right = -1;
+  const auto onOff = [](const char* v) { return std::strcmp(v, "on") == 0 ? 1 : 0; };
   // Stereo variants for A/B runs in one binary (defaults: StereoMatchingOptions' own).
   const char* lr_source = nullptr;
   const char* sgbm_mode = nullptr;
@@ -81,13 +86,20 @@ int main(int argc, char** argv) {
       sgbm_mode = argv[++i];
     else if (arg("--matcher"))
       matcher = argv[++i];
+    else if (arg("--probe-range"))
+      probe = onOff(argv[++i]);
+    else if (arg("--narrow-right"))
+      narrow_right = onOff(argv[++i]);
+    else if (arg("--lazy-right-refine"))
+      lazy_right = onOff(argv[++i]);
     else if (std::strcmp(argv[i], "--no-peer") == 0)
       peer = false;  // for profiling the tracker alone (perf record)
     else {
       std::fprintf(stderr,
                    "usage: vo_speed_bench [--data DIR] [--scene NAME] [--frames N] [--warmup N] "
                    "[--width W] [--height H] [--no-peer] [--lr-source mirrored|sgbm] "
-                   "[--sgbm-mode 5path|3way|8path|hh4] [--matcher sgbm|sad]\n");
+                   "[--sgbm-mode 5path|3way|8path|hh4] [--matcher sgbm|sad] [--probe-range on|off] "
+                   "[--narrow-right on|off] [--lazy-right-refine on|off]\n");
       return 2;
     }
   }
@@ -175,6 +187,9 @@ int main(int argc, char** argv) {
     }
     config.stereo.sgbm_mode = *mode;
   }
+  if (probe >= 0) config.stereo.probe_search_range = probe == 1;
+  if (narrow_right >= 0) config.stereo.lr_narrow_right_search = narrow_right == 1;
+  if (lazy_right >= 0) config.stereo.lr_refine_where_decisive = lazy_right == 1;
   mapping::VolumeConfig vc;
   vc.voxel_size_m = 0.0625;  // 002 Sect. III
   vc.truncation_m = 0.25;

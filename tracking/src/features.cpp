@@ -10,7 +10,11 @@
 #include <limits>
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <string>
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
 
 namespace adit::tracking {
 
@@ -678,144 +682,177 @@ StatusOr<std::vector<FeatureMatch>> matchFeatures(
   const Eigen::Isometry3d T_B_Br = T_Br_B.inverse();
   const int tr = options.template_radius_px;
   const int tside = 2 * tr + 1;
-  cv::Mat patch_f, templ(tside, tside, CV_32F);
-  double window_sum = 0;
-  std::size_t window_n = 0;
 
-  for (const RigFeatures& rf : reference.rigs) {
+  // Every reference feature is matched on its own (in parallel: the correlation is most of
+  // the cost after the per-rig stereo, and it would otherwise run on one core); the results
+  // are gathered in the reference's order, so the output does not depend on the scheduling.
+  struct Job {
+    std::size_t rig = 0, i = 0;  // reference.rigs[rig].features[i]
+    bool predicted = false;      // counted in predicted_inside
+    bool windowed = false;       // window is counted in mean_window_px
+    bool correlated = false;
+    double window = 0;
+    std::optional<FeatureMatch> match;  // with depth
+  };
+  std::vector<Job> jobs;
+  for (std::size_t r = 0; r < reference.rigs.size(); ++r)
+    for (std::size_t i = 0; i < reference.rigs[r].features.size(); ++i) {
+      Job job;
+      job.rig = r;
+      job.i = i;
+      jobs.push_back(job);
+    }
+  const auto matchOne = [&](Job& job) {
+    const RigFeatures& rf = reference.rigs[job.rig];
+    const std::size_t i = job.i;
     const Eigen::Isometry3d& T_Br_Cr = ref_T_B_Cr[rf.rig];
     const Eigen::Isometry3d T_Cr_Br = T_Br_Cr.inverse();
     const int pr = rf.patch_radius_px;
     const int pside = rf.patchSide();
-    for (std::size_t i = 0; i < rf.features.size(); ++i) {
-      const Feature& f = rf.features[i];
-      const Eigen::Vector3d p_Br = T_Br_Cr * f.p_Cr.cast<double>();
-      const Eigen::Matrix3d cov_Br =
-          T_Br_Cr.linear() * f.cov_Cr.cast<double>() * T_Br_Cr.linear().transpose();
-      const Eigen::Vector3d n_Br = T_Br_Cr.linear() * f.normal_Cr.cast<double>();
-      const Eigen::Vector3d p_B = T_B_Br * p_Br;
-      // The target where the prediction is farthest inside the image.
-      int best_k = -1;
-      double best_margin = 0;
-      Eigen::Vector2d best_px;
-      Eigen::Vector3d best_p;
-      for (std::size_t k = 0; k < targets.size(); ++k) {
-        const Eigen::Vector3d p = T_Ct_B[k] * p_B;
-        if (p.z() < 0.1) continue;
-        const Eigen::Vector2d px = project(targets[k].geometry, p);
-        const double margin = std::min({px.x(), px.y(), targets[k].image->cols - 1 - px.x(),
-                                        targets[k].image->rows - 1 - px.y()});
-        if (margin > tr + 1 && margin > best_margin) {
-          best_margin = margin;
-          best_k = static_cast<int>(k);
-          best_px = px;
-          best_p = p;
-        }
+    cv::Mat patch_f, templ(tside, tside, CV_32F);
+    const Feature& f = rf.features[i];
+    const Eigen::Vector3d p_Br = T_Br_Cr * f.p_Cr.cast<double>();
+    const Eigen::Matrix3d cov_Br =
+        T_Br_Cr.linear() * f.cov_Cr.cast<double>() * T_Br_Cr.linear().transpose();
+    const Eigen::Vector3d n_Br = T_Br_Cr.linear() * f.normal_Cr.cast<double>();
+    const Eigen::Vector3d p_B = T_B_Br * p_Br;
+    // The target where the prediction is farthest inside the image.
+    int best_k = -1;
+    double best_margin = 0;
+    Eigen::Vector2d best_px;
+    Eigen::Vector3d best_p;
+    for (std::size_t k = 0; k < targets.size(); ++k) {
+      const Eigen::Vector3d p = T_Ct_B[k] * p_B;
+      if (p.z() < 0.1) continue;
+      const Eigen::Vector2d px = project(targets[k].geometry, p);
+      const double margin = std::min({px.x(), px.y(), targets[k].image->cols - 1 - px.x(),
+                                      targets[k].image->rows - 1 - px.y()});
+      if (margin > tr + 1 && margin > best_margin) {
+        best_margin = margin;
+        best_k = static_cast<int>(k);
+        best_px = px;
+        best_p = p;
       }
-      if (best_k < 0) continue;
-      ++stats.predicted_inside;
-      const MatchTarget& target = targets[static_cast<std::size_t>(best_k)];
-      const Eigen::Isometry3d& T_Ct = T_Ct_B[static_cast<std::size_t>(best_k)];
-      const StereoGeometry& g = target.geometry;
+    }
+    if (best_k < 0) return;
+    job.predicted = true;
+    const MatchTarget& target = targets[static_cast<std::size_t>(best_k)];
+    const Eigen::Isometry3d& T_Ct = T_Ct_B[static_cast<std::size_t>(best_k)];
+    const StereoGeometry& g = target.geometry;
 
-      // Predicted pixel covariance: d p_B / d xi = [-R^T, R^T [p_Br - t]x] for the left
-      // perturbation xi of T_Br_B (absolute_orientation.hpp), then into Ct and the pinhole.
-      Eigen::Matrix<double, 3, 6> J_B;
-      J_B.leftCols<3>() = -R.transpose();
-      J_B.rightCols<3>() = R.transpose() * skew(p_Br - t);
-      const Eigen::Matrix<double, 3, 6> J_C = T_Ct.linear() * J_B;
-      const Eigen::Matrix3d R_CtBr = T_Ct.linear() * R.transpose();
-      const Eigen::Matrix3d cov_C =
-          J_C * C_Br_B * J_C.transpose() + R_CtBr * cov_Br * R_CtBr.transpose();
-      Eigen::Matrix<double, 2, 3> J_p;
-      const double z = best_p.z();
-      J_p << g.fx_px / z, 0, -g.fx_px * best_p.x() / (z * z), 0, g.fy_px / z,
-          -g.fy_px * best_p.y() / (z * z);
-      Eigen::Matrix2d cov_px = J_p * cov_C * J_p.transpose();
-      cov_px += options.sigma_pixel_px * options.sigma_pixel_px * Eigen::Matrix2d::Identity();
-      // Largest eigenvalue of the symmetric 2x2 (closed form).
-      const double ha = 0.5 * (cov_px(0, 0) + cov_px(1, 1));
-      const double hd = 0.5 * (cov_px(0, 0) - cov_px(1, 1));
-      const double lambda_max = ha + std::sqrt(hd * hd + cov_px(0, 1) * cov_px(0, 1));
-      const double sigma_max = std::sqrt(std::max(0.0, lambda_max));
-      const double window = std::clamp(options.window_sigmas * sigma_max, options.min_window_px,
-                                       options.max_window_px);
+    // Predicted pixel covariance: d p_B / d xi = [-R^T, R^T [p_Br - t]x] for the left
+    // perturbation xi of T_Br_B (absolute_orientation.hpp), then into Ct and the pinhole.
+    Eigen::Matrix<double, 3, 6> J_B;
+    J_B.leftCols<3>() = -R.transpose();
+    J_B.rightCols<3>() = R.transpose() * skew(p_Br - t);
+    const Eigen::Matrix<double, 3, 6> J_C = T_Ct.linear() * J_B;
+    const Eigen::Matrix3d R_CtBr = T_Ct.linear() * R.transpose();
+    const Eigen::Matrix3d cov_C =
+        J_C * C_Br_B * J_C.transpose() + R_CtBr * cov_Br * R_CtBr.transpose();
+    Eigen::Matrix<double, 2, 3> J_p;
+    const double z = best_p.z();
+    J_p << g.fx_px / z, 0, -g.fx_px * best_p.x() / (z * z), 0, g.fy_px / z,
+        -g.fy_px * best_p.y() / (z * z);
+    Eigen::Matrix2d cov_px = J_p * cov_C * J_p.transpose();
+    cov_px += options.sigma_pixel_px * options.sigma_pixel_px * Eigen::Matrix2d::Identity();
+    // Largest eigenvalue of the symmetric 2x2 (closed form).
+    const double ha = 0.5 * (cov_px(0, 0) + cov_px(1, 1));
+    const double hd = 0.5 * (cov_px(0, 0) - cov_px(1, 1));
+    const double lambda_max = ha + std::sqrt(hd * hd + cov_px(0, 1) * cov_px(0, 1));
+    const double sigma_max = std::sqrt(std::max(0.0, lambda_max));
+    const double window =
+        std::clamp(options.window_sigmas * sigma_max, options.min_window_px, options.max_window_px);
 
-      // The template: the reference patch warped by the affine part of the plane-induced
-      // homography (new pixel offsets -> reference pixel offsets), or its centre crop.
-      cv::Mat patch8(pside, pside, CV_8U, const_cast<std::uint8_t*>(rf.patch(i)));
-      patch8.convertTo(patch_f, CV_32F);
-      if (options.warp) {
-        const Eigen::Isometry3d T_Cref_Ct = T_Cr_Br * T_Br_B * target.T_B_Cr;
-        const Eigen::Vector3d P = best_p;
-        Eigen::Vector3d N = (T_Ct.linear() * R.transpose()) * n_Br;
-        const auto refPixel = [&](const Eigen::Vector2d& q, const Eigen::Vector3d& normal,
-                                  Eigen::Vector2d* out) {
-          const Eigen::Vector3d r = ray(g, q);
-          const double den = normal.dot(r);
-          if (std::abs(den) < 1e-9) return false;
-          const Eigen::Vector3d X = (normal.dot(P) / den) * r;
-          const Eigen::Vector3d X_ref = T_Cref_Ct * X;
-          if (X_ref.z() < 0.05) return false;
-          *out = project(rf.geometry, X_ref);
-          return true;
-        };
-        Eigen::Vector2d c0, cu, cvv;
-        bool ok = refPixel(best_px, N, &c0) && refPixel(best_px + Eigen::Vector2d(1, 0), N, &cu) &&
-                  refPixel(best_px + Eigen::Vector2d(0, 1), N, &cvv);
-        // Grazing view of the plane in the new frame: use the fronto-parallel plane.
-        if (!ok || std::abs(N.dot(P.normalized())) < 0.1) {
-          N = -P.normalized();
-          ok = refPixel(best_px, N, &c0) && refPixel(best_px + Eigen::Vector2d(1, 0), N, &cu) &&
-               refPixel(best_px + Eigen::Vector2d(0, 1), N, &cvv);
-        }
-        if (!ok) continue;
-        Eigen::Matrix2d A;
-        A.col(0) = cu - c0;
-        A.col(1) = cvv - c0;
-        const Eigen::JacobiSVD<Eigen::Matrix2d> svd(A);
-        const double smax = svd.singularValues()(0), smin = svd.singularValues()(1);
-        if (!(smax <= options.max_warp_scale && smin >= 1.0 / options.max_warp_scale)) continue;
-        // Every template pixel must sample inside the stored patch (bilinear: one pixel inside).
-        const double reach = (A.cwiseAbs() * Eigen::Vector2d(tr, tr)).maxCoeff();
-        if (reach > pr - 1) continue;
-        const cv::Matx23d M(A(0, 0), A(0, 1), pr - (A(0, 0) + A(0, 1)) * tr, A(1, 0), A(1, 1),
-                            pr - (A(1, 0) + A(1, 1)) * tr);
-        cv::warpAffine(patch_f, templ, M, templ.size(), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP,
-                       cv::BORDER_REPLICATE);
-      } else {
-        patch_f(cv::Rect(pr - tr, pr - tr, tside, tside)).copyTo(templ);
+    // The template: the reference patch warped by the affine part of the plane-induced
+    // homography (new pixel offsets -> reference pixel offsets), or its centre crop.
+    cv::Mat patch8(pside, pside, CV_8U, const_cast<std::uint8_t*>(rf.patch(i)));
+    patch8.convertTo(patch_f, CV_32F);
+    if (options.warp) {
+      const Eigen::Isometry3d T_Cref_Ct = T_Cr_Br * T_Br_B * target.T_B_Cr;
+      const Eigen::Vector3d P = best_p;
+      Eigen::Vector3d N = (T_Ct.linear() * R.transpose()) * n_Br;
+      const auto refPixel = [&](const Eigen::Vector2d& q, const Eigen::Vector3d& normal,
+                                Eigen::Vector2d* out) {
+        const Eigen::Vector3d r = ray(g, q);
+        const double den = normal.dot(r);
+        if (std::abs(den) < 1e-9) return false;
+        const Eigen::Vector3d X = (normal.dot(P) / den) * r;
+        const Eigen::Vector3d X_ref = T_Cref_Ct * X;
+        if (X_ref.z() < 0.05) return false;
+        *out = project(rf.geometry, X_ref);
+        return true;
+      };
+      Eigen::Vector2d c0, cu, cvv;
+      bool ok = refPixel(best_px, N, &c0) && refPixel(best_px + Eigen::Vector2d(1, 0), N, &cu) &&
+                refPixel(best_px + Eigen::Vector2d(0, 1), N, &cvv);
+      // Grazing view of the plane in the new frame: use the fronto-parallel plane.
+      if (!ok || std::abs(N.dot(P.normalized())) < 0.1) {
+        N = -P.normalized();
+        ok = refPixel(best_px, N, &c0) && refPixel(best_px + Eigen::Vector2d(1, 0), N, &cu) &&
+             refPixel(best_px + Eigen::Vector2d(0, 1), N, &cvv);
       }
-      const auto peak = correlate(images[static_cast<std::size_t>(best_k)], templ, best_px,
-                                  static_cast<int>(std::ceil(window)), options);
-      window_sum += window;
+      if (!ok) return;
+      Eigen::Matrix2d A;
+      A.col(0) = cu - c0;
+      A.col(1) = cvv - c0;
+      const Eigen::JacobiSVD<Eigen::Matrix2d> svd(A);
+      const double smax = svd.singularValues()(0), smin = svd.singularValues()(1);
+      if (!(smax <= options.max_warp_scale && smin >= 1.0 / options.max_warp_scale)) return;
+      // Every template pixel must sample inside the stored patch (bilinear: one pixel inside).
+      const double reach = (A.cwiseAbs() * Eigen::Vector2d(tr, tr)).maxCoeff();
+      if (reach > pr - 1) return;
+      const cv::Matx23d M(A(0, 0), A(0, 1), pr - (A(0, 0) + A(0, 1)) * tr, A(1, 0), A(1, 1),
+                          pr - (A(1, 0) + A(1, 1)) * tr);
+      cv::warpAffine(patch_f, templ, M, templ.size(), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP,
+                     cv::BORDER_REPLICATE);
+    } else {
+      patch_f(cv::Rect(pr - tr, pr - tr, tside, tside)).copyTo(templ);
+    }
+    const auto peak = correlate(images[static_cast<std::size_t>(best_k)], templ, best_px,
+                                static_cast<int>(std::ceil(window)), options);
+    job.window = window;
+    job.windowed = true;
+    if (!peak) return;
+    job.correlated = true;
+    auto d = interpolateDisparity(*target.disparity, peak->px, options.max_disparity_step_px);
+    if (d && target.right != nullptr && options.refine_disparity_radius_px > 0) {
+      d = refineDisparityAt(*target.image, *target.right, peak->px, *d,
+                            options.refine_disparity_radius_px);
+    }
+    if (!d || !(*d + g.doffs_px > 0)) return;
+    const Eigen::Vector3d p_new = triangulateStereo(peak->px.x(), peak->px.y(), *d, g);
+    if (p_new.z() > options.max_depth_m) return;
+    const Eigen::Matrix3d cov_new = stereoPointCovariance(peak->px.x(), peak->px.y(), *d, g, noise);
+    FeatureMatch m;
+    m.ref_rig = rf.rig;
+    m.new_rig = target.rig;
+    m.ref_index = i;
+    m.predicted_px = best_px;
+    m.px = peak->px;
+    m.window_px = window;
+    m.score = peak->score;
+    m.p_ref_B = p_Br;
+    m.cov_ref_B = cov_Br;
+    m.p_new_B = target.T_B_Cr * p_new;
+    m.cov_new_B = target.T_B_Cr.linear() * cov_new * target.T_B_Cr.linear().transpose();
+    job.match = m;
+  };
+  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, jobs.size(), 8),
+                    [&](const tbb::blocked_range<std::size_t>& range) {
+                      for (std::size_t j = range.begin(); j != range.end(); ++j) matchOne(jobs[j]);
+                    });
+  double window_sum = 0;
+  std::size_t window_n = 0;
+  for (Job& job : jobs) {
+    if (job.predicted) ++stats.predicted_inside;
+    if (job.windowed) {
+      window_sum += job.window;
       ++window_n;
-      if (!peak) continue;
-      ++stats.correlated;
-      auto d = interpolateDisparity(*target.disparity, peak->px, options.max_disparity_step_px);
-      if (d && target.right != nullptr && options.refine_disparity_radius_px > 0) {
-        d = refineDisparityAt(*target.image, *target.right, peak->px, *d,
-                              options.refine_disparity_radius_px);
-      }
-      if (!d || !(*d + g.doffs_px > 0)) continue;
-      const Eigen::Vector3d p_new = triangulateStereo(peak->px.x(), peak->px.y(), *d, g);
-      if (p_new.z() > options.max_depth_m) continue;
-      const Eigen::Matrix3d cov_new =
-          stereoPointCovariance(peak->px.x(), peak->px.y(), *d, g, noise);
+    }
+    if (job.correlated) ++stats.correlated;
+    if (job.match) {
       ++stats.with_depth;
-      FeatureMatch m;
-      m.ref_rig = rf.rig;
-      m.new_rig = target.rig;
-      m.ref_index = i;
-      m.predicted_px = best_px;
-      m.px = peak->px;
-      m.window_px = window;
-      m.score = peak->score;
-      m.p_ref_B = p_Br;
-      m.cov_ref_B = cov_Br;
-      m.p_new_B = target.T_B_Cr * p_new;
-      m.cov_new_B = target.T_B_Cr.linear() * cov_new * target.T_B_Cr.linear().transpose();
-      matches.push_back(m);
+      matches.push_back(std::move(*job.match));
     }
   }
   stats.mean_window_px = window_n > 0 ? window_sum / static_cast<double>(window_n) : 0.0;

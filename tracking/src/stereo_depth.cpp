@@ -1,11 +1,15 @@
 #include "adit/tracking/stereo_depth.hpp"
 
 #include <algorithm>
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
 #include <cmath>
 #include <limits>
 #include <opencv2/calib3d.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -18,6 +22,14 @@ constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
 constexpr double kRefineMaxStepPx = 0.5;
 // A Gauss-Newton step this small has converged: further iterations move d by less than this.
 constexpr double kRefineConvergedPx = 1e-3;
+// lr_narrow_right_search: the right map's search extends this far (plus lr_max_difference_px)
+// beyond the left map's disparities, so the best right match just outside the left map's
+// range is still found and rejects its left partner as the full search would.
+constexpr int kRightSearchMarginPx = 2;
+// probe_search_range: the search extends this far beyond twice the half-resolution probe's
+// largest disparity (its error at half resolution, edges where pyrDown blurs a near object into
+// its background, a near object partly outside the probe's view).
+constexpr int kProbeMarginPx = 16;
 
 Status checkImage(const cv::Mat& image, const char* field) {
   if (image.empty()) return Status::invalidArgument(field, "is empty");
@@ -238,75 +250,129 @@ void removeSpeckles(cv::Mat& disparity, const StereoMatchingOptions& o) {
 // locking": a parabola on the V-shaped SAD curve of a 0.25 px shift returns 0.17 px, SGBM's
 // 1/16 px parabola shows the same bias); the refinement removes it where the window has
 // texture. A step that leaves +-max_step of the matcher's value is not taken.
-void refineSubpixel(const cv::Mat& left_in, const cv::Mat& right_in, cv::Mat& disparity,
-                    const StereoMatchingOptions& o) {
-  cv::Mat left, right;
-  toGray(left_in).convertTo(left, CV_32F);
-  toGray(right_in).convertTo(right, CV_32F);
-  const int w = left.cols;
-  const int h = left.rows;
-  cv::Mat grad(h, w, CV_32FC1, cv::Scalar(0));
-  for (int v = 0; v < h; ++v) {
-    const float* r = right.ptr<float>(v);
-    float* g = grad.ptr<float>(v);
-    for (int u = 1; u + 1 < w; ++u) g[u] = 0.5f * (r[u + 1] - r[u - 1]);
+// The images the refinement reads: float copies of both and the right image's row gradient.
+class SubpixelRefiner {
+ public:
+  SubpixelRefiner(const cv::Mat& left_in, const cv::Mat& right_in, const StereoMatchingOptions& o)
+      : half_(o.block_size_px / 2), iterations_(o.subpixel_refine_iterations) {
+    // Rows padded by zeros (finite) so the vector path may read a few floats past a row's end.
+    const cv::Mat lg = toGray(left_in), rg = toGray(right_in);
+    const int w = lg.cols, h = lg.rows;
+    for (cv::Mat* m : {&left_, &right_, &grad_}) {
+      cv::Mat padded(h, w + kRowPadFloats, CV_32FC1, cv::Scalar(0));
+      *m = padded.colRange(0, w);
+    }
+    lg.convertTo(left_, CV_32F);
+    rg.convertTo(right_, CV_32F);
+    for (int v = 0; v < h; ++v) {
+      const float* r = right_.ptr<float>(v);
+      float* g = grad_.ptr<float>(v);
+      for (int u = 1; u + 1 < w; ++u) g[u] = 0.5f * (r[u + 1] - r[u - 1]);
+    }
+    for (int i = 0; i < 8; ++i) lane_mask_[i] = i <= 2 * half_ ? -1 : 0;
   }
-  const int half = o.block_size_px / 2;
-  const double max_step = kRefineMaxStepPx;
-  std::vector<const float*> l_rows(static_cast<std::size_t>(o.block_size_px));
-  std::vector<const float*> r_rows(l_rows.size()), g_rows(l_rows.size());
-  for (int v = half; v < h - half; ++v) {
-    for (int j = 0; j < o.block_size_px; ++j) {
-      const auto k = static_cast<std::size_t>(j);
-      l_rows[k] = left.ptr<float>(v - half + j);
-      r_rows[k] = right.ptr<float>(v - half + j);
-      g_rows[k] = grad.ptr<float>(v - half + j);
+
+  // The refined disparity of left pixel (u, v) from the matcher's d0 (finite); d0 itself where
+  // the window leaves the image, the window has no texture or a step leaves +-max_step.
+  float refine(int u, int v, float d0_f) const {
+    const int w = left_.cols;
+    if (u < half_ || u >= w - half_ || v < half_ || v >= left_.rows - half_) return d0_f;
+    const double max_step = kRefineMaxStepPx;
+    const double d0 = d0_f;
+    double d = d0;
+    for (int it = 0; it < iterations_; ++it) {
+      // Every window pixel u + i samples the right row at u + i - d: one integer base and
+      // one interpolation weight for the whole window.
+      const double x = u - d;
+      const double x_floor = std::floor(x);
+      const int x0 = static_cast<int>(x_floor);
+      if (x0 - half_ < 1 || x0 + half_ + 2 >= w) return d0_f;
+      const float a = static_cast<float>(x - x_floor);
+      double jtj = 0, jtr = 0;
+      windowSums(u, v, x0, a, &jtj, &jtr);
+      if (jtj <= 1e-6) break;
+      const double step = jtr / jtj;
+      d -= step;
+      if (std::abs(d - d0) > max_step) return d0_f;
+      if (std::abs(step) < kRefineConvergedPx) break;
     }
-    float* drow = disparity.ptr<float>(v);
-    for (int u = half; u < w - half; ++u) {
-      const double d0 = drow[u];
-      if (!std::isfinite(d0)) continue;
-      double d = d0;
-      bool ok = true;
-      for (int it = 0; it < o.subpixel_refine_iterations; ++it) {
-        // Every window pixel u + i samples the right row at u + i - d: one integer base and
-        // one interpolation weight for the whole window.
-        const double x = u - d;
-        const double x_floor = std::floor(x);
-        const int x0 = static_cast<int>(x_floor);
-        if (x0 - half < 1 || x0 + half + 2 >= w) {
-          ok = false;
-          break;
-        }
-        const float a = static_cast<float>(x - x_floor);
-        const float b = 1.0f - a;
-        double jtj = 0, jtr = 0;
-        for (std::size_t k = 0; k < l_rows.size(); ++k) {
-          const float* l = l_rows[k] + u - half;
-          const float* r = r_rows[k] + x0 - half;
-          const float* g = g_rows[k] + x0 - half;
-          float row_jtj = 0, row_jtr = 0;
-          for (int i = 0; i <= 2 * half; ++i) {
-            const float rv = b * r[i] + a * r[i + 1];
-            const float gv = b * g[i] + a * g[i + 1];
-            const float res = l[i] - rv;  // d(res)/dd = +gv
-            row_jtj += gv * gv;
-            row_jtr += gv * res;
-          }
-          jtj += row_jtj;
-          jtr += row_jtr;
-        }
-        if (jtj <= 1e-6) break;
-        const double step = jtr / jtj;
-        d -= step;
-        if (std::abs(d - d0) > max_step) {
-          ok = false;
-          break;
-        }
-        if (std::abs(step) < kRefineConvergedPx) break;
+    return static_cast<float>(d);
+  }
+
+ private:
+  // Floats each row is padded by: the vector path reads 8 from u - half (u < w - half) and 9
+  // from x0 - half (x0 + half + 2 < w), at most 3 past the row's end for half >= 2.
+  static constexpr int kRowPadFloats = 16;
+
+  // J^T J and J^T r of the window at left pixel (u, v) against the right row at x0 + a + i.
+  void windowSums(int u, int v, int x0, float a, double* jtj_out, double* jtr_out) const {
+    const float b = 1.0f - a;
+#if defined(__AVX2__) && defined(__FMA__)
+    if (2 * half_ + 1 <= 8) {
+      // One 8-lane row per window row; lanes beyond the window are masked off.
+      const __m256 mask =
+          _mm256_castsi256_ps(_mm256_load_si256(reinterpret_cast<const __m256i*>(lane_mask_)));
+      const __m256 va = _mm256_set1_ps(a), vb = _mm256_set1_ps(b);
+      __m256 vjtj = _mm256_setzero_ps(), vjtr = _mm256_setzero_ps();
+      for (int j = -half_; j <= half_; ++j) {
+        const float* l = left_.ptr<float>(v + j) + u - half_;
+        const float* r = right_.ptr<float>(v + j) + x0 - half_;
+        const float* g = grad_.ptr<float>(v + j) + x0 - half_;
+        const __m256 rv =
+            _mm256_fmadd_ps(vb, _mm256_loadu_ps(r), _mm256_mul_ps(va, _mm256_loadu_ps(r + 1)));
+        const __m256 gv = _mm256_and_ps(
+            mask,
+            _mm256_fmadd_ps(vb, _mm256_loadu_ps(g), _mm256_mul_ps(va, _mm256_loadu_ps(g + 1))));
+        const __m256 res = _mm256_sub_ps(_mm256_loadu_ps(l), rv);  // d(res)/dd = +gv
+        vjtj = _mm256_fmadd_ps(gv, gv, vjtj);
+        vjtr = _mm256_fmadd_ps(gv, res, vjtr);
       }
-      if (ok) drow[u] = static_cast<float>(d);
+      alignas(32) float sj[8], sr[8];
+      _mm256_store_ps(sj, vjtj);
+      _mm256_store_ps(sr, vjtr);
+      double jtj = 0, jtr = 0;
+      for (int i = 0; i < 8; ++i) {
+        jtj += sj[i];
+        jtr += sr[i];
+      }
+      *jtj_out = jtj;
+      *jtr_out = jtr;
+      return;
     }
+#endif
+    double jtj = 0, jtr = 0;
+    for (int j = -half_; j <= half_; ++j) {
+      const float* l = left_.ptr<float>(v + j) + u - half_;
+      const float* r = right_.ptr<float>(v + j) + x0 - half_;
+      const float* g = grad_.ptr<float>(v + j) + x0 - half_;
+      float row_jtj = 0, row_jtr = 0;
+      for (int i = 0; i <= 2 * half_; ++i) {
+        const float rv = b * r[i] + a * r[i + 1];
+        const float gv = b * g[i] + a * g[i + 1];
+        const float res = l[i] - rv;  // d(res)/dd = +gv
+        row_jtj += gv * gv;
+        row_jtr += gv * res;
+      }
+      jtj += row_jtj;
+      jtr += row_jtr;
+    }
+    *jtj_out = jtj;
+    *jtr_out = jtr;
+  }
+
+  cv::Mat left_, right_, grad_;
+  int half_;
+  int iterations_;
+  alignas(32) std::int32_t lane_mask_[8] = {};  // -1 for the window's lanes, 0 beyond
+};
+
+void refineSubpixel(const cv::Mat& left, const cv::Mat& right, cv::Mat& disparity,
+                    const StereoMatchingOptions& o) {
+  const SubpixelRefiner refiner(left, right, o);
+  for (int v = 0; v < disparity.rows; ++v) {
+    float* drow = disparity.ptr<float>(v);
+    for (int u = 0; u < disparity.cols; ++u)
+      if (std::isfinite(drow[u])) drow[u] = refiner.refine(u, v, drow[u]);
   }
 }
 
@@ -372,6 +438,38 @@ StatusOr<cv::Mat> computeRightDisparity(const cv::Mat& left, const cv::Mat& righ
 }
 
 namespace {
+
+// StereoMatchingOptions::probe_search_range: the horopter's largest disparity (its near end)
+// lowered to what a match at half the resolution finds (see the option). Returns `o` unchanged when
+// the probe does not apply or finds nothing.
+StereoMatchingOptions probedOptions(const cv::Mat& left, const cv::Mat& right,
+                                    const StereoMatchingOptions& o) {
+  if (!o.probe_search_range || left.cols < 4 * o.block_size_px || left.rows < 4 * o.block_size_px ||
+      o.max_disparity_px - o.min_disparity_px < 64) {
+    return o;
+  }
+  cv::Mat lq, rq;
+  cv::pyrDown(left, lq);
+  cv::pyrDown(right, rq);
+  StereoMatchingOptions po = o;
+  po.min_disparity_px = o.min_disparity_px / 2;
+  po.max_disparity_px = std::max(po.min_disparity_px + 1, (o.max_disparity_px + 1) / 2);
+  po.subpixel_refine_iterations = 0;
+  po.speckle_window_px = o.speckle_window_px / 4;
+  const cv::Mat dq = oneWay(lq, rq, po);
+  float hi = -std::numeric_limits<float>::infinity();
+  for (int v = 0; v < dq.rows; ++v) {
+    const float* d = dq.ptr<float>(v);
+    for (int u = 0; u < dq.cols; ++u)
+      if (std::isfinite(d[u])) hi = std::max(hi, d[u]);
+  }
+  if (!std::isfinite(hi)) return o;
+  StereoMatchingOptions out = o;
+  out.max_disparity_px =
+      std::max(o.min_disparity_px + 1,
+               std::min(o.max_disparity_px, static_cast<int>(std::ceil(2 * hi)) + kProbeMarginPx));
+  return out;
+}
 
 // computeDisparity at 1/options.downsample of the resolution, brought back to full size.
 StatusOr<DisparityResult> downsampledDisparity(const cv::Mat& left, const cv::Mat& right,
@@ -462,7 +560,7 @@ StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& r
   const int w = left.cols;
   const int h = left.rows;
   DisparityResult r;
-  r.disparity_px = oneWay(left, right, options);
+  r.disparity_px = oneWay(left, right, probedOptions(left, right, options));
   r.flags = cv::Mat(h, w, CV_8UC1, cv::Scalar(kDisparityNone));
 
   // With kSemiGlobalCosts, SGBM has already run the test on its own right map (sgbmOneWay);
@@ -470,13 +568,65 @@ StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& r
   const bool mirrored =
       options.left_right_check && (options.matcher != StereoMatcherKind::kSemiGlobal ||
                                    options.lr_source == LeftRightSource::kMirroredPair);
-  cv::Mat right_d;
-  if (mirrored) right_d = rightOneWay(left, right, options);
+  // The right map (kMirroredPair) in the mirrored images' coordinates: right pixel ur is
+  // column w - 1 - ur there.
+  cv::Mat right_flipped, left_flipped, right_d;
+  bool lazy_refine = false;
+  if (mirrored) {
+    StereoMatchingOptions ro = options;
+    if (options.lr_narrow_right_search) {
+      // Only disparities within the margin of the left map's can pass the test, so the right
+      // map is searched over [min dL - m, max dL + m] instead of the whole horopter (a tunnel's
+      // nearest wall is usually far nearer the horopter's far end than its near end: Edgar at
+      // 640x480, half resolution, found [12, 55-70] of [12, 165]). A right pixel whose best
+      // match lies outside that range fails the test in the full search (|dL - dR| > m); here
+      // it takes the best inside or none.
+      float lo = std::numeric_limits<float>::infinity(), hi = -lo;
+      for (int v = 0; v < h; ++v) {
+        const float* dl = r.disparity_px.ptr<float>(v);
+        for (int u = 0; u < w; ++u)
+          if (std::isfinite(dl[u])) {
+            lo = std::min(lo, dl[u]);
+            hi = std::max(hi, dl[u]);
+          }
+      }
+      if (lo <= hi) {
+        const int margin =
+            static_cast<int>(std::ceil(options.lr_max_difference_px - 1e-9)) + kRightSearchMarginPx;
+        ro.min_disparity_px =
+            std::max(options.min_disparity_px, static_cast<int>(std::floor(lo)) - margin);
+        ro.max_disparity_px =
+            std::max(ro.min_disparity_px + 1,
+                     std::min(options.max_disparity_px, static_cast<int>(std::ceil(hi)) + margin));
+      }
+    }
+    // The right map's refinement is needed only where it can change the test's outcome: it
+    // moves a disparity by at most kRefineMaxStepPx, so |dL - dR| outside lr_max_difference_px
+    // +- kRefineMaxStepPx decides without it (same outcome as refining every right pixel).
+    lazy_refine = options.lr_refine_where_decisive && options.subpixel &&
+                  options.subpixel_refine_iterations > 0;
+    if (lazy_refine) ro.subpixel_refine_iterations = 0;
+    cv::flip(left, left_flipped, 1);
+    cv::flip(right, right_flipped, 1);
+    // Mirroring both images and swapping them turns "right pixel u matches left u + d" into a
+    // left-image search (see rightOneWay).
+    right_d = oneWay(right_flipped, left_flipped, ro);
+  }
+  std::optional<SubpixelRefiner> right_refiner;
+  cv::Mat right_refined;
+  if (lazy_refine) {
+    right_refiner.emplace(right_flipped, left_flipped, options);
+    right_refined = cv::Mat(h, w, CV_8UC1, cv::Scalar(0));
+  }
   const float max_diff = static_cast<float>(options.lr_max_difference_px);
+  constexpr float kBandSlackPx = 1e-3f;  // float rounding of the refined value
+  const float band_lo = max_diff - static_cast<float>(kRefineMaxStepPx) - kBandSlackPx;
+  const float band_hi = max_diff + static_cast<float>(kRefineMaxStepPx) + kBandSlackPx;
   for (int v = 0; v < h; ++v) {
     float* dl = r.disparity_px.ptr<float>(v);
     std::uint8_t* f = r.flags.ptr<std::uint8_t>(v);
-    const float* dr = mirrored ? right_d.ptr<float>(v) : nullptr;
+    float* dr = mirrored ? right_d.ptr<float>(v) : nullptr;
+    std::uint8_t* done = lazy_refine ? right_refined.ptr<std::uint8_t>(v) : nullptr;
     for (int u = 0; u < w; ++u) {
       if (!std::isfinite(dl[u])) continue;
       if (options.left_right_check && dr == nullptr &&
@@ -487,7 +637,22 @@ StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& r
       if (dr != nullptr) {
         // A match in the left pad (u - d < 0) has no right pixel: rejected like an occlusion.
         const long ur = std::lround(static_cast<float>(u) - dl[u]);
-        if (ur < 0 || ur >= w || !std::isfinite(dr[ur]) || std::abs(dl[u] - dr[ur]) > max_diff) {
+        if (ur < 0 || ur >= w) {
+          dl[u] = kNaN;
+          continue;
+        }
+        const int xf = w - 1 - static_cast<int>(ur);  // column in the mirrored images
+        if (!std::isfinite(dr[xf])) {
+          dl[u] = kNaN;
+          continue;
+        }
+        float diff = std::abs(dl[u] - dr[xf]);
+        if (done != nullptr && !done[xf] && diff > band_lo && diff <= band_hi) {
+          dr[xf] = right_refiner->refine(xf, v, dr[xf]);
+          done[xf] = 1;
+          diff = std::abs(dl[u] - dr[xf]);
+        }
+        if (diff > max_diff) {
           dl[u] = kNaN;
           continue;
         }

@@ -317,6 +317,82 @@ TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
   }
 }
 
+// The speed-ups of computeDisparity (stereo_depth.hpp: lr_narrow_right_search,
+// lr_refine_where_decisive, probe_search_range) against the plain pipeline on the two-layer
+// scene with a horopter five times wider than the scene's disparities, as in a tunnel.
+TEST(StereoDepth, SpeedUpsKeepTheLeftRightCheck) {
+  const Texture bg(5), fg(6);
+  const int w = 240, h = 90;
+  const int fg_begin = 110, fg_end = 150, d_bg = 9, d_fg = 22;
+  cv::Mat left(h, w, CV_8UC1), right(h, w, CV_8UC1);
+  for (int v = 0; v < h; ++v)
+    for (int u = 0; u < w; ++u) {
+      const bool in_fg = u >= fg_begin && u < fg_end;
+      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
+      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
+      right.at<std::uint8_t>(v, u) =
+          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
+    }
+  StereoMatchingOptions plain = baseOptions(StereoMatcherKind::kSemiGlobal);
+  plain.max_disparity_px = 111;
+  plain.fill_holes = false;
+  plain.lr_narrow_right_search = false;
+  plain.lr_refine_where_decisive = false;
+  plain.probe_search_range = false;
+  auto reference = computeDisparity(left, right, plain);
+  ASSERT_TRUE(reference.isOk());
+  ASSERT_GT(reference->measured, static_cast<std::size_t>(w * h / 2));
+
+  struct Variant {
+    const char* name;
+    bool narrow, lazy, probe;
+  };
+  for (const Variant& variant : {Variant{"narrow right search", true, false, false},
+                                 Variant{"refine where decisive", false, true, false},
+                                 Variant{"both (the defaults)", true, true, false},
+                                 Variant{"all three", true, true, true}}) {
+    SCOPED_TRACE(variant.name);
+    StereoMatchingOptions o = plain;
+    o.lr_narrow_right_search = variant.narrow;
+    o.lr_refine_where_decisive = variant.lazy;
+    o.probe_search_range = variant.probe;
+    auto r = computeDisparity(left, right, o);
+    ASSERT_TRUE(r.isOk());
+    // The same pixels pass the test, up to a few; the left map itself is untouched by the
+    // right map's options (bit-identical where both measured), and the probe moves it little.
+    // The refinement where decisive alone gives the same pixels exactly.
+    int differ = 0, both = 0, off = 0;
+    for (int v = 0; v < h; ++v)
+      for (int u = 0; u < w; ++u) {
+        const bool a = reference->flags.at<std::uint8_t>(v, u) == kDisparityMeasured;
+        const bool b = r->flags.at<std::uint8_t>(v, u) == kDisparityMeasured;
+        if (a != b) ++differ;
+        if (!a || !b) continue;
+        ++both;
+        const float da = reference->disparity_px.at<float>(v, u);
+        const float db = r->disparity_px.at<float>(v, u);
+        if (variant.probe ? std::abs(da - db) > 0.05f : da != db) ++off;
+      }
+    // Measured 2026-12-13: 0 (refinement where decisive), 71 (narrow right search: its right
+    // map has fewer competitors, so a few more right pixels are unique) and 126 (with the probe)
+    // of 19,153; 35 pixels of the probe's map moved by more than 0.05 px.
+    const int max_differ = static_cast<int>(reference->measured) / (variant.probe ? 100 : 200);
+    EXPECT_LE(differ, max_differ) << "of " << reference->measured;
+    if (variant.lazy && !variant.narrow) {
+      EXPECT_EQ(differ, 0);
+    }
+    EXPECT_LE(off, both / 200) << "of " << both;
+    // The occluded background (left columns whose match the slab hides) stays rejected.
+    int occluded = 0, occluded_measured = 0;
+    for (int v = 10; v < h - 10; ++v)
+      for (int u = fg_begin - (d_fg - d_bg) + 1; u < fg_begin - 1; ++u) {
+        ++occluded;
+        if (r->flags.at<std::uint8_t>(v, u) == kDisparityMeasured) ++occluded_measured;
+      }
+    EXPECT_LE(occluded_measured, occluded / 20) << "of " << occluded;
+  }
+}
+
 TEST(StereoDepth, FrontoParallelPlaneThroughTheRectifier) {
   StereoRig rig;
   rig.name = "synthetic";

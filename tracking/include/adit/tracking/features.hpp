@@ -192,7 +192,9 @@ struct MatchStatistics {
 // reference rig) into the new images. T_Br_B: the predicted pose of the new body in the
 // reference body, with covariance C_Br_B (absoluteOrientation convention, in Br). A reference
 // feature is matched in the new rig where it projects farthest from the border (at most once).
-// Errors name "reference", "targets", "ref_T_B_Cr" or the option.
+// Errors name "reference", "targets", "ref_T_B_Cr" or the option. The features are correlated
+// in parallel (TBB, the caller's arena); the matches come in the reference's order whatever the
+// scheduling.
 StatusOr<std::vector<FeatureMatch>> matchFeatures(
     const FrameFeatures& reference, std::span<const Eigen::Isometry3d> ref_T_B_Cr,
     std::span<const MatchTarget> targets, const Eigen::Isometry3d& T_Br_B,

@@ -100,6 +100,26 @@ struct StereoMatchingOptions {
   int sgbm_prefilter_cap = 63;
   SgbmMode sgbm_mode = SgbmMode::kFivePath;
   LeftRightSource lr_source = LeftRightSource::kMirroredPair;
+  // kMirroredPair in computeDisparity: the right map is searched only over the disparities the
+  // left map found, widened by lr_max_difference_px + 2 px, instead of the whole horopter. A
+  // tunnel's maps fill a small part of a horopter that reaches 0.8 m (Edgar, 640x480 at half
+  // resolution: [12, 55-70] of [12, 165] px), so the right map costs about 2.5x less; the test
+  // is the same up to right pixels whose best match lies outside that range (rejected by the
+  // full search, here matched inside it or not at all).
+  bool lr_narrow_right_search = true;
+  // kMirroredPair in computeDisparity: the right map's sub-pixel refinement runs only at the
+  // right pixels where it can change the test's outcome (|dL - dR| within the refinement's
+  // maximum step of lr_max_difference_px); the outcome is that of refining every right pixel,
+  // except that the right map's speckle filter sees the matcher's disparities.
+  bool lr_refine_where_decisive = true;
+  // computeDisparity: before the match, a probe at half the resolution (SGBM/SAD, speckle
+  // filter, no refinement) over the whole horopter finds the largest disparity present, and the
+  // match searches only up to twice that plus 16 px. Costs about 1/8 of a match; a tunnel whose
+  // nearest surface is far nearer the horopter's far end than its near end (Edgar at 640x480:
+  // [12, 55-70] of [12, 165] px at half resolution) is matched about twice as fast. A near
+  // object the probe does not resolve (a few probe pixels wide, or removed as a speckle) is
+  // then outside the search: its pixels get no or wrong disparities.
+  bool probe_search_range = false;
   // Dense matching at 1/downsample of the resolution (1, 2 or 4): both images are reduced by
   // Gaussian pyramid steps (cv::pyrDown), matched over the horopter divided alike (speckle
   // window by downsample^2), and the result is brought back to full size (disparities times
