@@ -92,6 +92,12 @@ struct Options {
   // perturbed ones (how much of the drift the calibration error alone explains).
   bool true_calibration = false;
   double reanchor_m = -1;  // --reanchor-m M: VisualOdometryConfig::reanchor_distance_m (0 = off)
+  // --diagnose-map: why seen ground truth is missing from the true-pose map and what its 5-30
+  // cm samples are (map_evaluation.hpp, diagnoseMapCompletion / diagnoseMapAccuracy); keeps a
+  // coverage image per view (5 bytes per pixel): for runs cut short by --stop-after.
+  bool diagnose_map = false;
+  double mesh_min_weight = -1;  // --mesh-min-weight W (>= 0): the map's MesherConfig::min_weight
+  std::vector<double> mesh_weight_sweep;  // --mesh-weight-sweep W1,W2,...: extra meshings
 };
 
 // Rotation vector (axis * angle) of a rotation matrix.
@@ -313,6 +319,184 @@ mapping::VolumeConfig volumeConfig() {
   return v;
 }
 
+// --diagnose-map: per rig, what the tracker's stereo pipeline had at every pixel, rebuilt from
+// the frame set with the tracker's own options (rectification, horopter, the low-resolution
+// one-way and checked maps, the full-size map) and the depth the tracker fused.
+struct CoverageBuilder {
+  std::vector<StereoRectifier> rectifiers;
+  std::vector<StereoMatchingOptions> full, low;
+  int factor = 1;
+
+  static StatusOr<CoverageBuilder> create(const VisualOdometryConfig& config) {
+    CoverageBuilder b;
+    b.factor = std::max(1, config.stereo.downsample);
+    for (const BodyRig& r : config.rigs) {
+      auto rect = StereoRectifier::create(r.rig);
+      if (!rect) return rect.status();
+      auto o = stereoOptionsForDepthRange(config.stereo, rect->geometry(), config.min_depth_m,
+                                          config.max_depth_m);
+      if (!o) return o.status();
+      StereoMatchingOptions low = *o;  // as stereo_depth.cpp's downsampledDisparity
+      low.downsample = 1;
+      low.min_disparity_px = o->min_disparity_px / b.factor;
+      low.max_disparity_px =
+          std::max(low.min_disparity_px + 1, (o->max_disparity_px + b.factor - 1) / b.factor);
+      low.speckle_window_px = o->speckle_window_px / (b.factor * b.factor);
+      b.rectifiers.push_back(std::move(*rect));
+      b.full.push_back(*o);
+      b.low.push_back(low);
+    }
+    return b;
+  }
+
+  StatusOr<DepthCoverageImage> build(const StereoFrameSet& set, const RigDepth& fused) const {
+    const std::size_t r = fused.rig;
+    cv::Mat left, right;
+    if (Status s = rectifiers[r].rectify(set.left[r], set.right[r], &left, &right); !s) return s;
+    const StereoGeometry& g = rectifiers[r].geometry();
+    auto final_full = computeDisparity(left, right, full[r]);
+    if (!final_full) return final_full.status();
+    cv::Mat l = left, rr = right;
+    for (int k = factor; k > 1; k /= 2) {
+      cv::Mat l2, r2;
+      cv::pyrDown(l, l2);
+      cv::pyrDown(rr, r2);
+      l = l2;
+      rr = r2;
+    }
+    auto one_way = computeLeftDisparity(l, rr, low[r]);
+    if (!one_way) return one_way.status();
+    auto checked = computeDisparity(l, rr, low[r]);
+    if (!checked) return checked.status();
+    DepthCoverageImage c;
+    c.width_px = left.cols;
+    c.height_px = left.rows;
+    c.code.assign(left.total(), static_cast<std::uint8_t>(DepthPixelCode::kNoMatch));
+    c.depth_m.assign(left.total(), std::numeric_limits<float>::quiet_NaN());
+    const double fb = g.fx_px * g.baseline_m;
+    const auto depthOf = [&](double d) {
+      return d + g.doffs_px > 0 ? static_cast<float>(fb / (d + g.doffs_px))
+                                : std::numeric_limits<float>::quiet_NaN();
+    };
+    for (int v = 0; v < left.rows; ++v) {
+      const int ny = std::min(l.rows - 1, (2 * v + factor) / (2 * factor));
+      for (int u = 0; u < left.cols; ++u) {
+        const std::size_t i = static_cast<std::size_t>(v) * static_cast<std::size_t>(left.cols) +
+                              static_cast<std::size_t>(u);
+        const int nx = std::min(l.cols - 1, (2 * u + factor) / (2 * factor));
+        const float zf = fused.depth_m.ptr<float>(v)[u];
+        DepthPixelCode code = DepthPixelCode::kNoMatch;
+        float z = std::numeric_limits<float>::quiet_NaN();
+        if (std::isfinite(zf)) {
+          code = DepthPixelCode::kFused;
+          z = zf;
+        } else if (final_full->flags.ptr<std::uint8_t>(v)[u] == kDisparityMeasured) {
+          code = DepthPixelCode::kGated;
+          z = depthOf(final_full->disparity_px.ptr<float>(v)[u]);
+        } else if (checked->flags.ptr<std::uint8_t>(ny)[nx] == kDisparityMeasured) {
+          code = DepthPixelCode::kEroded;
+          z = depthOf(static_cast<double>(factor) * checked->disparity_px.ptr<float>(ny)[nx]);
+        } else if (std::isfinite(one_way->ptr<float>(ny)[nx])) {
+          code = DepthPixelCode::kLrRejected;
+          z = depthOf(static_cast<double>(factor) * one_way->ptr<float>(ny)[nx]);
+        }
+        c.code[i] = static_cast<std::uint8_t>(code);
+        c.depth_m[i] = z;
+      }
+    }
+    return c;
+  }
+};
+
+// --diagnose-map on the true-pose map (the depth and the fusion, not the drift).
+void printMapDiagnosis(const mapping::TriangleMesh& mesh, const mapping::TsdfVolume& volume,
+                       const mapping::TriangleMesh& gt, const sim::Scene& scene,
+                       const std::vector<EvaluationView>& views,
+                       const std::vector<mapping::ViewId>& view_ids,
+                       const std::vector<DepthCoverageImage>& coverage,
+                       const VisualOdometryConfig& config, const MapEvaluationConfig& eval,
+                       const std::string& tag, bench::Report& report) {
+  // The fusion gate's depth (rig 0; the rigs are alike).
+  double gate_m = config.max_depth_m;
+  if (!config.rigs.empty()) {
+    if (auto rect = StereoRectifier::create(config.rigs[0].rig)) {
+      const StereoGeometry& g = rect->geometry();
+      const double sd = config.noise.sigma_disparity_px * config.stereo.downsample;
+      gate_m = std::min(gate_m, std::sqrt(config.max_fused_sigma_m * g.fx_px * g.baseline_m / sd));
+    }
+  }
+  const char* bins = "[0,2) [2,3.5) [3.5,5) [5,7) [7,10] m";
+  auto c = diagnoseMapCompletion(mesh, volume, gt, scene, views, coverage, gate_m, eval);
+  if (!c) {
+    bench::note("  diagnose-map: completion: %s", c.status().toString().c_str());
+  } else {
+    const double seen = static_cast<double>(std::max<std::size_t>(1, c->seen_samples));
+    const auto share = [&](std::size_t n) { return static_cast<double>(n) / seen; };
+    bench::note(
+        "  diagnose-map (true-pose map; shares of the %zu seen samples): completed %.3f, "
+        "missed %.3f; gate depth %.2f m",
+        c->seen_samples, share(c->completed_samples), share(c->missed_samples), gate_m);
+    bench::note(
+        "    missed, depth within 5 cm at the stage: fused %.3f (unobserved corner %.3f, "
+        "TSDF displaced %.3f, meshing %.3f), gated %.3f, eroded %.3f, lr_rejected %.3f",
+        share(c->missed_hit_by_stage[4]), share(c->fused_lost_unobserved),
+        share(c->fused_lost_displaced), share(c->fused_lost_meshing),
+        share(c->missed_hit_by_stage[3]), share(c->missed_hit_by_stage[2]),
+        share(c->missed_hit_by_stage[1]));
+    bench::note(
+        "    missed, no depth within 5 cm in any view: wrong depth %.3f, no depth %.3f "
+        "(far only %.3f); grazing only (> 75 deg) %.3f",
+        share(c->missed_wrong_depth), share(c->missed_no_depth), share(c->missed_far_only),
+        share(c->missed_grazing_only));
+    std::string row_seen, row_missed;
+    for (std::size_t b = 0; b < c->seen_by_nearest_depth.size(); ++b) {
+      char buf[64];
+      std::snprintf(buf, sizeof buf, " %.3f", share(c->seen_by_nearest_depth[b]));
+      row_seen += buf;
+      std::snprintf(buf, sizeof buf, " %.3f", share(c->missed_by_nearest_depth[b]));
+      row_missed += buf;
+    }
+    bench::note("    by nearest viewing depth %s: seen%s, missed%s", bins, row_seen.c_str(),
+                row_missed.c_str());
+    report.info("diag_missed_fused_" + tag, share(c->missed_hit_by_stage[4]), 4);
+    report.info("diag_missed_gated_" + tag, share(c->missed_hit_by_stage[3]), 4);
+    report.info("diag_missed_eroded_" + tag, share(c->missed_hit_by_stage[2]), 4);
+    report.info("diag_missed_lr_rejected_" + tag, share(c->missed_hit_by_stage[1]), 4);
+    report.info("diag_missed_wrong_depth_" + tag, share(c->missed_wrong_depth), 4);
+    report.info("diag_missed_no_depth_" + tag, share(c->missed_no_depth), 4);
+  }
+  auto a = diagnoseMapAccuracy(mesh, volume, gt, scene, views, view_ids, eval);
+  if (!a) {
+    bench::note("  diagnose-map: accuracy: %s", a.status().toString().c_str());
+  } else {
+    const double n = static_cast<double>(std::max<std::size_t>(1, a->samples));
+    bench::note(
+        "  diagnose-map accuracy (true-pose map, %zu samples): within 5 cm %.3f, 5-30 cm "
+        "%.3f (%.0f %% of the mean square), beyond %.3f; rms %.4f m",
+        a->samples, static_cast<double>(a->within_5cm) / n,
+        static_cast<double>(a->between_5_30cm) / n, 100 * a->between_share_of_mean_square,
+        static_cast<double>(a->beyond_30cm) / n, a->rms_m);
+    const double nb = static_cast<double>(std::max<std::size_t>(1, a->between_5_30cm));
+    bench::note(
+        "    5-30 cm samples: in front of the true surface %.3f, behind %.3f, no view "
+        "%.3f; at a depth edge %.3f",
+        static_cast<double>(a->in_front) / nb, static_cast<double>(a->behind) / nb,
+        static_cast<double>(a->no_view) / nb, static_cast<double>(a->at_depth_edge) / nb);
+    std::string row;
+    for (std::size_t b = 0; b < a->between_by_depth.size(); ++b) {
+      char buf[96];
+      std::snprintf(
+          buf, sizeof buf, " %zu/%zu (rms %.3f)", a->between_by_depth[b],
+          a->between_by_depth[b] + a->within_by_depth[b],
+          a->between_by_depth[b] > 0
+              ? std::sqrt(a->between_sq_by_depth[b] / static_cast<double>(a->between_by_depth[b]))
+              : 0.0);
+      row += buf;
+    }
+    bench::note("    5-30 cm / all by nearest recording view's depth %s:%s", bins, row.c_str());
+  }
+}
+
 std::string metadataValue(const DatasetManifest& m, const std::string& key) {
   for (const auto& [k, v] : m.metadata)
     if (k == key) return v;
@@ -423,6 +607,17 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   mapping::TsdfVolume outbound(volumeConfig()), inbound(volumeConfig()), at_truth(volumeConfig());
   std::size_t outbound_frames = 0, return_frames = 0;
   std::vector<EvaluationView> views;
+  std::vector<mapping::ViewId> view_ids;     // per view (a frame's rigs share one)
+  std::vector<DepthCoverageImage> coverage;  // per view, --diagnose-map only
+  std::optional<CoverageBuilder> coverage_builder;
+  if (o.diagnose_map) {
+    auto b = CoverageBuilder::create(config);
+    if (!b) {
+      std::fprintf(stderr, "tunnel_drift: %s\n", b.status().toString().c_str());
+      return 1;
+    }
+    coverage_builder = std::move(*b);
+  }
   double true_distance_m = 0;
   std::optional<Eigen::Isometry3d> previous_truth;
   double turn_error_m = 0, turn_distance_m = 0, turn_sigma_m = 0;
@@ -583,6 +778,15 @@ int runOne(const Options& o, double speed, bench::Report& report) {
         v.intrinsics = d.intrinsics;
         v.T_W_C = T_W_B_true * tracked->T_W_B.inverse() * d.T_W_Cr;
         views.push_back(v);
+        view_ids.push_back(tracked->view);
+        if (coverage_builder) {
+          auto c = coverage_builder->build(set, d);
+          if (!c) {
+            std::fprintf(stderr, "tunnel_drift: coverage: %s\n", c.status().toString().c_str());
+            return 1;
+          }
+          coverage.push_back(std::move(*c));
+        }
       }
     }
     if (k % static_cast<std::size_t>(o.progress_every) == 0) {
@@ -660,7 +864,18 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     return 1;
   }
   const mapping::TriangleMesh gt = sceneMesh(named->description);
-  const mapping::TriangleMesh fused = mapping::extractMesh(volume);
+  // The map's mesh as the tracker's fusion defines it (fusedMapMesherConfig: surfaces whose
+  // fused 1-sigma is at most map_max_sigma_m); --mesh-min-weight W overrides the weight.
+  auto mesher_or = fusedMapMesherConfig(config.map_max_sigma_m);
+  if (!mesher_or) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", mesher_or.status().toString().c_str());
+    return 1;
+  }
+  mapping::MesherConfig mesher = *mesher_or;
+  if (o.mesh_min_weight >= 0) mesher.min_weight = static_cast<float>(o.mesh_min_weight);
+  bench::note("  map meshed at min weight %.3f (fused 1-sigma <= %.4f m)", mesher.min_weight,
+              mesher.min_weight > 0 ? 0.01 / std::sqrt(mesher.min_weight) : INFINITY);
+  const mapping::TriangleMesh fused = mapping::extractMesh(volume, mesher);
   MapEvaluationConfig eval;
   eval.max_depth_m = config.max_depth_m;
   // Thinning along the run's direction (a whole run has no single sensor pose).
@@ -711,7 +926,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     report.info("map_completion_5cm_unregistered_" + tag, completion_raw->completion, 4);
   }
   // The same depth fused at the true poses (diagnostic: the stereo depth's share).
-  const mapping::TriangleMesh truth_mesh = mapping::extractMesh(at_truth);
+  const mapping::TriangleMesh truth_mesh = mapping::extractMesh(at_truth, mesher);
   if (!truth_mesh.empty()) {
     auto a = evaluateMapAccuracy(truth_mesh, gt, eval);
     auto c =
@@ -721,12 +936,37 @@ int runOne(const Options& o, double speed, bench::Report& report) {
       report.info("map_median_true_poses_unregistered_m_" + tag, a->median_unregistered_m, 4);
       report.info("map_completion_5cm_true_poses_" + tag, c->completion, 4);
     }
+    if (o.diagnose_map)
+      printMapDiagnosis(truth_mesh, at_truth, gt, **scene, views, view_ids, coverage, config, eval,
+                        tag, report);
+  }
+  // --mesh-weight-sweep: the same volumes meshed at other minimum weights (the trade-off
+  // between completion and RMS without re-tracking), scored exactly as above.
+  for (double w : o.mesh_weight_sweep) {
+    mapping::MesherConfig mc = mesher;
+    mc.min_weight = static_cast<float>(w);
+    const mapping::TriangleMesh m = mapping::extractMesh(volume, mc);
+    const mapping::TriangleMesh mt = mapping::extractMesh(at_truth, mc);
+    if (m.empty() || mt.empty()) continue;
+    auto a = evaluateMapAccuracy(m, gt, eval);
+    auto at = evaluateMapAccuracy(mt, gt, eval);
+    if (!a || !at) continue;
+    auto c = evaluateMapCompletion(m, a->registration.T_R_M, gt, **scene, views, eval);
+    auto ct = evaluateMapCompletion(mt, Eigen::Isometry3d::Identity(), gt, **scene, views, eval);
+    if (!c || !ct) continue;
+    bench::note(
+        "  mesh min weight %.3f: map rms %.4f (median %.4f, outliers %.4f), completion "
+        "%.4f; true poses rms %.4f, completion %.4f",
+        w, a->rms_registered_m, a->median_registered_m,
+        static_cast<double>(a->outliers_registered) /
+            static_cast<double>(std::max<std::size_t>(1, a->fused_samples)),
+        c->completion, at->rms_unregistered_m, ct->completion);
   }
 
   // Outbound vs return (002 Fig. 7): the two models fused separately, return registered to
   // outbound.
-  const mapping::TriangleMesh out_mesh = mapping::extractMesh(outbound);
-  const mapping::TriangleMesh ret_mesh = mapping::extractMesh(inbound);
+  const mapping::TriangleMesh out_mesh = mapping::extractMesh(outbound, mesher);
+  const mapping::TriangleMesh ret_mesh = mapping::extractMesh(inbound, mesher);
   if (return_frames < 10 || out_mesh.empty() || ret_mesh.empty()) {
     bench::note(
         "  outbound/return: %zu outbound and %zu return frames fused: %s; no "
@@ -819,6 +1059,12 @@ int main(int argc, char** argv) {
       o.trace = argv[++i];
     else if (std::strcmp(argv[i], "--true-calibration") == 0)
       o.true_calibration = true;
+    else if (std::strcmp(argv[i], "--diagnose-map") == 0)
+      o.diagnose_map = true;
+    else if (arg("--mesh-min-weight"))
+      o.mesh_min_weight = std::atof(argv[++i]);
+    else if (arg("--mesh-weight-sweep"))
+      o.mesh_weight_sweep = parseList(argv[++i]);
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
     else {
@@ -829,7 +1075,8 @@ int main(int argc, char** argv) {
           "[--height H] [--seed S] [--progress-every N] [--dump K DIR] [--downsample 1|2|4] "
           "[--sgbm-mode 5path|3way|8path|hh4] "
           "[--max-fused-sigma M] [--stop-after N] [--trace FILE.csv] [--true-calibration] "
-          "[--reanchor-m M]\n");
+          "[--reanchor-m M] [--diagnose-map] [--mesh-min-weight W] "
+          "[--mesh-weight-sweep W1,W2,...]\n");
       return 2;
     }
   }

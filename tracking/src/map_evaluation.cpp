@@ -245,4 +245,315 @@ StatusOr<MapCompletion> evaluateMapCompletion(const mapping::TriangleMesh& fused
   return out;
 }
 
+// ----- Diagnosis ------------------------------------------------------------------------------
+
+const char* depthPixelCodeName(DepthPixelCode code) {
+  switch (code) {
+    case DepthPixelCode::kNoMatch:
+      return "no_match";
+    case DepthPixelCode::kLrRejected:
+      return "lr_rejected";
+    case DepthPixelCode::kEroded:
+      return "eroded";
+    case DepthPixelCode::kGated:
+      return "gated";
+    case DepthPixelCode::kFused:
+      return "fused";
+  }
+  return "?";
+}
+
+namespace {
+
+std::size_t depthBin(double z) {
+  std::size_t b = 0;
+  while (b < CompletionDiagnosis::kDepthBinEdges_m.size() &&
+         z >= CompletionDiagnosis::kDepthBinEdges_m[b])
+    ++b;
+  return b;
+}
+
+// Camera coordinates and pixel of s in view v when inside its frustum and depth range.
+bool projectIntoView(const EvaluationView& view, const Eigen::Isometry3d& T_C_W,
+                     const Eigen::Vector3d& s_W, const MapEvaluationConfig& config,
+                     Eigen::Vector3d* p_C, double* u, double* w) {
+  *p_C = T_C_W * s_W;
+  if (p_C->z() < config.min_depth_m || p_C->z() > config.max_depth_m) return false;
+  const mapping::PinholeIntrinsics& k = view.intrinsics;
+  *u = k.fx_px * p_C->x() / p_C->z() + k.cx_px;
+  *w = k.fy_px * p_C->y() / p_C->z() + k.cy_px;
+  return *u >= 0 && *w >= 0 && *u < k.width_px && *w < k.height_px;
+}
+
+bool unoccluded(const sim::Scene& scene, const Eigen::Vector3d& origin, const Eigen::Vector3d& s,
+                double tolerance_m) {
+  const Eigen::Vector3d ray = s - origin;
+  const double dist = ray.norm();
+  const sim::SceneHit hit = scene.intersect(origin, ray / dist, dist + tolerance_m);
+  return hit.geometry < 0 || hit.t >= dist - tolerance_m;
+}
+
+Eigen::Vector3d triangleNormal(const mapping::TriangleMesh& mesh, std::uint32_t t) {
+  const auto& tri = mesh.triangles[t];
+  const Eigen::Vector3d a = mesh.vertices_W[tri[0]].cast<double>();
+  const Eigen::Vector3d b = mesh.vertices_W[tri[1]].cast<double>();
+  const Eigen::Vector3d c = mesh.vertices_W[tri[2]].cast<double>();
+  const Eigen::Vector3d n = (b - a).cross(c - a);
+  return n.norm() > 0 ? Eigen::Vector3d(n.normalized()) : Eigen::Vector3d::UnitZ();
+}
+
+}  // namespace
+
+StatusOr<CompletionDiagnosis> diagnoseMapCompletion(
+    const mapping::TriangleMesh& fused_W, const mapping::TsdfVolume& volume,
+    const mapping::TriangleMesh& ground_truth_W, const sim::Scene& scene,
+    std::span<const EvaluationView> views, std::span<const DepthCoverageImage> coverage,
+    double max_fused_depth_m, const MapEvaluationConfig& config, int max_views_per_sample) {
+  if (Status s = config.validate(); !s) return s;
+  if (views.empty()) return Status::invalidArgument("views", "no views given");
+  if (coverage.size() != views.size())
+    return Status::invalidArgument("coverage", "needs one image per view");
+  for (std::size_t i = 0; i < views.size(); ++i) {
+    const auto& k = views[i].intrinsics;
+    const std::size_t n = static_cast<std::size_t>(std::max(0, k.width_px)) *
+                          static_cast<std::size_t>(std::max(0, k.height_px));
+    if (coverage[i].width_px != k.width_px || coverage[i].height_px != k.height_px ||
+        coverage[i].code.size() != n || coverage[i].depth_m.size() != n)
+      return Status::invalidArgument("coverage[" + std::to_string(i) + "]",
+                                     "size differs from the view's intrinsics");
+  }
+  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
+  const mapping::TriangleMesh gt = cropMesh(ground_truth_W, viewRegion(views, config.max_depth_m));
+  if (gt.empty())
+    return Status::invalidArgument("ground_truth", "has no triangle in the views' region");
+  // The completion's samples (same seed and density as evaluateMapCompletion).
+  mapping::MeshSampling sampling;
+  sampling.samples_per_m2 = config.ground_truth_samples_per_m2;
+  sampling.seed = config.seed;
+  StatusOr<std::vector<Eigen::Vector3d>> samples = mapping::sampleMeshSurface(gt, sampling);
+  if (!samples) return prefixed(samples.status(), "ground_truth");
+  StatusOr<mapping::SurfaceDistanceIndex> gt_index = mapping::SurfaceDistanceIndex::build(gt);
+  if (!gt_index) return prefixed(gt_index.status(), "ground_truth");
+  StatusOr<mapping::SurfaceDistanceIndex> map_index = mapping::SurfaceDistanceIndex::build(fused_W);
+  if (!map_index) return prefixed(map_index.status(), "fused");
+
+  std::vector<Eigen::Isometry3d> T_C_W(views.size());
+  for (std::size_t v = 0; v < views.size(); ++v) T_C_W[v] = views[v].T_W_C.inverse();
+  const double thr = config.completion_threshold_m;
+  const double cos_grazing = std::cos(75.0 * M_PI / 180.0);
+
+  // Per sample: 0 = not seen (as evaluateMapCompletion: within its first max_rays_per_sample
+  // frustum views), else a record.
+  struct Record {
+    bool seen = false, completed = false;
+    int best_stage = -1;  // best DepthPixelCode with depth within thr
+    bool any_depth = false, grazing_only = true, far_only = true;
+    double nearest_m = std::numeric_limits<double>::infinity();
+    int lost = 0;  // 1 unobserved, 2 displaced, 3 meshing
+  };
+  std::vector<Record> rec(samples->size());
+  tbb::parallel_for(
+      tbb::blocked_range<std::size_t>(0, samples->size(), 64),
+      [&](const tbb::blocked_range<std::size_t>& range) {
+        for (std::size_t i = range.begin(); i != range.end(); ++i) {
+          const Eigen::Vector3d& s = (*samples)[i];
+          Record& r = rec[i];
+          // Seen exactly as the completion counts it.
+          int rays = 0;
+          for (std::size_t v = 0; v < views.size() && rays < config.max_rays_per_sample; ++v) {
+            Eigen::Vector3d p;
+            double u, w;
+            if (!projectIntoView(views[v], T_C_W[v], s, config, &p, &u, &w)) continue;
+            ++rays;
+            if (unoccluded(scene, views[v].T_W_C.translation(), s, config.occlusion_tolerance_m)) {
+              r.seen = true;
+              break;
+            }
+          }
+          if (!r.seen) continue;
+          const auto m = map_index->closest(s, thr);
+          r.completed = m.has_value();
+          const auto g = gt_index->closest(s, 0.01);
+          const Eigen::Vector3d n = g ? triangleNormal(gt, g->triangle) : Eigen::Vector3d::Zero();
+          int tested = 0;
+          for (std::size_t v = 0; v < views.size() && tested < max_views_per_sample; ++v) {
+            Eigen::Vector3d p;
+            double u, w;
+            if (!projectIntoView(views[v], T_C_W[v], s, config, &p, &u, &w)) continue;
+            if (!unoccluded(scene, views[v].T_W_C.translation(), s, config.occlusion_tolerance_m))
+              continue;
+            ++tested;
+            r.nearest_m = std::min(r.nearest_m, p.z());
+            if (r.completed) continue;  // only the nearest depth is needed for those
+            const Eigen::Vector3d ray = (s - views[v].T_W_C.translation()).normalized();
+            if (std::abs(ray.dot(n)) >= cos_grazing) r.grazing_only = false;
+            if (p.z() <= max_fused_depth_m) r.far_only = false;
+            const DepthCoverageImage& c = coverage[v];
+            const int ui = std::min(c.width_px - 1, static_cast<int>(u));
+            const int wi = std::min(c.height_px - 1, static_cast<int>(w));
+            const std::size_t px =
+                static_cast<std::size_t>(wi) * static_cast<std::size_t>(c.width_px) +
+                static_cast<std::size_t>(ui);
+            const float z = c.depth_m[px];
+            if (!std::isfinite(z)) continue;
+            r.any_depth = true;
+            // The pixel's point at its depth (pixel centre) against the sample.
+            const mapping::PinholeIntrinsics& k = views[v].intrinsics;
+            const Eigen::Vector3d q((ui + 0.5 - k.cx_px) / k.fx_px * z,
+                                    (wi + 0.5 - k.cy_px) / k.fy_px * z, z);
+            if ((q - p).norm() <= thr) r.best_stage = std::max(r.best_stage, int{c.code[px]});
+          }
+          if (!r.completed && r.best_stage == static_cast<int>(DepthPixelCode::kFused)) {
+            const std::optional<double> d = volume.sampleDistance(s);
+            r.lost = !d ? 1 : (std::abs(*d) > thr ? 2 : 3);
+          }
+        }
+      });
+  CompletionDiagnosis out;
+  for (const Record& r : rec) {
+    if (!r.seen) continue;
+    ++out.seen_samples;
+    const std::size_t b = depthBin(r.nearest_m);
+    ++out.seen_by_nearest_depth[b];
+    if (r.completed) {
+      ++out.completed_samples;
+      continue;
+    }
+    ++out.missed_samples;
+    ++out.missed_by_nearest_depth[b];
+    if (r.grazing_only) ++out.missed_grazing_only;
+    if (r.best_stage >= 0) {
+      ++out.missed_hit_by_stage[static_cast<std::size_t>(r.best_stage)];
+    } else {
+      ++(r.any_depth ? out.missed_wrong_depth : out.missed_no_depth);
+      if (r.far_only) ++out.missed_far_only;
+    }
+    if (r.lost == 1) ++out.fused_lost_unobserved;
+    if (r.lost == 2) ++out.fused_lost_displaced;
+    if (r.lost == 3) ++out.fused_lost_meshing;
+  }
+  return out;
+}
+
+StatusOr<AccuracyDiagnosis> diagnoseMapAccuracy(const mapping::TriangleMesh& fused_W,
+                                                const mapping::TsdfVolume& volume,
+                                                const mapping::TriangleMesh& ground_truth_W,
+                                                const sim::Scene& scene,
+                                                std::span<const EvaluationView> views,
+                                                std::span<const mapping::ViewId> view_ids,
+                                                const MapEvaluationConfig& config) {
+  if (Status s = config.validate(); !s) return s;
+  if (view_ids.size() != views.size())
+    return Status::invalidArgument("view_ids", "needs one id per view");
+  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
+  mapping::MeshSampling fused_sampling;
+  fused_sampling.samples_per_m2 = config.fused_samples_per_m2;
+  fused_sampling.seed = config.seed;
+  StatusOr<std::vector<Eigen::Vector3d>> samples =
+      mapping::sampleMeshSurface(fused_W, fused_sampling);
+  if (!samples) return prefixed(samples.status(), "fused");
+  Eigen::AlignedBox3d box;
+  for (const Eigen::Vector3d& p : *samples) box.extend(p);
+  box.min().array() -= config.outlier_distance_m;
+  box.max().array() += config.outlier_distance_m;
+  const mapping::TriangleMesh gt = cropMesh(ground_truth_W, box);
+  if (gt.empty()) return Status::invalidArgument("ground_truth", "has no triangle near the map");
+  StatusOr<mapping::SurfaceDistanceIndex> index = mapping::SurfaceDistanceIndex::build(gt);
+  if (!index) return prefixed(index.status(), "ground_truth");
+  // Views by id (a frame's rigs share one).
+  std::vector<std::pair<mapping::ViewId, std::size_t>> by_id;
+  for (std::size_t v = 0; v < views.size(); ++v) by_id.emplace_back(view_ids[v], v);
+  std::sort(by_id.begin(), by_id.end());
+  std::vector<Eigen::Isometry3d> T_C_W(views.size());
+  for (std::size_t v = 0; v < views.size(); ++v) T_C_W[v] = views[v].T_W_C.inverse();
+
+  struct Record {
+    double d = -1;  // |distance|, < 0 beyond the outlier distance
+    std::size_t bin = 4;
+    int side = 0;  // 1 in front, 2 behind, 0 no view
+    bool edge = false;
+  };
+  std::vector<Record> rec(samples->size());
+  tbb::parallel_for(
+      tbb::blocked_range<std::size_t>(0, samples->size(), 64),
+      [&](const tbb::blocked_range<std::size_t>& range) {
+        for (std::size_t i = range.begin(); i != range.end(); ++i) {
+          const Eigen::Vector3d& s = (*samples)[i];
+          Record& r = rec[i];
+          const auto hit = index->closest(s, config.outlier_distance_m);
+          if (!hit) continue;
+          r.d = std::abs(hit->signed_distance_m);
+          // The nearest view that recorded the sample's voxel and has it in its frustum.
+          double best_z = std::numeric_limits<double>::infinity();
+          std::size_t best_v = views.size();
+          for (mapping::ViewId id : volume.viewsAtPoint(s)) {
+            auto it =
+                std::lower_bound(by_id.begin(), by_id.end(), std::make_pair(id, std::size_t{0}));
+            for (; it != by_id.end() && it->first == id; ++it) {
+              Eigen::Vector3d p;
+              double u, w;
+              if (!projectIntoView(views[it->second], T_C_W[it->second], s, config, &p, &u, &w))
+                continue;
+              if (p.z() < best_z) {
+                best_z = p.z();
+                best_v = it->second;
+              }
+            }
+          }
+          if (best_v == views.size()) continue;
+          r.bin = depthBin(best_z);
+          if (r.d <= 0.05) continue;
+          const Eigen::Vector3d o = views[best_v].T_W_C.translation();
+          const Eigen::Vector3d ray = s - o;
+          const double dist = ray.norm();
+          const sim::SceneHit h = scene.intersect(o, ray / dist, 1e3);
+          r.side = h.geometry < 0 || h.t > dist ? 1 : 2;
+          // Depth edge: the true depth along rays +-3 px off in u and v.
+          const mapping::PinholeIntrinsics& k = views[best_v].intrinsics;
+          const Eigen::Vector3d p_C = T_C_W[best_v] * s;
+          const double u0 = k.fx_px * p_C.x() / p_C.z() + k.cx_px;
+          const double w0 = k.fy_px * p_C.y() / p_C.z() + k.cy_px;
+          double zmin = std::numeric_limits<double>::infinity(), zmax = 0;
+          for (int du = -3; du <= 3; du += 3)
+            for (int dw = -3; dw <= 3; dw += 3) {
+              const Eigen::Vector3d dir_C((u0 + du - k.cx_px) / k.fx_px,
+                                          (w0 + dw - k.cy_px) / k.fy_px, 1.0);
+              const Eigen::Vector3d dir_W = views[best_v].T_W_C.linear() * dir_C.normalized();
+              const sim::SceneHit e = scene.intersect(o, dir_W, 1e3);
+              const double t = e.geometry < 0 ? 1e3 : e.t;
+              zmin = std::min(zmin, t);
+              zmax = std::max(zmax, t);
+            }
+          r.edge = zmax > 1.2 * zmin;
+        }
+      });
+  AccuracyDiagnosis out;
+  double sq = 0, sq_between = 0;
+  for (const Record& r : rec) {
+    ++out.samples;
+    if (r.d < 0) {
+      ++out.beyond_30cm;
+      continue;
+    }
+    sq += r.d * r.d;
+    if (r.d <= 0.05) {
+      ++out.within_5cm;
+      ++out.within_by_depth[r.bin];
+      continue;
+    }
+    ++out.between_5_30cm;
+    sq_between += r.d * r.d;
+    ++out.between_by_depth[r.bin];
+    out.between_sq_by_depth[r.bin] += r.d * r.d;
+    if (r.side == 0) ++out.no_view;
+    if (r.side == 1) ++out.in_front;
+    if (r.side == 2) ++out.behind;
+    if (r.edge) ++out.at_depth_edge;
+  }
+  const std::size_t n = out.within_5cm + out.between_5_30cm;
+  out.rms_m = n > 0 ? std::sqrt(sq / static_cast<double>(n)) : 0.0;
+  out.between_share_of_mean_square = sq > 0 ? sq_between / sq : 0.0;
+  return out;
+}
+
 }  // namespace adit::tracking

@@ -118,6 +118,9 @@ Status VisualOdometryConfig::validate() const {
   if (!(max_fused_sigma_m > 0)) {
     return Status::invalidArgument("max_fused_sigma_m", "must be positive");
   }
+  if (!(map_max_sigma_m > 0) || !std::isfinite(map_max_sigma_m)) {
+    return Status::invalidArgument("map_max_sigma_m", "must be positive and finite");
+  }
   if (horopter_from_depth_range && !(min_depth_m > 0 && min_depth_m < max_depth_m)) {
     return Status::invalidArgument("min_depth_m", "must be in (0, max_depth_m)");
   }
@@ -213,6 +216,17 @@ Status fuseRigDepth(mapping::TsdfVolume& volume, const RigDepth& d, mapping::Vie
   auto changed =
       mapping::integrateDepth(volume, image, d.intrinsics, T_W_Cr ? *T_W_Cr : d.T_W_Cr, o);
   return changed ? Status::ok() : changed.status();
+}
+
+StatusOr<mapping::MesherConfig> fusedMapMesherConfig(double max_sigma_m) {
+  if (!(max_sigma_m > 0) || !std::isfinite(max_sigma_m)) {
+    return Status::invalidArgument("max_sigma_m", "must be positive and finite");
+  }
+  mapping::MesherConfig c;
+  // fuseRigDepth leaves the weight model's reference sigma at its default.
+  const double sigma_ref_m = mapping::WeightModel{}.sigma_ref_m;
+  c.min_weight = static_cast<float>((sigma_ref_m / max_sigma_m) * (sigma_ref_m / max_sigma_m));
+  return c;
 }
 
 Status LocalTrackingMap::fuse(const TrackedFrame& frame) {

@@ -2,13 +2,16 @@
 // ICP registration and completion over the part the views saw, on analytic scenes whose answers
 // follow from their geometry.
 #include "adit/tracking/map_evaluation.hpp"
+#include "adit/tracking/visual_odometry.hpp"
 #include "support/scenes.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <functional>
+#include <limits>
 #include <numbers>
+#include <opencv2/core.hpp>
 #include <vector>
 
 namespace adit::tracking {
@@ -227,6 +230,146 @@ TEST(MapEvaluation, SceneMeshAndCrop) {
   EXPECT_EQ(right.triangles.size(), 2u);
   EXPECT_EQ(right.vertices_W.size(), 4u);
   EXPECT_TRUE(cropMesh(all, Eigen::AlignedBox3d()).empty());
+}
+
+// --diagnose-map: the missed half of a seen wall is classified by what its pixels had.
+TEST(MapDiagnosis, MissedSamplesAreClassifiedByTheirPixels) {
+  const mapping::TriangleMesh wall = heightField(-3, 3, -3, 3, 0.1, flatWall);
+  sim::SceneDescription desc;
+  desc.meshes.push_back(toSimMesh(wall));
+  auto scene = sim::Scene::create(desc);
+  ASSERT_TRUE(scene.isOk()) << scene.status().toString();
+  const std::vector<EvaluationView> views = {cameraAtOrigin()};
+  const mapping::TriangleMesh half = heightField(-3, 0, -3, 3, 0.1, flatWall);  // x <= 0 fused
+  mapping::VolumeConfig vc;
+  vc.voxel_size_m = 0.05;
+  const mapping::TsdfVolume empty(vc);
+  const auto reference =
+      evaluateMapCompletion(half, Eigen::Isometry3d::Identity(), wall, **scene, views);
+  ASSERT_TRUE(reference.isOk());
+  // The camera (f = 100 px, cx = 100) sees the wall at z = 2: pixel column u is x = (u - 100) / 50.
+  const auto coverageWith = [&](DepthPixelCode right_code, float right_depth) {
+    DepthCoverageImage c;
+    c.width_px = 200;
+    c.height_px = 100;
+    c.code.assign(200 * 100, static_cast<std::uint8_t>(DepthPixelCode::kFused));
+    c.depth_m.assign(200 * 100, 2.0f);
+    for (int v = 0; v < 100; ++v)
+      for (int u = 100; u < 200; ++u) {
+        c.code[static_cast<std::size_t>(v * 200 + u)] = static_cast<std::uint8_t>(right_code);
+        c.depth_m[static_cast<std::size_t>(v * 200 + u)] = right_depth;
+      }
+    return std::vector<DepthCoverageImage>{c};
+  };
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  for (const auto& [code, depth] :
+       std::vector<std::pair<DepthPixelCode, float>>{{DepthPixelCode::kGated, 2.0f},
+                                                     {DepthPixelCode::kLrRejected, 2.0f},
+                                                     {DepthPixelCode::kGated, 2.5f},
+                                                     {DepthPixelCode::kNoMatch, nan},
+                                                     {DepthPixelCode::kFused, 2.0f}}) {
+    const auto cov = coverageWith(code, depth);
+    const auto d = diagnoseMapCompletion(half, empty, wall, **scene, views, cov, 3.0);
+    ASSERT_TRUE(d.isOk()) << d.status().toString();
+    // The same seen samples and the same completion as the figure.
+    EXPECT_EQ(d->seen_samples, reference->seen_samples);
+    EXPECT_EQ(d->completed_samples, reference->completed_samples);
+    const std::size_t missed = d->seen_samples - d->completed_samples;
+    EXPECT_EQ(d->missed_samples, missed);
+    EXPECT_GT(missed, 1000u);  // about 0.46 x 8 m^2 x 400 / m^2
+    std::size_t total = d->missed_wrong_depth + d->missed_no_depth;
+    for (std::size_t n : d->missed_hit_by_stage) total += n;
+    EXPECT_EQ(total, missed);
+    if (code == DepthPixelCode::kNoMatch) {
+      EXPECT_EQ(d->missed_no_depth, missed);
+    } else if (depth != 2.0f) {
+      EXPECT_EQ(d->missed_wrong_depth, missed);  // 0.5 m off: beyond the 5 cm threshold
+    } else {
+      EXPECT_EQ(d->missed_hit_by_stage[static_cast<std::size_t>(code)], missed);
+    }
+    if (code == DepthPixelCode::kFused && depth == 2.0f) {
+      // Fused there but not in the map: with an empty volume, every corner is unobserved.
+      EXPECT_EQ(d->fused_lost_unobserved, missed);
+    }
+    // All seen at 2 m (the edge of the [2, 3.5) m bin: rounding puts some in [0, 2)), none
+    // grazing.
+    EXPECT_EQ(d->seen_by_nearest_depth[0] + d->seen_by_nearest_depth[1], d->seen_samples);
+    EXPECT_EQ(d->missed_grazing_only, 0u);
+  }
+  const auto wrong = coverageWith(DepthPixelCode::kGated, 2.0f);
+  std::vector<DepthCoverageImage> two = {wrong[0], wrong[0]};
+  EXPECT_EQ(diagnoseMapCompletion(half, empty, wall, **scene, views, two, 3.0).status().field(),
+            "coverage");
+}
+
+// The accuracy diagnosis: a patch 10 cm in front of the wall is counted as 5-30 cm, in front.
+TEST(MapDiagnosis, FarSamplesAreInFrontOrBehind) {
+  const mapping::TriangleMesh gt = heightField(-3, 3, -3, 3, 0.1, flatWall);
+  sim::SceneDescription desc;
+  desc.meshes.push_back(toSimMesh(gt));
+  auto scene = sim::Scene::create(desc);
+  ASSERT_TRUE(scene.isOk());
+  const std::vector<EvaluationView> views = {cameraAtOrigin()};
+  const std::vector<mapping::ViewId> ids = {7};
+  // A volume whose voxels near the patch recorded view 7 (one fused depth image at 1.9 m; the
+  // truncation band reaches both patches).
+  mapping::VolumeConfig vc;
+  vc.voxel_size_m = 0.05;
+  vc.truncation_m = 0.3;
+  mapping::TsdfVolume volume(vc);
+  RigDepth d;
+  d.depth_m = cv::Mat(100, 200, CV_32FC1, cv::Scalar(1.9f));
+  d.intrinsics = views[0].intrinsics;
+  d.focal_px = 100;
+  d.baseline_m = 0.3;
+  d.sigma_disparity_px = 0.25;
+  ASSERT_TRUE(fuseRigDepth(volume, d, 7, 10.0).isOk());
+  for (double z : {1.9, 2.1}) {
+    const mapping::TriangleMesh patch =
+        heightField(-0.5, 0.5, -0.5, 0.5, 0.1, [z](double, double) { return z; });
+    const auto a = diagnoseMapAccuracy(patch, volume, gt, **scene, views, ids);
+    ASSERT_TRUE(a.isOk()) << a.status().toString();
+    EXPECT_EQ(a->between_5_30cm, a->samples);
+    EXPECT_EQ(a->within_5cm, 0u);
+    EXPECT_EQ(z < 2 ? a->in_front : a->behind, a->samples);
+    EXPECT_EQ(a->at_depth_edge, 0u);
+    EXPECT_NEAR(a->rms_m, 0.1, 1e-4);
+    EXPECT_NEAR(a->between_share_of_mean_square, 1.0, 1e-12);
+  }
+}
+
+// The mesher setting of the fusion: a surface is meshed once the inverse-variance weight fused
+// there reaches that of one measurement with the chosen 1-sigma.
+TEST(FusedMapMesher, MeshesWhereTheFusedSigmaIsSmallEnough) {
+  auto c = fusedMapMesherConfig(0.02);
+  ASSERT_TRUE(c.isOk());
+  EXPECT_FLOAT_EQ(c->min_weight, 0.25f);  // (0.01 / 0.02)^2, sigma_ref 1 cm
+  EXPECT_EQ(fusedMapMesherConfig(0).status().field(), "max_sigma_m");
+  EXPECT_EQ(fusedMapMesherConfig(std::numeric_limits<double>::infinity()).status().field(),
+            "max_sigma_m");
+  // A wall at 2.02 m (off the voxel centres) seen by a rig whose single measurement there has
+  // sigma_z = z^2 s_d / (f b) = 2.02^2 x 0.6 / (100 x 0.3) = 8.16 cm: one frame weighs
+  // (1 / 8.16)^2 = 0.0150 of a 1 cm measurement, n frames n times that.
+  mapping::VolumeConfig vc;
+  vc.voxel_size_m = 0.05;
+  vc.truncation_m = 0.15;
+  mapping::TsdfVolume volume(vc);
+  RigDepth d;
+  d.depth_m = cv::Mat(100, 200, CV_32FC1, cv::Scalar(2.02f));
+  d.intrinsics = cameraAtOrigin().intrinsics;
+  d.focal_px = 100;
+  d.baseline_m = 0.3;
+  d.sigma_disparity_px = 0.6;
+  // Shown only where the fused 1-sigma is at most 4.3 cm (weight 0.0541): 8.16 / sqrt(4) = 4.08
+  // cm after 4 frames, 8.16 / sqrt(3) = 4.71 cm after 3.
+  auto mesher = fusedMapMesherConfig(0.043);
+  ASSERT_TRUE(mesher.isOk());
+  for (int frame = 1; frame <= 4; ++frame) {
+    ASSERT_TRUE(fuseRigDepth(volume, d, static_cast<mapping::ViewId>(frame), 10.0).isOk());
+    const mapping::TriangleMesh mesh = mapping::extractMesh(volume, *mesher);
+    EXPECT_EQ(mesh.empty(), frame < 4) << "frame " << frame;
+    EXPECT_FALSE(mapping::extractMesh(volume).empty());  // any weight
+  }
 }
 
 }  // namespace

@@ -380,8 +380,8 @@ VisualOdometryConfig corridorConfig() {
   c.stereo.max_disparity_px = 63;
   c.stereo.fill_holes = false;
   // Full-resolution dense matching: at half resolution this small rig (f = 260 px, b = 0.25 m)
-  // fuses depth only to 2.5 m (max_fused_sigma_m), too little of the corridor for the view-bank
-  // queries below.
+  // had its depth gated at 2.5 m by the former max_fused_sigma_m of 0.05 m, too little of the
+  // corridor for the view-bank queries below; the tests were set up at full resolution then.
   c.stereo.downsample = 1;
   c.sigma_disparity_offset_px = 0;  // exact calibration here
   c.sigma_stereo_yaw_rad = 0;

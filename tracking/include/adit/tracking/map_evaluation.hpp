@@ -17,6 +17,7 @@
 #pragma once
 
 #include <Eigen/Geometry>
+#include <array>
 #include <cstddef>
 #include <cstdint>
 #include <optional>
@@ -25,6 +26,7 @@
 
 #include "adit/mapping/mesh.hpp"
 #include "adit/mapping/status.hpp"
+#include "adit/mapping/tsdf_volume.hpp"
 #include "adit/mapping/types.hpp"
 #include "adit/tracking/registration.hpp"
 #include "adit/tracking/sources/sim/scene.hpp"
@@ -109,5 +111,89 @@ StatusOr<MapCompletion> evaluateMapCompletion(const mapping::TriangleMesh& fused
                                               const sim::Scene& scene,
                                               std::span<const EvaluationView> views,
                                               const MapEvaluationConfig& config = {});
+
+// ----- Diagnosis (bench tunnel_drift --diagnose-map) ---------------------------------------
+// Why seen ground truth is missing from a map and what a map's samples 5-30 cm off the ground
+// truth are. The caller says, per view and pixel, what the stereo depth had there.
+
+// What the depth pipeline had at one pixel of a view, the best stage the pixel reached.
+enum class DepthPixelCode : std::uint8_t {
+  kNoMatch = 0,     // the matcher gave no disparity (uniqueness, speckle, texture, border)
+  kLrRejected = 1,  // a one-way match that failed the left-right check
+  kEroded = 2,      // measured at the matching resolution, dropped bringing it to full size
+  kGated = 3,       // measured, but not fused (range / noise gate)
+  kFused = 4,       // fused
+};
+inline constexpr int kDepthPixelCodes = 5;
+const char* depthPixelCodeName(DepthPixelCode code);
+
+// Per pixel (row-major, the view's intrinsics' size): the code and the depth that stage had
+// (NaN for kNoMatch). Depth along the camera's z, metres.
+struct DepthCoverageImage {
+  int width_px = 0, height_px = 0;
+  std::vector<std::uint8_t> code;
+  std::vector<float> depth_m;
+};
+
+struct CompletionDiagnosis {
+  std::size_t seen_samples = 0, completed_samples = 0, missed_samples = 0;
+  // Missed samples by the best stage any view's depth reached at their pixel while within the
+  // threshold of the sample (3-D distance of the pixel's point). kFused: the depth was fused
+  // there and the map lost it (split below); kNoMatch here: no view had depth within the
+  // threshold at all, split by what the views had (wrong depth / nothing).
+  std::array<std::size_t, kDepthPixelCodes> missed_hit_by_stage{};
+  std::size_t missed_wrong_depth = 0;  // some depth at the pixel, none within the threshold
+  std::size_t missed_no_depth = 0;     // no stage had any depth at the pixel in any view
+  // kFused hits lost in the map: a corner voxel of the sample's cube unobserved (not meshed),
+  // the fused distance at the sample beyond the threshold (averaged away by other depth), or
+  // the distance within it but the mesh farther (meshing).
+  std::size_t fused_lost_unobserved = 0, fused_lost_displaced = 0, fused_lost_meshing = 0;
+  // By the nearest depth at which any view saw the sample (bins [0, 2), [2, 3.5), [3.5, 5),
+  // [5, 7), [7, max]): seen and missed samples.
+  static constexpr std::array<double, 4> kDepthBinEdges_m = {2.0, 3.5, 5.0, 7.0};
+  std::array<std::size_t, 5> seen_by_nearest_depth{}, missed_by_nearest_depth{};
+  // Missed samples seen only at incidence angles beyond 75 degrees.
+  std::size_t missed_grazing_only = 0;
+  // Missed, no depth within the threshold, and every view that saw the sample beyond the
+  // gate's depth (max_fused_depth_m): far range only.
+  std::size_t missed_far_only = 0;
+};
+
+struct AccuracyDiagnosis {
+  std::size_t samples = 0, within_5cm = 0, between_5_30cm = 0, beyond_30cm = 0;
+  double rms_m = 0;  // over samples within 30 cm, as MapAccuracy's
+  // Share of the mean square (within 30 cm) from the 5-30 cm samples.
+  double between_share_of_mean_square = 0;
+  // The 5-30 cm samples by the depth of the nearest view that recorded them (view bank) and saw
+  // them (the same bins as CompletionDiagnosis), with their sum of squared distances.
+  std::array<std::size_t, 5> between_by_depth{};
+  std::array<double, 5> between_sq_by_depth{};
+  // Along that view's ray: the sample lies in front of the true surface (nearer the camera:
+  // foreground fattening, or a match on a nearer surface), behind it, or no view found.
+  std::size_t in_front = 0, behind = 0, no_view = 0;
+  // ... and the true depth changes by more than 20 % within +-3 px of its pixel (a depth edge).
+  std::size_t at_depth_edge = 0;
+  // Samples within 5 cm and 5-30 cm by the same depth bins (for rates).
+  std::array<std::size_t, 5> within_by_depth{};
+};
+
+// Completion diagnosis of `fused_W` (in W, unregistered: the map fused at the true poses) from
+// `volume` (the same map's volume), over the ground truth the views saw (the completion's
+// definition). `coverage[i]` and `view_ids[i]` belong to views[i]. Missed samples are tested
+// against at most `max_views_per_sample` seeing views. `max_fused_depth_m` is the gate's depth.
+StatusOr<CompletionDiagnosis> diagnoseMapCompletion(
+    const mapping::TriangleMesh& fused_W, const mapping::TsdfVolume& volume,
+    const mapping::TriangleMesh& ground_truth_W, const sim::Scene& scene,
+    std::span<const EvaluationView> views, std::span<const DepthCoverageImage> coverage,
+    double max_fused_depth_m, const MapEvaluationConfig& config = {},
+    int max_views_per_sample = 400);
+
+StatusOr<AccuracyDiagnosis> diagnoseMapAccuracy(const mapping::TriangleMesh& fused_W,
+                                                const mapping::TsdfVolume& volume,
+                                                const mapping::TriangleMesh& ground_truth_W,
+                                                const sim::Scene& scene,
+                                                std::span<const EvaluationView> views,
+                                                std::span<const mapping::ViewId> view_ids,
+                                                const MapEvaluationConfig& config = {});
 
 }  // namespace adit::tracking

@@ -32,6 +32,7 @@
 #include <vector>
 
 #include "adit/mapping/keyframes.hpp"
+#include "adit/mapping/mesher.hpp"
 #include "adit/mapping/status.hpp"
 #include "adit/mapping/types.hpp"
 #include "adit/mapping/view_bank.hpp"
@@ -209,6 +210,16 @@ StatusOr<PoseRefinement> refinePoseMahalanobis(
 Status fuseRigDepth(mapping::TsdfVolume& volume, const RigDepth& depth, mapping::ViewId view,
                     double max_depth_m, const Eigen::Isometry3d* T_W_Cr = nullptr);
 
+// The meshing that goes with this fusion (VisualOdometryConfig::map_max_sigma_m): a cube is
+// meshed only where each corner's accumulated kStereoNoise weight, sum_i (sigma_ref /
+// sigma_z,i)^2 (fuseRigDepth, mapping::WeightModel), is at least (sigma_ref / max_sigma_m)^2,
+// i.e. where the inverse-variance average of the depths fused there has a 1-sigma of at most
+// max_sigma_m if their errors are independent. The gate acts on the fused estimate, not on a
+// single measurement: a surface seen once from 8 m (sigma_z about 12 cm at half resolution) is
+// not shown, the same surface seen from 8 m by 40 frames, or once from 2 m, is. kInvalidArgument
+// naming "max_sigma_m" unless positive and finite.
+StatusOr<mapping::MesherConfig> fusedMapMesherConfig(double max_sigma_m);
+
 struct VisualOdometryConfig {
   std::vector<BodyRig> rigs;  // at least one; estimated jointly as one rigid body
   std::string run = "run";    // recorded in keyframes
@@ -234,11 +245,22 @@ struct VisualOdometryConfig {
   bool horopter_from_depth_range = true;
   double min_depth_m = 0.8;
   // Depth is fused into the map only where its 1-sigma, z^2 s_d / (f b) with s_d the dense
-  // map's disparity noise (noise.sigma_disparity_px x stereo.downsample), is at most this:
-  // beyond, a single measurement scatters the surface by decimetres and the kStereoNoise weight
-  // alone does not keep it out where nothing better was seen (002 Sect. III weights, it does
-  // not gate). The vehicle passes those surfaces closer later.
-  double max_fused_sigma_m = 0.05;
+  // map's disparity noise (noise.sigma_disparity_px x stereo.downsample), is at most this. 002
+  // (Sect. III) weights measurements by their noise and does not gate them; so does the default
+  // here: 0.5 m lies beyond max_depth_m for the Edgar rigs (f 873 px, b 0.3 m at 640 px: 16 m),
+  // and what a single far measurement scatters is kept out of the map's surface by
+  // map_max_sigma_m instead, a gate on the fused estimate. Measured (bench/README.md,
+  // tunnel_drift, the full 50 m run at 0.4 m/s): the former 0.05 m gate (z <= 5.1 m) kept 0.605
+  // of the seen surface within 5 cm at 3.0 cm RMS; no gate and map_max_sigma_m 0.0141 keep 0.650
+  // at 2.7 cm. The drift is unchanged (the view-bank query counts only surface voxels of
+  // weight >= reference_query_min_weight, which single far measurements do not reach).
+  double max_fused_sigma_m = 0.5;
+  // The map's surface is meshed only where the inverse-variance average of the fused depths
+  // has a 1-sigma of at most this (fusedMapMesherConfig: mesher min_weight (0.01 / 0.0141)^2 =
+  // 0.5): beyond 002, which meshes every voxel's points. Surfaces seen only from far, or by few
+  // frames, stay out until enough of them agree. Larger values trade RMS for completion (the
+  // same run: 0.02 -> 0.70 at 3.1 cm, 0.0316 -> 0.75 at 3.8 cm; bench/README.md, tunnel_drift).
+  double map_max_sigma_m = 0.0141;
   double reference_min_inlier_ratio = 0.7;  // 002 Sect. V: switch the reference below this
   std::size_t min_inliers = 12;             // fewer: the frame is kLost
   RansacOptions ransac;
