@@ -113,6 +113,84 @@ Eigen::AlignedBox3d viewRegion(std::span<const EvaluationView> views, double mar
   return box;
 }
 
+namespace {
+
+// Camera coordinates and pixel of s in view v when inside its frustum and depth range.
+bool projectIntoView(const EvaluationView& view, const Eigen::Isometry3d& T_C_W,
+                     const Eigen::Vector3d& s_W, const MapEvaluationConfig& config,
+                     Eigen::Vector3d* p_C, double* u, double* w) {
+  *p_C = T_C_W * s_W;
+  if (p_C->z() < config.min_depth_m || p_C->z() > config.max_depth_m) return false;
+  const mapping::PinholeIntrinsics& k = view.intrinsics;
+  *u = k.fx_px * p_C->x() / p_C->z() + k.cx_px;
+  *w = k.fy_px * p_C->y() / p_C->z() + k.cy_px;
+  return *u >= 0 && *w >= 0 && *u < k.width_px && *w < k.height_px;
+}
+
+bool unoccluded(const sim::Scene& scene, const Eigen::Vector3d& origin, const Eigen::Vector3d& s,
+                double tolerance_m) {
+  const Eigen::Vector3d ray = s - origin;
+  const double dist = ray.norm();
+  const sim::SceneHit hit = scene.intersect(origin, ray / dist, dist + tolerance_m);
+  return hit.geometry < 0 || hit.t >= dist - tolerance_m;
+}
+
+// The completion's inputs checked, the ground truth cropped to the views' region and its
+// samples: the same for evaluateMapCompletion and diagnoseMapCompletion.
+struct CompletionSamples {
+  mapping::TriangleMesh ground_truth;
+  std::vector<Eigen::Vector3d> samples;
+  std::vector<Eigen::Isometry3d> T_C_W;  // per view
+};
+StatusOr<CompletionSamples> completionSamples(const mapping::TriangleMesh& fused_W,
+                                              const mapping::TriangleMesh& ground_truth_W,
+                                              std::span<const EvaluationView> views,
+                                              const MapEvaluationConfig& config) {
+  if (Status s = config.validate(); !s) return s;
+  if (views.empty()) return Status::invalidArgument("views", "no views given");
+  for (std::size_t i = 0; i < views.size(); ++i) {
+    const mapping::PinholeIntrinsics& k = views[i].intrinsics;
+    if (k.width_px <= 0 || k.height_px <= 0 || !(k.fx_px > 0) || !(k.fy_px > 0) ||
+        !std::isfinite(k.cx_px) || !std::isfinite(k.cy_px) || !views[i].T_W_C.matrix().allFinite())
+      return Status::invalidArgument("views[" + std::to_string(i) + "]",
+                                     "intrinsics or pose invalid");
+  }
+  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
+  CompletionSamples out;
+  out.ground_truth = cropMesh(ground_truth_W, viewRegion(views, config.max_depth_m));
+  if (out.ground_truth.empty())
+    return Status::invalidArgument("ground_truth", "has no triangle in the views' region");
+  mapping::MeshSampling sampling;
+  sampling.samples_per_m2 = config.ground_truth_samples_per_m2;
+  sampling.seed = config.seed;
+  StatusOr<std::vector<Eigen::Vector3d>> samples =
+      mapping::sampleMeshSurface(out.ground_truth, sampling);
+  if (!samples) return prefixed(samples.status(), "ground_truth");
+  out.samples = std::move(*samples);
+  out.T_C_W.resize(views.size());
+  for (std::size_t v = 0; v < views.size(); ++v) out.T_C_W[v] = views[v].T_W_C.inverse();
+  return out;
+}
+
+// Seen: inside one of the first max_rays_per_sample views whose frustum and depth range hold it,
+// and not occluded in the scene from that view.
+bool seenByViews(const sim::Scene& scene, std::span<const EvaluationView> views,
+                 std::span<const Eigen::Isometry3d> T_C_W, const Eigen::Vector3d& s_W,
+                 const MapEvaluationConfig& config) {
+  int rays = 0;
+  for (std::size_t v = 0; v < views.size() && rays < config.max_rays_per_sample; ++v) {
+    Eigen::Vector3d p;
+    double u, w;
+    if (!projectIntoView(views[v], T_C_W[v], s_W, config, &p, &u, &w)) continue;
+    ++rays;
+    if (unoccluded(scene, views[v].T_W_C.translation(), s_W, config.occlusion_tolerance_m))
+      return true;
+  }
+  return false;
+}
+
+}  // namespace
+
 StatusOr<MapAccuracy> evaluateMapAccuracy(const mapping::TriangleMesh& fused_W,
                                           const mapping::TriangleMesh& ground_truth_W,
                                           const MapEvaluationConfig& config) {
@@ -173,55 +251,15 @@ StatusOr<MapCompletion> evaluateMapCompletion(const mapping::TriangleMesh& fused
                                               const sim::Scene& scene,
                                               std::span<const EvaluationView> views,
                                               const MapEvaluationConfig& config) {
-  if (Status s = config.validate(); !s) return s;
-  if (views.empty()) return Status::invalidArgument("views", "no views given");
-  for (std::size_t i = 0; i < views.size(); ++i) {
-    const mapping::PinholeIntrinsics& k = views[i].intrinsics;
-    if (k.width_px <= 0 || k.height_px <= 0 || !(k.fx_px > 0) || !(k.fy_px > 0) ||
-        !std::isfinite(k.cx_px) || !std::isfinite(k.cy_px) || !views[i].T_W_C.matrix().allFinite())
-      return Status::invalidArgument("views[" + std::to_string(i) + "]",
-                                     "intrinsics or pose invalid");
-  }
-  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
-  const mapping::TriangleMesh gt = cropMesh(ground_truth_W, viewRegion(views, config.max_depth_m));
-  if (gt.empty())
-    return Status::invalidArgument("ground_truth", "has no triangle in the views' region");
-  mapping::MeshSampling sampling;
-  sampling.samples_per_m2 = config.ground_truth_samples_per_m2;
-  sampling.seed = config.seed;
-  StatusOr<std::vector<Eigen::Vector3d>> samples = mapping::sampleMeshSurface(gt, sampling);
-  if (!samples) return prefixed(samples.status(), "ground_truth");
-
-  // Seen: in some view's frustum and depth range, and not occluded in the scene.
-  std::vector<Eigen::Isometry3d> T_C_W(views.size());
-  for (std::size_t v = 0; v < views.size(); ++v) T_C_W[v] = views[v].T_W_C.inverse();
+  StatusOr<CompletionSamples> cs = completionSamples(fused_W, ground_truth_W, views, config);
+  if (!cs) return cs.status();
+  const std::vector<Eigen::Vector3d>* samples = &cs->samples;
   std::vector<std::uint8_t> seen(samples->size(), 0);
-  tbb::parallel_for(
-      tbb::blocked_range<std::size_t>(0, samples->size(), 256),
-      [&](const tbb::blocked_range<std::size_t>& range) {
-        for (std::size_t i = range.begin(); i != range.end(); ++i) {
-          const Eigen::Vector3d& s = (*samples)[i];
-          int rays = 0;
-          for (std::size_t v = 0; v < views.size() && rays < config.max_rays_per_sample; ++v) {
-            const Eigen::Vector3d p = T_C_W[v] * s;
-            if (p.z() < config.min_depth_m || p.z() > config.max_depth_m) continue;
-            const mapping::PinholeIntrinsics& k = views[v].intrinsics;
-            const double u = k.fx_px * p.x() / p.z() + k.cx_px;
-            const double w = k.fy_px * p.y() / p.z() + k.cy_px;
-            if (u < 0 || w < 0 || u >= k.width_px || w >= k.height_px) continue;
-            ++rays;
-            const Eigen::Vector3d origin = views[v].T_W_C.translation();
-            const Eigen::Vector3d ray = s - origin;
-            const double dist = ray.norm();
-            const sim::SceneHit hit =
-                scene.intersect(origin, ray / dist, dist + config.occlusion_tolerance_m);
-            if (hit.geometry < 0 || hit.t >= dist - config.occlusion_tolerance_m) {
-              seen[i] = 1;
-              break;
-            }
-          }
-        }
-      });
+  tbb::parallel_for(tbb::blocked_range<std::size_t>(0, samples->size(), 256),
+                    [&](const tbb::blocked_range<std::size_t>& range) {
+                      for (std::size_t i = range.begin(); i != range.end(); ++i)
+                        seen[i] = seenByViews(scene, views, cs->T_C_W, (*samples)[i], config);
+                    });
   std::vector<Eigen::Vector3d> seen_points;
   for (std::size_t i = 0; i < samples->size(); ++i)
     if (seen[i]) seen_points.push_back((*samples)[i]);
@@ -273,26 +311,6 @@ std::size_t depthBin(double z) {
   return b;
 }
 
-// Camera coordinates and pixel of s in view v when inside its frustum and depth range.
-bool projectIntoView(const EvaluationView& view, const Eigen::Isometry3d& T_C_W,
-                     const Eigen::Vector3d& s_W, const MapEvaluationConfig& config,
-                     Eigen::Vector3d* p_C, double* u, double* w) {
-  *p_C = T_C_W * s_W;
-  if (p_C->z() < config.min_depth_m || p_C->z() > config.max_depth_m) return false;
-  const mapping::PinholeIntrinsics& k = view.intrinsics;
-  *u = k.fx_px * p_C->x() / p_C->z() + k.cx_px;
-  *w = k.fy_px * p_C->y() / p_C->z() + k.cy_px;
-  return *u >= 0 && *w >= 0 && *u < k.width_px && *w < k.height_px;
-}
-
-bool unoccluded(const sim::Scene& scene, const Eigen::Vector3d& origin, const Eigen::Vector3d& s,
-                double tolerance_m) {
-  const Eigen::Vector3d ray = s - origin;
-  const double dist = ray.norm();
-  const sim::SceneHit hit = scene.intersect(origin, ray / dist, dist + tolerance_m);
-  return hit.geometry < 0 || hit.t >= dist - tolerance_m;
-}
-
 Eigen::Vector3d triangleNormal(const mapping::TriangleMesh& mesh, std::uint32_t t) {
   const auto& tri = mesh.triangles[t];
   const Eigen::Vector3d a = mesh.vertices_W[tri[0]].cast<double>();
@@ -309,8 +327,9 @@ StatusOr<CompletionDiagnosis> diagnoseMapCompletion(
     const mapping::TriangleMesh& ground_truth_W, const sim::Scene& scene,
     std::span<const EvaluationView> views, std::span<const DepthCoverageImage> coverage,
     double max_fused_depth_m, const MapEvaluationConfig& config, int max_views_per_sample) {
-  if (Status s = config.validate(); !s) return s;
-  if (views.empty()) return Status::invalidArgument("views", "no views given");
+  // The completion's region and samples (as evaluateMapCompletion).
+  StatusOr<CompletionSamples> cs = completionSamples(fused_W, ground_truth_W, views, config);
+  if (!cs) return cs.status();
   if (coverage.size() != views.size())
     return Status::invalidArgument("coverage", "needs one image per view");
   for (std::size_t i = 0; i < views.size(); ++i) {
@@ -322,23 +341,14 @@ StatusOr<CompletionDiagnosis> diagnoseMapCompletion(
       return Status::invalidArgument("coverage[" + std::to_string(i) + "]",
                                      "size differs from the view's intrinsics");
   }
-  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
-  const mapping::TriangleMesh gt = cropMesh(ground_truth_W, viewRegion(views, config.max_depth_m));
-  if (gt.empty())
-    return Status::invalidArgument("ground_truth", "has no triangle in the views' region");
-  // The completion's samples (same seed and density as evaluateMapCompletion).
-  mapping::MeshSampling sampling;
-  sampling.samples_per_m2 = config.ground_truth_samples_per_m2;
-  sampling.seed = config.seed;
-  StatusOr<std::vector<Eigen::Vector3d>> samples = mapping::sampleMeshSurface(gt, sampling);
-  if (!samples) return prefixed(samples.status(), "ground_truth");
+  const mapping::TriangleMesh& gt = cs->ground_truth;
+  const std::vector<Eigen::Vector3d>* samples = &cs->samples;
+  const std::vector<Eigen::Isometry3d>& T_C_W = cs->T_C_W;
   StatusOr<mapping::SurfaceDistanceIndex> gt_index = mapping::SurfaceDistanceIndex::build(gt);
   if (!gt_index) return prefixed(gt_index.status(), "ground_truth");
   StatusOr<mapping::SurfaceDistanceIndex> map_index = mapping::SurfaceDistanceIndex::build(fused_W);
   if (!map_index) return prefixed(map_index.status(), "fused");
 
-  std::vector<Eigen::Isometry3d> T_C_W(views.size());
-  for (std::size_t v = 0; v < views.size(); ++v) T_C_W[v] = views[v].T_W_C.inverse();
   const double thr = config.completion_threshold_m;
   const double cos_grazing = std::cos(75.0 * M_PI / 180.0);
 
@@ -358,18 +368,7 @@ StatusOr<CompletionDiagnosis> diagnoseMapCompletion(
         for (std::size_t i = range.begin(); i != range.end(); ++i) {
           const Eigen::Vector3d& s = (*samples)[i];
           Record& r = rec[i];
-          // Seen exactly as the completion counts it.
-          int rays = 0;
-          for (std::size_t v = 0; v < views.size() && rays < config.max_rays_per_sample; ++v) {
-            Eigen::Vector3d p;
-            double u, w;
-            if (!projectIntoView(views[v], T_C_W[v], s, config, &p, &u, &w)) continue;
-            ++rays;
-            if (unoccluded(scene, views[v].T_W_C.translation(), s, config.occlusion_tolerance_m)) {
-              r.seen = true;
-              break;
-            }
-          }
+          r.seen = seenByViews(scene, views, T_C_W, s, config);  // as the completion counts it
           if (!r.seen) continue;
           const auto m = map_index->closest(s, thr);
           r.completed = m.has_value();
