@@ -135,6 +135,19 @@ bool unoccluded(const sim::Scene& scene, const Eigen::Vector3d& origin, const Ei
   return hit.geometry < 0 || hit.t >= dist - tolerance_m;
 }
 
+// The fused map's surface samples (the model of the registration and of the RMS; the samples
+// the accuracy diagnosis classifies).
+StatusOr<std::vector<Eigen::Vector3d>> fusedSamples(const mapping::TriangleMesh& fused_W,
+                                                    const MapEvaluationConfig& config) {
+  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
+  mapping::MeshSampling sampling;
+  sampling.samples_per_m2 = config.fused_samples_per_m2;
+  sampling.seed = config.seed;
+  StatusOr<std::vector<Eigen::Vector3d>> samples = mapping::sampleMeshSurface(fused_W, sampling);
+  if (!samples) return prefixed(samples.status(), "fused");
+  return samples;
+}
+
 // The completion's inputs checked, the ground truth cropped to the views' region and its
 // samples: the same for evaluateMapCompletion and diagnoseMapCompletion.
 struct CompletionSamples {
@@ -195,14 +208,8 @@ StatusOr<MapAccuracy> evaluateMapAccuracy(const mapping::TriangleMesh& fused_W,
                                           const mapping::TriangleMesh& ground_truth_W,
                                           const MapEvaluationConfig& config) {
   if (Status s = config.validate(); !s) return s;
-  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
-  // Fused surface samples (the model of the registration and of the RMS).
-  mapping::MeshSampling fused_sampling;
-  fused_sampling.samples_per_m2 = config.fused_samples_per_m2;
-  fused_sampling.seed = config.seed;
-  StatusOr<std::vector<Eigen::Vector3d>> fused_samples =
-      mapping::sampleMeshSurface(fused_W, fused_sampling);
-  if (!fused_samples) return prefixed(fused_samples.status(), "fused");
+  StatusOr<std::vector<Eigen::Vector3d>> fused_samples = fusedSamples(fused_W, config);
+  if (!fused_samples) return fused_samples.status();
   // The ground truth near the fused map (under the initial alignment), sampled as the
   // registration's reference; the exact mesh for the distances.
   Eigen::AlignedBox3d box;
@@ -444,13 +451,8 @@ StatusOr<AccuracyDiagnosis> diagnoseMapAccuracy(const mapping::TriangleMesh& fus
   if (Status s = config.validate(); !s) return s;
   if (view_ids.size() != views.size())
     return Status::invalidArgument("view_ids", "needs one id per view");
-  if (fused_W.empty()) return Status::invalidArgument("fused", "has no triangles");
-  mapping::MeshSampling fused_sampling;
-  fused_sampling.samples_per_m2 = config.fused_samples_per_m2;
-  fused_sampling.seed = config.seed;
-  StatusOr<std::vector<Eigen::Vector3d>> samples =
-      mapping::sampleMeshSurface(fused_W, fused_sampling);
-  if (!samples) return prefixed(samples.status(), "fused");
+  StatusOr<std::vector<Eigen::Vector3d>> samples = fusedSamples(fused_W, config);
+  if (!samples) return samples.status();
   Eigen::AlignedBox3d box;
   for (const Eigen::Vector3d& p : *samples) box.extend(p);
   box.min().array() -= config.outlier_distance_m;

@@ -278,6 +278,25 @@ StatusOr<std::optional<mapping::ViewId>> selectReferenceView(
 
 // ----- Mahalanobis pose refinement ----------------------------------------------------------
 
+namespace {
+// sum_i r_i^T C_y,i^-1 r_i over the inliers at T_A_B, r_i = a_i - T b_i and C_y,i = C_a,i +
+// R C_b,i R^T (chi-square with 3 n - 6 dof when the covariances are right); points whose C_y is
+// singular are left out.
+double inlierResidualChi2(const PointList3d& points_a, const PointList3d& points_b,
+                          const PointCovList3d& cov_a, const PointCovList3d& cov_b,
+                          const Eigen::Isometry3d& T, const std::vector<bool>& inliers) {
+  double chi2 = 0;
+  for (std::size_t i = 0; i < points_a.size(); ++i) {
+    if (!inliers[i]) continue;
+    const Eigen::Vector3d r = points_a[i] - T * points_b[i];
+    const Eigen::Matrix3d Cy = cov_a[i] + T.linear() * cov_b[i] * T.linear().transpose();
+    const double d2 = r.dot(Cy.ldlt().solve(r));
+    if (std::isfinite(d2)) chi2 += d2;
+  }
+  return chi2;
+}
+}  // namespace
+
 StatusOr<PoseRefinement> refinePoseMahalanobis(
     const PointList3d& points_a, const PointList3d& points_b, const PointCovList3d& cov_a,
     const PointCovList3d& cov_b, const Eigen::Isometry3d& T_init, std::vector<bool> inliers,
@@ -348,13 +367,7 @@ StatusOr<PoseRefinement> refinePoseMahalanobis(
     return Status::invalidArgument("points_b", "degenerate point set");
   out.T_A_B = T;
   out.num_inliers = static_cast<std::size_t>(std::count(inliers.begin(), inliers.end(), true));
-  for (std::size_t i = 0; i < n; ++i) {
-    if (!inliers[i]) continue;
-    const Eigen::Vector3d r = points_a[i] - T * points_b[i];
-    const Eigen::Matrix3d Cy = cov_a[i] + T.linear() * cov_b[i] * T.linear().transpose();
-    const double d2 = r.dot(Cy.ldlt().solve(r));
-    if (std::isfinite(d2)) out.residual_chi2 += d2;
-  }
+  out.residual_chi2 = inlierResidualChi2(points_a, points_b, cov_a, cov_b, T, inliers);
   out.inliers = std::move(inliers);
   return out;
 }
@@ -724,6 +737,7 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
   std::vector<bool> inl = rr->inliers;
 
   PoseCovariance6d C;
+  double residual_chi2 = 0;
   if (config_.mahalanobis_refinement) {
     auto refined =
         refinePoseMahalanobis(a, b, ro.cov_a, ro.cov_b, T, inl, ro.mahalanobis_threshold_sq);
@@ -731,6 +745,9 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
     T = refined->T_A_B;
     inl = refined->inliers;
     C = refined->covariance;
+    residual_chi2 = refined->residual_chi2;
+  } else if (config_.a_posteriori_variance) {
+    residual_chi2 = inlierResidualChi2(a, b, ro.cov_a, ro.cov_b, T, inl);
   }
   const std::size_t n_inliers = static_cast<std::size_t>(std::count(inl.begin(), inl.end(), true));
   reg.inliers = n_inliers;
@@ -753,14 +770,8 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
   // A posteriori variance factor of this registration (see the config): the inliers' squared
   // Mahalanobis residuals over 3 n - 6, corrected for the inlier gate's truncation.
   if (config_.a_posteriori_variance) {
-    double chi2 = 0;
-    for (std::size_t i = 0; i < a.size(); ++i) {
-      if (!inl[i]) continue;
-      const Eigen::Vector3d r = a[i] - T * b[i];
-      const Eigen::Matrix3d Cy = ro.cov_a[i] + T.linear() * ro.cov_b[i] * T.linear().transpose();
-      chi2 += r.dot(Cy.ldlt().solve(r));
-    }
-    const double f = aPosterioriVarianceFactor(chi2, n_inliers, ro.mahalanobis_threshold_sq);
+    const double f =
+        aPosterioriVarianceFactor(residual_chi2, n_inliers, ro.mahalanobis_threshold_sq);
     // Exact (noise-free) points give 0: the a priori covariance stays (never a zero link).
     if (f > 0 && std::isfinite(f)) reg.variance_factor = f;
   }
