@@ -325,6 +325,8 @@ components:
         space_carving: {type: boolean, default: false}
         lateral_kernel_voxels: {type: number, default: 0.5}
         mesh_min_weight: {type: number, default: 0}
+        mesh_max_sigma_m: {type: number, default: 0, description: 'mesh where the fused 1-sigma is at most this (needs stereo weights); 0 = off'}
+        per_run_meshes: {type: boolean, default: false, description: 'also fuse every run into its own volume (compare by run)'}
         weights: {$ref: '#/components/schemas/Weights'}
     CreateMapRequest:
       allOf:

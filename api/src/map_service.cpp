@@ -489,6 +489,8 @@ struct MapState {
       w.u64(r.info.progress.resumes);
       w.u64(r.source_ended ? r.info.progress.frames_processed : 0);
     }
+    // Fourth block: config fields added later.
+    w.f64(config.mesh_max_sigma_m);
     return internal::sealFile(kMapMetaMagic, w.bytes());
   }
 
@@ -1053,6 +1055,8 @@ class ServiceSourceSink : public internal::SourceSink {
     st_->reserved_views_top = first + kViewBlock - 1;
     return first;
   }
+  // The config is fixed at creation, so no lock is needed.
+  double meshMaxSigma() const override { return st_->config.mesh_max_sigma_m; }
   void progress(const SourceProgress& p) override {
     const bool ended = p.state == SourceProgress::State::kFinished ||
                        p.state == SourceProgress::State::kFailed ||
@@ -1118,9 +1122,7 @@ struct MapService::Impl {
     st->service = &config;
     st->version_base = nextVersionBase();
     st->volume = std::make_unique<mapping::TsdfVolume>(internal::toVolumeConfig(cfg));
-    mapping::MesherConfig mc;
-    mc.min_weight = cfg.mesh_min_weight;
-    st->mesher = std::make_unique<IncrementalMesher>(mc);
+    st->mesher = std::make_unique<IncrementalMesher>(internal::toMesherConfig(cfg));
     return st;
   }
 
@@ -1230,6 +1232,13 @@ Status MapService::Impl::recoverMap(const std::string& dir, RecoveryReport::MapR
         }
       }
     }
+  }
+  if (!r.failed() && !r.atEnd()) {
+    cfg.mesh_max_sigma_m = r.f64();
+    check.config = cfg;
+    if (Status s = check.validate(); !s)
+      return Status(StatusCode::kDataLoss, "map metadata holds an invalid config: " + s.toString(),
+                    meta_path);
   }
   if (r.failed()) return Status(StatusCode::kDataLoss, "map metadata is corrupt", meta_path);
   auto st = newState(name, cfg);
@@ -2154,9 +2163,7 @@ StatusOr<CompareResponse> MapService::compare(const CompareRequest& request) con
     if (it == st->run_volumes.end())
       return Status(StatusCode::kFailedPrecondition,
                     "run '" + request.run + "' has no fused measurements yet", "run");
-    mapping::MesherConfig mc;
-    mc.min_weight = st->config.mesh_min_weight;
-    run_mesh = mapping::extractMesh(*it->second, mc);
+    run_mesh = mapping::extractMesh(*it->second, internal::toMesherConfig(st->config));
     if (run_mesh.empty())
       return Status(StatusCode::kFailedPrecondition, "run '" + request.run + "' has no mesh yet",
                     "run");

@@ -38,6 +38,16 @@ mapping::VolumeConfig toVolumeConfig(const MapConfig& c) {
   return v;
 }
 
+mapping::MesherConfig toMesherConfig(const MapConfig& c) {
+  mapping::MesherConfig m;
+  m.min_weight = c.mesh_min_weight;
+  if (c.mesh_max_sigma_m > 0) {
+    const double ratio = c.weights.sigma_ref_m / c.mesh_max_sigma_m;
+    m.min_weight = std::max(m.min_weight, static_cast<float>(ratio * ratio));
+  }
+  return m;
+}
+
 std::size_t measurementBytes(const Measurement& m) {
   if (m.kind == Measurement::Kind::kPoints)
     return m.points.points_S.size() * 12 + m.points.sigma_m.size() * 4;
@@ -174,6 +184,12 @@ Status CreateMapRequest::validate() const {
     return Status::invalidArgument("config.lateral_kernel_voxels", "must be in (0, 2]");
   if (!(config.mesh_min_weight >= 0) || !std::isfinite(config.mesh_min_weight))
     return Status::invalidArgument("config.mesh_min_weight", "must be finite and >= 0");
+  if (!(config.mesh_max_sigma_m >= 0) || !std::isfinite(config.mesh_max_sigma_m))
+    return Status::invalidArgument("config.mesh_max_sigma_m", "must be finite and >= 0");
+  if (config.mesh_max_sigma_m > 0 && config.weights.kind != WeightOptions::Kind::kStereo)
+    return Status::invalidArgument(
+        "config.mesh_max_sigma_m",
+        "needs stereo weights (weights.kind stereo): constant weights carry no depth sigma");
   return Status::ok();
 }
 

@@ -613,10 +613,12 @@ void SurveySource::run() {
     vc.stereo.fill_holes = false;
     vc.stereo.subpixel_refine_iterations = 0;
     vc.stereo.left_right_check = false;
-    // The server's map is meshed at its own MapConfig::mesh_min_weight (0 by default), not at
-    // the tracker's fused-sigma gate (fusedMapMesherConfig), so the per-measurement gate the
-    // tracker dropped stays here: without it single far measurements would be meshed.
-    vc.max_fused_sigma_m = 0.05;
+    // A map meshed by the fused estimate's sigma (MapConfig::mesh_max_sigma_m, the server's
+    // form of the tracker's map_max_sigma_m) takes every depth with its noise weight, as the
+    // tracker's own map does. A map meshed by weight alone (mesh_min_weight, 0 by default)
+    // keeps the former per-measurement gate: without it single far measurements would be
+    // meshed.
+    if (!(sink_->meshMaxSigma() > 0)) vc.max_fused_sigma_m = 0.05;
     SinkTrackingMap map(sink_, run_, config_.max_depth_m);
     if (resume_) map.setResume(*resume_);
     auto vo = tracking::VisualOdometry::create(vc, &map);

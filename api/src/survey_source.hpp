@@ -69,6 +69,8 @@ class SourceSink {
   virtual Status waitIntegrated(std::uint64_t seq) = 0;
   // The first view id no view of the map uses (the tracker numbers its views from there).
   virtual ViewId nextFreeView() = 0;
+  // The map's MapConfig::mesh_max_sigma_m (0: the map meshes by weight alone).
+  virtual double meshMaxSigma() const = 0;
   virtual void progress(const SourceProgress& progress) = 0;
 };
 

@@ -264,6 +264,8 @@ StatusOr<api::CreateMapRequest> createMapFromJson(const Json& body) {
   ADIT_RETURN_IF_ERROR(
       optional(body, "lateral_kernel_voxels", "", c.lateral_kernel_voxels, asDouble));
   ADIT_RETURN_IF_ERROR(optional(body, "mesh_min_weight", "", c.mesh_min_weight, asDouble));
+  ADIT_RETURN_IF_ERROR(optional(body, "mesh_max_sigma_m", "", c.mesh_max_sigma_m, asDouble));
+  ADIT_RETURN_IF_ERROR(optional(body, "per_run_meshes", "", c.per_run_meshes, asBool));
   if (auto w = body.find("weights"); w != body.end() && !w->is_null()) {
     ADIT_RETURN_IF_ERROR(parseWeights(*w, c.weights));
   }
@@ -422,6 +424,8 @@ Json toJson(const api::MapConfig& c) {
           {"space_carving", c.space_carving},
           {"lateral_kernel_voxels", c.lateral_kernel_voxels},
           {"mesh_min_weight", c.mesh_min_weight},
+          {"mesh_max_sigma_m", c.mesh_max_sigma_m},
+          {"per_run_meshes", c.per_run_meshes},
           {"weights",
            {{"kind", w.kind == api::WeightOptions::Kind::kStereo ? "stereo" : "constant"},
             {"constant_weight", w.constant_weight},

@@ -149,6 +149,8 @@ StatusOr<api::CreateMapRequest> createMapFromProto(const v1::CreateMapRequest& m
   if (m.has_space_carving()) c.space_carving = m.space_carving();
   if (m.has_lateral_kernel_voxels()) c.lateral_kernel_voxels = m.lateral_kernel_voxels();
   if (m.has_mesh_min_weight()) c.mesh_min_weight = m.mesh_min_weight();
+  if (m.has_mesh_max_sigma_m()) c.mesh_max_sigma_m = m.mesh_max_sigma_m();
+  if (m.has_per_run_meshes()) c.per_run_meshes = m.per_run_meshes();
   if (m.has_weights()) {
     const auto& w = m.weights();
     auto& o = c.weights;
@@ -281,6 +283,8 @@ void toProto(const api::MapInfo& in, v1::MapInfo* out) {
   c->set_space_carving(in.config.space_carving);
   c->set_lateral_kernel_voxels(in.config.lateral_kernel_voxels);
   c->set_mesh_min_weight(in.config.mesh_min_weight);
+  c->set_mesh_max_sigma_m(in.config.mesh_max_sigma_m);
+  c->set_per_run_meshes(in.config.per_run_meshes);
   const auto& w = in.config.weights;
   auto* pw = c->mutable_weights();
   pw->set_kind(w.kind == api::WeightOptions::Kind::kStereo ? v1::WeightOptions::KIND_STEREO

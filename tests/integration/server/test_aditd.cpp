@@ -417,6 +417,18 @@ TEST_F(AditdTest, ErrorsAreJsonNamingTheField) {
   EXPECT_EQ(bad_value.http_status, 400);
   EXPECT_EQ(bad_value.bodyJson()["error"]["field"], "voxel_size_m") << bad_value.body;
 
+  // mesh_max_sigma_m needs stereo weights; with them it round-trips, as does per_run_meshes.
+  auto constant_sigma =
+      curl(tmp_, "POST", url("/v1/maps"), R"({"name": "m", "mesh_max_sigma_m": 0.01})");
+  EXPECT_EQ(constant_sigma.http_status, 400);
+  EXPECT_EQ(constant_sigma.bodyJson()["error"]["field"], "mesh_max_sigma_m") << constant_sigma.body;
+  auto sigma = curl(tmp_, "POST", url("/v1/maps"),
+                    R"({"name": "s", "mesh_max_sigma_m": 0.01, "per_run_meshes": true,
+                        "weights": {"kind": "stereo"}})");
+  ASSERT_EQ(sigma.http_status, 201) << sigma.body;
+  EXPECT_DOUBLE_EQ(sigma.bodyJson()["mesh_max_sigma_m"].get<double>(), 0.01) << sigma.body;
+  EXPECT_TRUE(sigma.bodyJson()["per_run_meshes"].get<bool>()) << sigma.body;
+
   auto bad_json = curl(tmp_, "POST", url("/v1/maps"), R"({"name": )");
   EXPECT_EQ(bad_json.http_status, 400);
   EXPECT_EQ(bad_json.bodyJson()["error"]["field"], "body");

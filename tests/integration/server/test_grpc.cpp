@@ -68,6 +68,8 @@ TEST_F(AditdGrpcTest, IngestStreamAcksEachBatchAndStopsAtABadOne) {
     ASSERT_TRUE(stub_->CreateMap(&ctx, req, &info).ok());
     EXPECT_DOUBLE_EQ(info.config().voxel_size_m(), 0.02);
     EXPECT_DOUBLE_EQ(info.config().max_weight(), 1000.0);  // unset -> the default
+    EXPECT_DOUBLE_EQ(info.config().mesh_max_sigma_m(), 0.0);
+    EXPECT_FALSE(info.config().per_run_meshes());
   }
   {
     grpc::ClientContext ctx;

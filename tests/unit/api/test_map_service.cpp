@@ -839,6 +839,58 @@ TEST(ApiMapService, DepthImagesFloatAndRaw) {
   for (const auto& v : mesh.vertices_W) EXPECT_NEAR(v.z(), 1.0, 0.5 * kVoxel);
 }
 
+// MapConfig::mesh_max_sigma_m: the plane z = 1 m seen by one stereo depth image (sigma_z =
+// z^2 sigma_d / (f b) = 0.3 / 60 = 5 mm, weight (10 mm / 5 mm)^2 = 4) has a fused 1-sigma of 5
+// mm and is not meshed at mesh_max_sigma_m 3 mm (min weight 11.1); four images (2.5 mm) are.
+// The setting survives a restart.
+TEST(ApiMapService, MeshesWhereTheFusedSigmaIsSmallEnough) {
+  TempDir dir;
+  const ServiceConfig cfg = test::testConfig(dir);
+  const int w = 80, h = 60;
+  Measurement f;
+  f.kind = Measurement::Kind::kDepth;
+  f.depth.width_px = w;
+  f.depth.height_px = h;
+  f.depth.intrinsics = {w, h, 60.0, 60.0, 39.5, 29.5};
+  f.depth.depth_m.assign(static_cast<std::size_t>(w * h), 1.0f);
+  {
+    auto svc = test::openService(cfg);
+    ASSERT_TRUE(svc);
+    CreateMapRequest m;
+    m.name = "sigma";
+    m.config.voxel_size_m = kVoxel;
+    m.config.truncation_m = 3 * kVoxel;
+    m.config.weights.kind = WeightOptions::Kind::kStereo;
+    m.config.weights.focal_px = 500;
+    m.config.weights.baseline_m = 0.12;
+    m.config.weights.sigma_disparity_px = 0.3;
+    m.config.weights.sigma_ref_m = 0.01;
+    m.config.mesh_max_sigma_m = 0.003;
+    ASSERT_TRUE(svc->createMap(m).isOk());
+    ASSERT_TRUE(svc->createRun({"sigma", "r", SourceKind::kPushed, "", std::nullopt, {}}).isOk());
+    auto seq = ingestOk(*svc, IngestRequest{"sigma", "r", {f}, {}, {}});
+    ASSERT_TRUE(svc->waitFused("sigma", seq, 60s).isOk());
+    MeshRequest req;
+    req.map = "sigma";
+    auto once = svc->mesh(req);
+    // Nothing to mesh is an empty mesh or kFailedPrecondition, never a surface.
+    if (once.isOk()) {
+      EXPECT_EQ(once->triangle_count, 0u);
+    }
+    seq = ingestOk(*svc, IngestRequest{"sigma", "r", {f, f, f}, {}, {}});
+    ASSERT_TRUE(svc->waitFused("sigma", seq, 60s).isOk());
+    const auto mesh = fullMesh(*svc, "sigma", dir);
+    ASSERT_GT(mesh.triangleCount(), 100u);
+    for (const auto& v : mesh.vertices_W) EXPECT_NEAR(v.z(), 1.0, 0.5 * kVoxel);
+  }
+  auto svc = test::openService(cfg);
+  ASSERT_TRUE(svc);
+  auto info = svc->getMap({"sigma"});
+  ASSERT_TRUE(info.isOk());
+  EXPECT_DOUBLE_EQ(info->config.mesh_max_sigma_m, 0.003);
+  EXPECT_GT(fullMesh(*svc, "sigma", dir).triangleCount(), 100u);
+}
+
 TEST(ApiMapService, TrajectoryAndDrift) {
   TempDir dir;
   auto svc = test::openService(test::testConfig(dir));

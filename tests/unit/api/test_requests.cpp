@@ -194,6 +194,14 @@ TEST(ApiRequests, MapAndRunValidation) {
   bad.config.lateral_kernel_voxels = 3;
   expectField(bad.validate(), "config.lateral_kernel_voxels");
   bad = m;
+  bad.config.mesh_max_sigma_m = -0.01;
+  expectField(bad.validate(), "config.mesh_max_sigma_m");
+  bad = m;
+  bad.config.mesh_max_sigma_m = 0.01;  // constant weights carry no sigma
+  expectField(bad.validate(), "config.mesh_max_sigma_m");
+  bad.config.weights.kind = WeightOptions::Kind::kStereo;
+  EXPECT_TRUE(bad.validate().isOk());
+  bad = m;
   bad.name = "";
   expectField(bad.validate(), "name");
 

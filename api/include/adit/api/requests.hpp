@@ -90,6 +90,16 @@ struct MapConfig {
   double lateral_kernel_voxels = 0.5;
   // Meshing: a cube is meshed when its corners have at least this weight (>= 0).
   float mesh_min_weight = 0;
+  // Meshing by the fused estimate's 1-sigma (0 = off; needs weights.kind stereo): a cube is
+  // meshed only where each corner's weight is at least (weights.sigma_ref_m /
+  // mesh_max_sigma_m)^2, i.e. where the inverse-variance average of the depths fused there has a
+  // 1-sigma of at most mesh_max_sigma_m if their errors are independent (the stereo weight of a
+  // measurement is (sigma_ref / sigma_z)^2). A surface seen once from far is not shown, the same
+  // surface seen by many frames, or once from near, is. The larger of this and mesh_min_weight
+  // applies. A survey source (simulator, replay, aravis) fusing into such a map weights every
+  // depth and gates none (tracking::VisualOdometryConfig::max_fused_sigma_m, map_max_sigma_m);
+  // into a map without it, it drops single depths whose sigma_z exceeds 5 cm.
+  double mesh_max_sigma_m = 0;
   // Also fuse every run into a volume of its own (no moments), so that a run's mesh can be
   // compared with a reference (CompareRequest::run). Costs a second volume's memory and fusion
   // time; persisted in snapshots as run-<run>.vdb.
@@ -100,7 +110,8 @@ struct CreateMapRequest {
   std::string name;
   MapConfig config;
   // Fields: "name", "config.voxel_size_m", "config.truncation_m", "config.max_weight",
-  // "config.weights.<field>", "config.lateral_kernel_voxels", "config.mesh_min_weight".
+  // "config.weights.<field>", "config.lateral_kernel_voxels", "config.mesh_min_weight",
+  // "config.mesh_max_sigma_m".
   Status validate() const;
 };
 
