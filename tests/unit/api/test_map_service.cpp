@@ -815,12 +815,8 @@ TEST(ApiMapService, ReadersDuringIngestSeeConsistentVersions) {
   }
 }
 
-TEST(ApiMapService, DepthImagesFloatAndRaw) {
-  TempDir dir;
-  auto svc = test::openService(test::testConfig(dir));
-  ASSERT_TRUE(svc);
-  createMapAndRun(*svc, "depth", "r");
-  // A camera at the origin looking along +z at the plane z = 1.
+// A camera at the origin looking along +z at the plane z = 1 m: 80x60 pixels, f 60 px.
+Measurement planeDepth() {
   const int w = 80, h = 60;
   Measurement f;
   f.kind = Measurement::Kind::kDepth;
@@ -828,9 +824,18 @@ TEST(ApiMapService, DepthImagesFloatAndRaw) {
   f.depth.height_px = h;
   f.depth.intrinsics = {w, h, 60.0, 60.0, 39.5, 29.5};
   f.depth.depth_m.assign(static_cast<std::size_t>(w * h), 1.0f);
+  return f;
+}
+
+TEST(ApiMapService, DepthImagesFloatAndRaw) {
+  TempDir dir;
+  auto svc = test::openService(test::testConfig(dir));
+  ASSERT_TRUE(svc);
+  createMapAndRun(*svc, "depth", "r");
+  const Measurement f = planeDepth();
   Measurement raw = f;
   raw.depth.depth_m.clear();
-  raw.depth.depth_raw.assign(static_cast<std::size_t>(w * h), 1000);
+  raw.depth.depth_raw.assign(f.depth.depth_m.size(), 1000);
   raw.T_W_S.block<3, 1>(0, 3) = Eigen::Vector3d(0.02, 0, 0);
   const auto seq = ingestOk(*svc, IngestRequest{"depth", "r", {f, raw}, {}, {}});
   ASSERT_TRUE(svc->waitFused("depth", seq, 60s).isOk());
@@ -846,13 +851,7 @@ TEST(ApiMapService, DepthImagesFloatAndRaw) {
 TEST(ApiMapService, MeshesWhereTheFusedSigmaIsSmallEnough) {
   TempDir dir;
   const ServiceConfig cfg = test::testConfig(dir);
-  const int w = 80, h = 60;
-  Measurement f;
-  f.kind = Measurement::Kind::kDepth;
-  f.depth.width_px = w;
-  f.depth.height_px = h;
-  f.depth.intrinsics = {w, h, 60.0, 60.0, 39.5, 29.5};
-  f.depth.depth_m.assign(static_cast<std::size_t>(w * h), 1.0f);
+  const Measurement f = planeDepth();
   {
     auto svc = test::openService(cfg);
     ASSERT_TRUE(svc);
