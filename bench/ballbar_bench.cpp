@@ -37,6 +37,7 @@
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "adit/tracking/sphere_fit.hpp"
 #include "report.hpp"
+#include "sim_dataset.hpp"
 #include "support/handheld_chain.hpp"
 
 namespace {
@@ -133,22 +134,8 @@ int main(int argc, char** argv) {
   if (true_scanner_calibration) {
     bench::note("DIAGNOSTIC RUN: the scanner's true calibration, not the figures of the bench");
   }
-  const sim::CalibrationErrorConfig ce;
-  const sim::HandheldSimConfig hh;
-  bench::note(
-      "simulator defaults: calibration error focal_rel_sigma %g, principal_px_sigma %g, "
-      "k1_sigma %g, k2_sigma %g, rig_rotation_deg_sigma %g, rig_translation_m_sigma %g; laser "
-      "plane rotation_deg_sigma %g, offset_m_sigma %g",
-      ce.focal_rel_sigma, ce.principal_px_sigma, ce.k1_sigma, ce.k2_sigma,
-      ce.rig_rotation_deg_sigma, ce.rig_translation_m_sigma, hh.laser_plane_rotation_deg_sigma,
-      hh.laser_plane_offset_m_sigma);
-  bench::note(
-      "simulator defaults: stripe read_noise_dn %g, background_gain %g, laser waist_fwhm_m %g, "
-      "divergence_fwhm_rad %g, peak_dn %g; LED read_noise_dn %g, psf_sigma_px %g, "
-      "energy_dn_at_1m %g",
-      hh.stripe.read_noise_dn, hh.stripe.background_gain, hh.scanner.laser.waist_fwhm_m,
-      hh.scanner.laser.divergence_fwhm_rad, hh.scanner.laser.peak_dn, hh.led.read_noise_dn,
-      hh.led.psf_sigma_px, hh.led.energy_dn_at_1m);
+  // The placements' settings (each then sets its own placement, motion and frames).
+  bench::noteHandheldSimSettings(test::handheldChainSimConfig("ballbar", "", data));
 
   double radius_err_max = 0, distance_err_max = 0, residual_max = 0;
   double radius_err_signed_sum = 0, distance_err_signed_sum = 0;

@@ -128,16 +128,7 @@ int main(int argc, char** argv) {
   const bool rendered = ds->rendered;
   dataset_dir = ds->dir;
   const DatasetManifest& m = reader->manifest();
-  const sim::CalibrationErrorConfig ce = sc.calibration_error;
-  bench::note(
-      "  calibration error (simulator defaults): focal_rel_sigma %g, principal_px_sigma %g, "
-      "k1_sigma %g, k2_sigma %g, rig_rotation_deg_sigma %g, rig_translation_m_sigma %g",
-      ce.focal_rel_sigma, ce.principal_px_sigma, ce.k1_sigma, ce.k2_sigma,
-      ce.rig_rotation_deg_sigma, ce.rig_translation_m_sigma);
-  const sim::LedConfig lc;
-  bench::note(
-      "  LED defaults: energy_dn_at_1m %g, psf_sigma_px %g, read_noise_dn %g, diameter %g m",
-      lc.energy_dn_at_1m, lc.psf_sigma_px, lc.read_noise_dn, lc.diameter_m);
+  bench::noteHandheldSimSettings(sc);
 
   const MarkerBody* scanner_leds = m.findMarkerBody("scanner_leds");
   const MarkerBody* t2_leds = m.findMarkerBody("tracker2_leds");

@@ -165,26 +165,7 @@ int main(int argc, char** argv) {
   const bool rendered = ds->rendered;
   dataset_dir = ds->dir;
   const DatasetManifest& m = reader->manifest();
-  {
-    const sim::CalibrationErrorConfig& ce = sc.calibration_error;
-    bench::note(
-        "  calibration error (simulator defaults, 1-sigma): focal_rel %g, principal_px %g, k1 %g, "
-        "k2 %g, rig_rotation_deg %g, rig_translation_m %g; laser plane rotation_deg %g, "
-        "offset_m %g",
-        ce.focal_rel_sigma, ce.principal_px_sigma, ce.k1_sigma, ce.k2_sigma,
-        ce.rig_rotation_deg_sigma, ce.rig_translation_m_sigma,
-        sc.handheld.laser_plane_rotation_deg_sigma, sc.handheld.laser_plane_offset_m_sigma);
-    const sim::LedConfig& lc = sc.handheld.led;
-    const sim::StripeRenderConfig& st = sc.handheld.stripe;
-    const sim::MarkerLayoutConfig& ly = sc.handheld.scanner.leds;
-    bench::note(
-        "  noise (simulator defaults): LED energy %g DN at 1 m, PSF %g px, read noise %g DN, "
-        "diameter %g m; stripe read noise %g DN, background gain %g; scanner LED box half "
-        "extents %g x %g x %g m, min spacing %g m",
-        lc.energy_dn_at_1m, lc.psf_sigma_px, lc.read_noise_dn, lc.diameter_m, st.read_noise_dn,
-        st.background_gain, ly.half_extent_m.x(), ly.half_extent_m.y(), ly.half_extent_m.z(),
-        ly.min_distance_m);
-  }
+  bench::noteHandheldSimSettings(sc);
 
   const MarkerBody* scanner_leds = m.findMarkerBody("scanner_leds");
   const MarkerBody* t2_leds = m.findMarkerBody("tracker2_leds");

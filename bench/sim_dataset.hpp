@@ -51,4 +51,26 @@ inline StatusOr<SimDataset> openOrRenderDataset(
   return SimDataset{std::move(reader).value(), dataset_dir, rendered};
 }
 
+// The handheld rig's noise and calibration-error settings of `sc` (the simulator's defaults
+// unless a bench says otherwise), as progress lines: the figures state them.
+inline void noteHandheldSimSettings(const tracking::sim::SimulationConfig& sc) {
+  const tracking::sim::CalibrationErrorConfig& ce = sc.calibration_error;
+  const tracking::sim::HandheldSimConfig& hh = sc.handheld;
+  note(
+      "  calibration error (1-sigma): focal_rel %g, principal_px %g, k1 %g, k2 %g, "
+      "rig_rotation_deg %g, rig_translation_m %g; laser plane rotation_deg %g, offset_m %g",
+      ce.focal_rel_sigma, ce.principal_px_sigma, ce.k1_sigma, ce.k2_sigma,
+      ce.rig_rotation_deg_sigma, ce.rig_translation_m_sigma, hh.laser_plane_rotation_deg_sigma,
+      hh.laser_plane_offset_m_sigma);
+  note(
+      "  noise: LED energy %g DN at 1 m, PSF %g px, read noise %g DN, diameter %g m; stripe "
+      "read noise %g DN, background gain %g; laser waist %g m FWHM, divergence %g rad, peak %g "
+      "DN; scanner LED box half extents %g x %g x %g m, min spacing %g m",
+      hh.led.energy_dn_at_1m, hh.led.psf_sigma_px, hh.led.read_noise_dn, hh.led.diameter_m,
+      hh.stripe.read_noise_dn, hh.stripe.background_gain, hh.scanner.laser.waist_fwhm_m,
+      hh.scanner.laser.divergence_fwhm_rad, hh.scanner.laser.peak_dn,
+      hh.scanner.leds.half_extent_m.x(), hh.scanner.leds.half_extent_m.y(),
+      hh.scanner.leds.half_extent_m.z(), hh.scanner.leds.min_distance_m);
+}
+
 }  // namespace adit::bench
