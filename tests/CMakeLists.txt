@@ -101,6 +101,11 @@ adit_add_test(bunny_chain_tests
   SOURCES integration/bunny_chain_test.cpp
   LIBS adit_test_support adit_tracking adit_mapping opencv_core)
 
+# Issue 4: field self-calibration of an LED stereo tracker from the scanner's marker body.
+adit_add_test(tracker_calibration_tests
+  SOURCES unit/tracking/test_tracker_calibration.cpp
+  LIBS adit_tracking)
+
 # Live Aravis cameras against arv-fake-gv-camera-0.8 processes on 127.0.0.1. Serial: only one
 # fake GigE Vision camera can serve UDP 127.0.0.1:3956 at a time.
 adit_add_test(live_camera_tests

@@ -12,6 +12,7 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/visual_odometry.cpp
   src/led_tracking.cpp
   src/tracker_chain.cpp
+  src/tracker_calibration.cpp
   src/line_scanner.cpp
   src/sphere_fit.cpp
 )

@@ -6,12 +6,15 @@
 // at 0.5 mm voxels with integratePoints and meshed. The fused mesh is scored against the
 // ground-truth bunny mesh in the region scanned. Ground truth enters only the scoring and the
 // placement of tracker 1 (the chain's world frame) in the simulator's world.
+// SelfCalibratedTrackerOne runs a short calibration sequence first (tracker_calibration.hpp) and
+// the same chain with the corrected tracker 1 (about 30 s on top of the fixture's setup).
 #include <gtest/gtest.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <limits>
 #include <numbers>
 #include <random>
 
@@ -19,6 +22,7 @@
 #include "adit/mapping/mesher.hpp"
 #include "adit/mapping/tsdf_volume.hpp"
 #include "adit/tracking/map_evaluation.hpp"
+#include "adit/tracking/sources/dataset.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "support/handheld_chain.hpp"
 
@@ -84,27 +88,33 @@ mapping::TriangleMesh fuseAndMesh(const test::HandheldChainResult& run) {
   return mapping::extractMesh(volume);
 }
 
+// The bunny run's simulator settings (also those of the calibration run, which must place the
+// trackers and perturb their calibrations identically).
+sim::SimulationConfig bunnySimConfig(const fs::path& out_dir) {
+  sim::SimulationConfig c = test::handheldChainSimConfig("bunny", out_dir, ADIT_SHARED_DATA_DIR);
+  // Seed 2: this rig's LED layout is told apart by tracker 1 from the first frame over the
+  // bunny (with seeds 3 and 5 several of the scanner's LEDs share rectified rows there while
+  // the scanner moves this slowly, and the chain has no pose for many frames).
+  c.seed = 2;
+  // A short, steady pass over the bunny's middle: the outbound half of a 20 mm sweep in 40
+  // frames (2.7 s at 15 Hz), so neighbouring laser lines are at most 0.8 mm apart (the
+  // cosine-eased sweep is fastest half way) and the lines overlap in the 0.5 mm voxels;
+  // no hand wobble, whose pitch would sweep the line over the surface several times faster.
+  // Everything else (noise, calibration errors) is the simulator's default.
+  c.handheld.motion.sweep_length_m = 0.02;
+  c.handheld.motion.speed_m_per_s = 0.0075;
+  c.handheld.motion.wobble_deg = 0;
+  c.max_frames = 40;
+  return c;
+}
+
 class BunnyChain : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
     std::random_device rd;
     dir_ = new fs::path(fs::temp_directory_path() /
                         ("adit-bunny-chain-" + std::to_string(rd()) + std::to_string(rd())));
-    sim::SimulationConfig c = test::handheldChainSimConfig("bunny", *dir_, ADIT_SHARED_DATA_DIR);
-    // Seed 2: this rig's LED layout is told apart by tracker 1 from the first frame over the
-    // bunny (with seeds 3 and 5 several of the scanner's LEDs share rectified rows there while
-    // the scanner moves this slowly, and the chain has no pose for many frames).
-    c.seed = 2;
-    // A short, steady pass over the bunny's middle: the outbound half of a 20 mm sweep in 40
-    // frames (2.7 s at 15 Hz), so neighbouring laser lines are at most 0.8 mm apart (the
-    // cosine-eased sweep is fastest half way) and the lines overlap in the 0.5 mm voxels;
-    // no hand wobble, whose pitch would sweep the line over the surface several times faster.
-    // Everything else (noise, calibration errors) is the simulator's default.
-    c.handheld.motion.sweep_length_m = 0.02;
-    c.handheld.motion.speed_m_per_s = 0.0075;
-    c.handheld.motion.wobble_deg = 0;
-    c.max_frames = 40;
-    status_ = new Status(sim::runSimulation(c));
+    status_ = new Status(sim::runSimulation(bunnySimConfig(*dir_)));
     if (!status_->isOk()) return;
     auto run = test::runHandheldChain(*dir_);
     if (!run) {
@@ -122,7 +132,8 @@ class BunnyChain : public ::testing::Test {
       *status_ = index.status();
       return;
     }
-    auto scored = scoreMesh(*index, fuseAndMesh(*run_));
+    index_ = new mapping::SurfaceDistanceIndex(std::move(*index));
+    auto scored = scoreMesh(*index_, fuseAndMesh(*run_));
     if (!scored) {
       *status_ = scored.status();
       return;
@@ -134,7 +145,7 @@ class BunnyChain : public ::testing::Test {
     for (std::size_t i = 0; i < truth_posed.lines.size(); ++i) {
       truth_posed.lines[i].T_W_S = run_->true_T_W_T1.inverse() * run_->true_T_W_S[i];
     }
-    auto with_true_poses = scoreMesh(*index, fuseAndMesh(truth_posed));
+    auto with_true_poses = scoreMesh(*index_, fuseAndMesh(truth_posed));
     if (with_true_poses) scored_true_poses_ = new Scored(*with_true_poses);
   }
   static void TearDownTestSuite() {
@@ -145,13 +156,16 @@ class BunnyChain : public ::testing::Test {
     delete run_;
     delete scored_;
     delete scored_true_poses_;
+    delete index_;
   }
   static fs::path* dir_;
   static Status* status_;
   static test::HandheldChainResult* run_;
   static Scored* scored_;
   static Scored* scored_true_poses_;
+  static mapping::SurfaceDistanceIndex* index_;
 };
+mapping::SurfaceDistanceIndex* BunnyChain::index_ = nullptr;
 fs::path* BunnyChain::dir_ = nullptr;
 Status* BunnyChain::status_ = nullptr;
 test::HandheldChainResult* BunnyChain::run_ = nullptr;
@@ -210,6 +224,129 @@ TEST_F(BunnyChain, DISABLED_IssueTargetMeanDistance) {
   ASSERT_TRUE(status_->isOk()) << status_->toString();
   ASSERT_NE(scored_, nullptr);
   EXPECT_LE(scored_->bunny_mean_abs_m, 0.1e-3);
+}
+
+// The mean of the chain's position error in tracker 1's frame (chain - truth), metres: a depth
+// (z) error is the tracker's depth scale, a lateral one the rotation of tracker 1's frame.
+Eigen::Vector3d meanErrorT1(const test::HandheldChainResult& r) {
+  Eigen::Vector3d sum = Eigen::Vector3d::Zero();
+  for (std::size_t i = 0; i < r.lines.size(); ++i) {
+    const Eigen::Isometry3d T_T1_S = r.true_T_W_T1.inverse() * r.true_T_W_S[i];
+    sum += r.lines[i].T_W_S.translation() - T_T1_S.translation();
+  }
+  return r.lines.empty() ? sum : Eigen::Vector3d(sum / static_cast<double>(r.lines.size()));
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return std::numeric_limits<double>::quiet_NaN();
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+// Tracker 1 field-calibrated first (tracker_calibration.hpp): a short calibration run (motion
+// "calibration": the scanner's LEDs, a known marker body, carried through tracker 1's view from
+// 1.2 m to 3.2 m, turned up to 35 deg; same seed, so the same perturbed manifest and the same
+// tracker placement as the bunny run), then the bunny run's chain again with the corrected rig.
+TEST_F(BunnyChain, SelfCalibratedTrackerOne) {
+  ASSERT_TRUE(status_->isOk()) << status_->toString();
+  ASSERT_NE(run_, nullptr);
+  ASSERT_NE(scored_, nullptr);
+  const fs::path cal_dir = dir_->string() + "-calibration";
+  sim::SimulationConfig c = bunnySimConfig(cal_dir);
+  c.motion = "calibration";
+  c.max_frames = -1;
+  c.handheld.render_scanner_frames = false;  // only tracker 1's LED images are needed
+  c.handheld.render_tracker2_frames = false;
+  const Status rendered = sim::runSimulation(c);
+  ASSERT_TRUE(rendered.isOk()) << rendered.toString();
+  auto cal = test::calibrateTracker1(cal_dir);
+  std::error_code ec;
+  fs::remove_all(cal_dir, ec);
+  ASSERT_TRUE(cal.isOk()) << cal.status().toString();
+  // Same seed: the calibration run's manifest holds the bunny run's perturbed tracker 1.
+  {
+    auto reader = DatasetReader::open(*dir_);
+    ASSERT_TRUE(reader.isOk());
+    auto rig = reader->manifest().stereoRig("tracker1_stereo");
+    ASSERT_TRUE(rig.isOk());
+    EXPECT_EQ(rig->left.fx_px, cal->manifest_rig.left.fx_px);
+    EXPECT_EQ(rig->right.cx_px, cal->manifest_rig.right.cx_px);
+    EXPECT_TRUE(rig->T_L_R.isApprox(cal->manifest_rig.T_L_R, 0));
+  }
+  const TrackerCalibrationResult& r = cal->result;
+  std::printf(
+      "tracker 1 field calibration: %zu/%zu frames with the body, %zu LED images (%zu "
+      "outliers), rms %.3f -> %.3f px, sigma0 %.3f px, smallest eigenvalue %.2e, %zu fixed\n",
+      cal->body_frames, cal->steps, r.observations, r.outliers, r.rms_before_px, r.rms_after_px,
+      r.sigma0_px, r.smallest_eigenvalue, r.fixed_unobservable.size());
+  std::printf("  per frame, LEDs triangulated / body LEDs identified:");
+  for (std::size_t k = 0; k < cal->leds.size(); ++k)
+    std::printf(" %zu/%zu", cal->leds[k], cal->body_leds[k]);
+  std::printf("\n");
+  // Against the truth: the manifest's error and the calibration's, per parameter, with sigma.
+  const auto correction = [](const StereoRig& from, const StereoRig& to) {
+    Eigen::VectorXd v = Eigen::VectorXd::Zero(kRigParameterCount);
+    const auto cam = [&](const CameraModel& a, const CameraModel& b, int o) {
+      v(o) = b.fx_px / a.fx_px - 1;
+      v(o + 1) = b.cx_px - a.cx_px;
+      v(o + 2) = b.cy_px - a.cy_px;
+      v(o + 3) = b.distortion.k1 - a.distortion.k1;
+      v(o + 4) = b.distortion.k2 - a.distortion.k2;
+    };
+    cam(from.left, to.left, 0);
+    cam(from.right, to.right, 5);
+    const Eigen::AngleAxisd dR(to.T_L_R.linear() * from.T_L_R.linear().transpose());
+    v.segment<3>(10) = dR.angle() * dR.axis();
+    v.segment<3>(13) = to.T_L_R.translation() - from.T_L_R.translation();
+    return v;
+  };
+  const Eigen::VectorXd manifest_err = correction(cal->true_rig, cal->manifest_rig);
+  const Eigen::VectorXd calibrated_err = correction(cal->true_rig, r.rig);
+  int beyond_4_sigma = 0;
+  for (int k = 0; k < kRigParameterCount; ++k) {
+    std::printf("  %-20s manifest error %+.3e  calibrated error %+.3e  sigma %.1e\n",
+                rigParameterName(static_cast<RigParameter>(k)), manifest_err(k), calibrated_err(k),
+                r.sigma(k));
+    if (r.estimated[static_cast<std::size_t>(k)] && std::abs(calibrated_err(k)) > 4 * r.sigma(k))
+      ++beyond_4_sigma;
+  }
+  auto run = test::runHandheldChain(*dir_, {}, false, &r.rig);
+  ASSERT_TRUE(run.isOk()) << run.status().toString();
+  auto scored = scoreMesh(*index_, fuseAndMesh(*run));
+  ASSERT_TRUE(scored.isOk()) << scored.status().toString();
+  const double pos_before = median(run_->position_error_m);
+  const double pos_after = median(run->position_error_m);
+  double rot_after = 0;
+  for (double a : run->rotation_error_rad) rot_after = std::max(rot_after, a);
+  std::printf(
+      "bunny chain with the self-calibrated tracker 1: %zu/%zu poses, position error median "
+      "%.3f mm (manifest rig: %.3f mm), rotation max %.4f deg\n",
+      run->valid, run->steps, 1e3 * pos_after, 1e3 * pos_before,
+      rot_after * 180 / std::numbers::pi);
+  const Eigen::Vector3d e_before = 1e3 * meanErrorT1(*run_), e_after = 1e3 * meanErrorT1(*run);
+  std::printf(
+      "mean position error in tracker 1's frame (x right, y down, z depth): (%.3f, %.3f, %.3f) mm "
+      "(manifest rig: (%.3f, %.3f, %.3f) mm)\n",
+      e_after.x(), e_after.y(), e_after.z(), e_before.x(), e_before.y(), e_before.z());
+  std::printf(
+      "fused mesh: %zu on the bunny: mean |d| %.4f mm (manifest rig: %.4f mm), mean d %.4f mm; "
+      "floor mean |d| %.4f mm (manifest rig: %.4f mm)\n",
+      scored->bunny, 1e3 * scored->bunny_mean_abs_m, 1e3 * scored_->bunny_mean_abs_m,
+      1e3 * scored->bunny_mean_signed_m, 1e3 * scored->floor_mean_abs_m,
+      1e3 * scored_->floor_mean_abs_m);
+  // The calibration is consistent with the truth (a parameter beyond 4 sigma at most: 16 of
+  // them, and the rendered blobs' centroid bias is not in the model), it sees the body in most
+  // frames, and the chain improves.
+  EXPECT_GE(cal->body_frames, cal->steps * 3 / 4);
+  for (RigParameter f : r.fixed_unobservable) {
+    std::printf("  fixed as unobservable: %s\n", rigParameterName(f));
+  }
+  EXPECT_LE(r.fixed_unobservable.size(), 2u);  // a principal point traded against the rotation
+  EXPECT_LT(r.rms_after_px, 0.5 * r.rms_before_px);
+  EXPECT_LE(beyond_4_sigma, 1);
+  EXPECT_EQ(run->valid, run_->valid);
+  EXPECT_LT(pos_after, 0.5 * pos_before);
+  EXPECT_LT(scored->bunny_mean_abs_m, scored_->bunny_mean_abs_m);
 }
 
 }  // namespace

@@ -1,5 +1,6 @@
 #include "support/handheld_chain.hpp"
 
+#include <string>
 #include <utility>
 
 #include "adit/tracking/led_tracking.hpp"
@@ -28,7 +29,8 @@ sim::SimulationConfig handheldChainSimConfig(const std::string& scene,
 
 StatusOr<HandheldChainResult> runHandheldChain(const std::filesystem::path& dataset_dir,
                                                const LineScannerOptions& options,
-                                               bool true_scanner_calibration) {
+                                               bool true_scanner_calibration,
+                                               const StereoRig* tracker1_rig) {
   auto reader = DatasetReader::open(dataset_dir);
   if (!reader) return reader.status();
   const DatasetManifest& m = reader->manifest();
@@ -44,7 +46,9 @@ StatusOr<HandheldChainResult> runHandheldChain(const std::filesystem::path& data
     if (!desc || !desc->rectification) {
       return Status(StatusCode::kNotFound, "no rectification", rig_name);
     }
-    auto t = LedStereoTracker::create(*rig, *desc->rectification);
+    const bool corrected = tracker1_rig && std::string(rig_name) == "tracker1_stereo";
+    auto t = corrected ? LedStereoTracker::create(*tracker1_rig)
+                       : LedStereoTracker::create(*rig, *desc->rectification);
     if (!t) return t.status();
     trackers.push_back(std::move(*t));
   }
@@ -107,6 +111,56 @@ StatusOr<HandheldChainResult> runHandheldChain(const std::filesystem::path& data
     out.rotation_error_rad.push_back(
         Eigen::AngleAxisd(p->T_T1_S.T.linear() * T_T1_S.linear().transpose()).angle());
   }
+  return out;
+}
+
+StatusOr<Tracker1Calibration> calibrateTracker1(const std::filesystem::path& dir,
+                                                const TrackerCalibrationOptions& options) {
+  auto reader = DatasetReader::open(dir);
+  if (!reader) return reader.status();
+  const DatasetManifest& m = reader->manifest();
+  const MarkerBody* body = m.findMarkerBody("scanner_leds");
+  if (!body) return Status(StatusCode::kNotFound, "no marker body", "scanner_leds");
+  auto rig = m.stereoRig("tracker1_stereo");
+  if (!rig) return rig.status();
+  const auto* desc = m.findRig("tracker1_stereo");
+  if (!desc || !desc->rectification) {
+    return Status(StatusCode::kNotFound, "no rectification", "tracker1_stereo");
+  }
+  auto tracker = LedStereoTracker::create(*rig, *desc->rectification);
+  if (!tracker) return tracker.status();
+  DatasetManifest truth = m;
+  truth.cameras = m.ground_truth.true_cameras;
+  truth.rigs = m.ground_truth.true_rigs;
+  auto true_rig = truth.stereoRig("tracker1_stereo");
+  if (!true_rig) return true_rig.status();
+  const std::vector<FrameRecord>* index = reader->frames("tracker1_left");
+  if (!index) return Status(StatusCode::kNotFound, "no camera", "tracker1_left");
+  Tracker1Calibration out;
+  out.manifest_rig = *rig;
+  out.true_rig = *true_rig;
+  out.steps = index->size();
+  std::vector<BodyCalibrationFrame> frames;
+  for (std::size_t k = 0; k < out.steps; ++k) {
+    auto l = reader->readFrame("tracker1_left", k);
+    if (!l) return l.status();
+    auto r = reader->readFrame("tracker1_right", k);
+    if (!r) return r.status();
+    auto f = tracker->process(l->stamp_ns, l->image, r->image);
+    if (!f) return f.status();
+    auto cf = bodyCalibrationFrame(*tracker, *f, body->markers_B);
+    out.leds.push_back(f->leds.size());
+    out.body_leds.push_back(cf ? cf->leds.size() : 0);
+    if (!cf) {
+      if (cf.status().code() == StatusCode::kNotFound) continue;  // body not identified here
+      return cf.status();
+    }
+    frames.push_back(std::move(*cf));
+  }
+  out.body_frames = frames.size();
+  auto result = calibrateTrackerWithBody(*rig, body->markers_B, frames, options);
+  if (!result) return result.status();
+  out.result = std::move(*result);
   return out;
 }
 

@@ -17,8 +17,10 @@
 #include "adit/mapping/integrators.hpp"
 #include "adit/mapping/status.hpp"
 #include "adit/mapping/tsdf_volume.hpp"
+#include "adit/tracking/camera.hpp"
 #include "adit/tracking/line_scanner.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
+#include "adit/tracking/tracker_calibration.hpp"
 
 namespace adit::test {
 
@@ -53,9 +55,32 @@ struct HandheldChainResult {
 // dataset's (open, frames), a missing body / rig / sensor ("scanner_leds", ...), the chain's.
 // true_scanner_calibration (diagnostics only): the LineScanner gets the scanner's true cameras
 // and rig from the ground truth instead of the manifest's perturbed ones.
+// tracker1_rig (default none: the manifest's): tracker 1's rig as corrected by a field
+// calibration (calibrateTracker1); its rectification is then recomputed from it.
 StatusOr<HandheldChainResult> runHandheldChain(const std::filesystem::path& dataset_dir,
                                                const tracking::LineScannerOptions& options = {},
-                                               bool true_scanner_calibration = false);
+                                               bool true_scanner_calibration = false,
+                                               const tracking::StereoRig* tracker1_rig = nullptr);
+
+// The field self-calibration of tracker 1 (tracker_calibration.hpp) from a rendered handheld
+// dataset with motion "calibration" (the scanner's LEDs moved through tracker 1's view; only
+// tracker 1's LED images are read): LED tracking on the manifest's rig and rectification, the
+// scanner's body found by fitBody in every frame, its LEDs' raw pixels into
+// calibrateTrackerWithBody. Also the true rig (ground truth) for scoring. Errors: the dataset's,
+// a missing body / rig ("scanner_leds", "tracker1_stereo"), the calibration's.
+struct Tracker1Calibration {
+  tracking::TrackerCalibrationResult result;
+  tracking::StereoRig manifest_rig;  // what the chain uses without the calibration
+  tracking::StereoRig true_rig;      // ground truth, for scoring only
+  std::size_t steps = 0;             // frames in the dataset
+  std::size_t body_frames = 0;       // frames in which the body was found
+  // Per frame (diagnostics): LEDs tracker 1 triangulated, and the body's LEDs identified (0:
+  // body not found).
+  std::vector<std::size_t> leds, body_leds;
+};
+StatusOr<Tracker1Calibration> calibrateTracker1(
+    const std::filesystem::path& calibration_dataset_dir,
+    const tracking::TrackerCalibrationOptions& options = {});
 
 // Fuses every line of `result` into `volume` in W: T_W_S = true T_W_T1 * the chain's T_T1_S
 // (tracker 1's placement in W is the only ground truth used). Returns the first error.

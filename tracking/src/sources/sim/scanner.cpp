@@ -448,11 +448,18 @@ StereoRig makeStereoTracker(const std::string& name, const StereoTrackerConfig& 
 
 StatusOr<ScannerMotion> makeScannerMotion(const Scene& scene, const std::string& motion,
                                           const ScannerMotionConfig& c) {
-  const bool sweep = motion == "sweep";
+  const bool calibration = motion == "calibration";
+  // The calibration motion places tracker 1 exactly as "sweep" does (same height profile).
+  const bool sweep = motion == "sweep" || calibration;
   const bool pass = motion == "pass";
   if (!sweep && !pass && motion != "longrange") {
-    return Status::invalidArgument("motion",
-                                   "unknown motion for the handheld rig (sweep, longrange, pass)");
+    return Status::invalidArgument(
+        "motion", "unknown motion for the handheld rig (sweep, longrange, pass, calibration)");
+  }
+  if (calibration && !(c.calibration_near_m > 0 && c.calibration_far_m >= c.calibration_near_m &&
+                       c.calibration_duration_s > 0 && std::isfinite(c.calibration_tilt_deg))) {
+    return Status::invalidArgument("calibration_near_m",
+                                   "calibration: need 0 < near <= far and a positive duration");
   }
   if (c.frame_rate_hz <= 0) return Status::invalidArgument("frame_rate_hz", "must be positive");
   if (pass && !(c.pass_line_spacing_m > 0))
@@ -541,6 +548,43 @@ StatusOr<ScannerMotion> makeScannerMotion(const Scene& scene, const std::string&
   out.T_W_T1 = lookAt(eye1, target1);
   out.T_W_T2 = out.T_W_T1;
   out.T_W_T2.translation() = eye1 + Eigen::Vector3d(c.tracker_spacing_m, 1.3, 0);
+  if (calibration) {
+    // Replace the sweep's path by the calibration path in tracker 1's frame (x right, y down,
+    // z forward), eased so that the LED tracks' constant-velocity prediction holds.
+    out.T_W_S.clear();
+    out.stamp_ns.clear();
+    const double Tc = c.calibration_duration_s;
+    const auto n_frames = static_cast<std::size_t>(std::floor(Tc * c.frame_rate_hz)) + 1;
+    const double tilt = c.calibration_tilt_deg * kPi / 180.0;
+    Eigen::Vector3d prev = Eigen::Vector3d::Zero();
+    out.path_length_m = 0;
+    for (std::size_t k = 0; k < n_frames; ++k) {
+      const double t = static_cast<double>(k) / c.frame_rate_hz;
+      const double u = t / Tc;
+      const double d = c.calibration_near_m +
+                       (c.calibration_far_m - c.calibration_near_m) * 0.5 * (1 - std::cos(kPi * u));
+      // Across the view from left to right about the middle of the stereo overlap (x = half the
+      // baseline, calibration_centre_x_m); near tracker 1 the overlap is narrow (at 1.2 m only
+      // about 0.6 m wide at 50 deg and a 0.5 m baseline), so the lateral swing grows with d.
+      const double swing = 0.3 * std::max(0.0, d - 0.9);
+      const Eigen::Vector3d p_T1(c.calibration_centre_x_m - swing * std::cos(kPi * u),
+                                 0.15 * d * std::sin(2 * kPi * u) - 0.05 * d, d);
+      Eigen::Isometry3d T_W_S = Eigen::Isometry3d::Identity();
+      T_W_S.linear() =
+          R0 *
+          Eigen::AngleAxisd(tilt * std::sin(2 * kPi * u + 0.3), Eigen::Vector3d::UnitX())
+              .toRotationMatrix() *
+          Eigen::AngleAxisd(tilt * std::sin(2 * kPi * u + 2.0), Eigen::Vector3d::UnitY())
+              .toRotationMatrix() *
+          Eigen::AngleAxisd(0.5 * tilt * std::sin(kPi * u), Eigen::Vector3d::UnitZ())
+              .toRotationMatrix();
+      T_W_S.translation() = out.T_W_T1 * p_T1;
+      if (k > 0) out.path_length_m += (T_W_S.translation() - prev).norm();
+      prev = T_W_S.translation();
+      out.T_W_S.push_back(T_W_S);
+      out.stamp_ns.push_back(static_cast<std::int64_t>(std::llround(t * 1e9)));
+    }
+  }
   return out;
 }
 

@@ -181,12 +181,15 @@ Status runHandheldSimulation(const SimulationConfig& c,
     projector.config = scanner->laser;
     const Eigen::Isometry3d T_W_L = T_W_S * scanner->T_S_L;
     const Eigen::Isometry3d T_W_R = T_W_L * scanner->rig.T_L_R;
-    auto sl = stripe_renderer.render(scanner->rig.left, T_W_L, projector, mix(c.seed, 4 * k));
-    if (!sl) return sl.status();
-    auto sr = stripe_renderer.render(scanner->rig.right, T_W_R, projector, mix(c.seed, 4 * k + 1));
-    if (!sr) return sr.status();
-    if (auto s = write(scanner->rig.left.name, k, stamp, sl->image); !s) return s;
-    if (auto s = write(scanner->rig.right.name, k, stamp, sr->image); !s) return s;
+    if (hc.render_scanner_frames) {
+      auto sl = stripe_renderer.render(scanner->rig.left, T_W_L, projector, mix(c.seed, 4 * k));
+      if (!sl) return sl.status();
+      auto sr =
+          stripe_renderer.render(scanner->rig.right, T_W_R, projector, mix(c.seed, 4 * k + 1));
+      if (!sr) return sr.status();
+      if (auto s = write(scanner->rig.left.name, k, stamp, sl->image); !s) return s;
+      if (auto s = write(scanner->rig.right.name, k, stamp, sr->image); !s) return s;
+    }
 
     std::vector<Eigen::Vector3d> leds_W;
     for (std::size_t i = 0; i < scanner->leds_S.size(); ++i) {
@@ -206,6 +209,7 @@ Status runHandheldSimulation(const SimulationConfig& c,
       const std::vector<Eigen::Vector3d>* leds;
     } trackers[2] = {{&tracker1, motion->T_W_T1, &seen_by_1}, {&tracker2, motion->T_W_T2, &leds_W}};
     for (int t = 0; t < 2; ++t) {
+      if (t == 1 && !hc.render_tracker2_frames) continue;
       const StereoRig& rig = *trackers[t].rig;
       const std::uint64_t seed = mix(c.seed, 4 * k + 2 + static_cast<std::uint64_t>(t) * 7919);
       auto l = led_renderer.render(rig.left, trackers[t].T_W_T, *trackers[t].leds, seed);

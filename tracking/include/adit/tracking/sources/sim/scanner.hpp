@@ -231,6 +231,19 @@ struct ScannerMotionConfig {
   double tracker_height_m = 1.2;
   double wobble_deg = 4.0;  // hand wobble amplitude (roll and pitch)
   double wobble_lateral_m = 0.02;
+  // "calibration": the trackers' field calibration (tracker_calibration.hpp): the scanner, its
+  // LEDs a known marker body, carried once from calibration_near_m to calibration_far_m in front
+  // of tracker 1 (placed as for "sweep"), through the middle of the stereo overlap
+  // (calibration_centre_x_m along tracker 1's x), from one side of its view to the other (a swing
+  // of +-0.3 (d - 0.9 m): the overlap is narrow near the tracker) and up and down (+-0.15 d),
+  // turned by up to calibration_tilt_deg about each of its axes, over calibration_duration_s.
+  // Slow enough for the LED tracks (about 20 px per frame at the whole-chain tests' tracker
+  // resolution, accelerations of a few pixels per frame squared at most).
+  double calibration_centre_x_m = 0.25;  // half the default tracker baseline
+  double calibration_near_m = 1.2;
+  double calibration_far_m = 3.2;
+  double calibration_tilt_deg = 35.0;
+  double calibration_duration_s = 4.0;
 };
 
 struct ScannerMotion {
@@ -241,6 +254,7 @@ struct ScannerMotion {
   double path_length_m = 0;
 };
 // "sweep": back and forth once over the scene origin along x (cosine-eased, with hand wobble);
+// "calibration": see calibration_near_m (tracker 1 as for "sweep" with the same config);
 // "longrange": from long_range_start_m to start + length from tracker 1 along +x, over the scene
 // origin half way; "pass": see pass_length_m. The scanner looks down (z_S = -z_W) and keeps the
 // working distance above a smoothed profile of the surface (rays cast down). kInvalidArgument
@@ -264,6 +278,10 @@ struct HandheldSimConfig {
     m.half_extent_m = Eigen::Vector3d(0.35, 0.1, 0.08);
     return m;
   }();
+  // Which images are rendered and written (a tracker calibration run, motion "calibration",
+  // needs only tracker 1's LED images); the poses and the manifest are written in full.
+  bool render_scanner_frames = true;
+  bool render_tracker2_frames = true;
   // Errors of the "calibrated" laser plane in the manifest (the true one is ground truth).
   double laser_plane_rotation_deg_sigma = 0.01;
   double laser_plane_offset_m_sigma = 5e-5;
