@@ -91,6 +91,10 @@ struct Options {
   // --true-calibration: track with the simulator's true rigs instead of the manifest's
   // perturbed ones (how much of the drift the calibration error alone explains).
   bool true_calibration = false;
+  // --offset-calibration on|off: VisualOdometryConfig::estimate_disparity_offset (default: the
+  // config's); --offset-apply-sigma S: disparity_offset_apply_sigma_px.
+  std::optional<bool> offset_calibration;
+  double offset_apply_sigma_px = -1;
   double reanchor_m = -1;  // --reanchor-m M: VisualOdometryConfig::reanchor_distance_m (0 = off)
   // --diagnose-map: why seen ground truth is missing from the true-pose map and what its 5-30
   // cm samples are (map_evaluation.hpp, diagnoseMapCompletion / diagnoseMapAccuracy); keeps a
@@ -117,6 +121,15 @@ struct CalibrationEffect {
   double rotation_deg = 0;
   double residual_rms_m = 0;
   double depth_error_rel_2m = 0, depth_error_rel_5m = 0;  // (Z' - Z) / Z on the optical axis
+  // The disparity offset delta that the calibrated rig's depth lacks (VisualOdometryConfig::
+  // estimate_disparity_offset: Z = f b / (d + doffs + delta)): (Z' - Z) / Z = delta Z' / (f b)
+  // plus a constant scale, so delta = f b x the slope of a line fitted to the relative depth
+  // error against depth (f b of the calibrated rig's rectification): over the whole grid of
+  // view points at 1-8 m (what a single offset per rig best explains; the distortion and
+  // principal point errors make the error vary across the image too), and on the optical axis
+  // alone. NaN when the rectification fails.
+  double disparity_offset_px = std::nan("");
+  double disparity_offset_axial_px = std::nan("");
 };
 
 Eigen::Vector3d triangulateMidpoint(const StereoRig& rig, const Eigen::Vector2d& uL,
@@ -139,6 +152,7 @@ CalibrationEffect calibrationEffect(const StereoRig& truth, const StereoRig& cal
     const Eigen::Vector2d uR = truth.right.project(truth.T_L_R.inverse() * p_L);
     return triangulateMidpoint(rig, uL, uR);
   };
+  std::vector<std::pair<double, double>> depth_errors;  // (Z, (Z' - Z) / Z) in L
   for (double depth : {1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0}) {
     for (int iy = 1; iy < 8; ++iy) {
       for (int ix = 1; ix < 8; ++ix) {
@@ -147,7 +161,9 @@ CalibrationEffect calibrationEffect(const StereoRig& truth, const StereoRig& cal
         const Eigen::Vector2d uR = truth.right.project(truth.T_L_R.inverse() * p_L);
         if (uR.x() < 0 || uR.x() >= truth.right.width_px) continue;
         x.push_back(T_B_L * p_L);
-        y.push_back(T_B_L * pointAt(calibrated, p_L));
+        const Eigen::Vector3d q_L = pointAt(calibrated, p_L);
+        y.push_back(T_B_L * q_L);
+        depth_errors.emplace_back(p_L.z(), (q_L.z() - p_L.z()) / p_L.z());
       }
     }
   }
@@ -176,6 +192,24 @@ CalibrationEffect calibrationEffect(const StereoRig& truth, const StereoRig& cal
   };
   out.depth_error_rel_2m = axial(2.0);
   out.depth_error_rel_5m = axial(5.0);
+  if (auto rect = StereoRectifier::create(calibrated)) {
+    const double fb = rect->geometry().fx_px * rect->geometry().baseline_m;
+    const auto slope = [](const std::vector<std::pair<double, double>>& ze) {
+      double sz = 0, se = 0, szz = 0, sze = 0, m = 0;
+      for (const auto& [z, e] : ze) {
+        sz += z;
+        se += e;
+        szz += z * z;
+        sze += z * e;
+        m += 1;
+      }
+      return (m * sze - sz * se) / (m * szz - sz * sz);
+    };
+    out.disparity_offset_px = fb * slope(depth_errors);
+    std::vector<std::pair<double, double>> on_axis;
+    for (double z = 1.0; z <= 8.0; z += 0.5) on_axis.emplace_back(z, axial(z));
+    out.disparity_offset_axial_px = fb * slope(on_axis);
+  }
   return out;
 }
 
@@ -558,6 +592,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     }
     bench::note("  --true-calibration: tracking with the simulator's true rigs");
   }
+  std::vector<double> true_offset_px;  // per rig, the calibration error's (0 with the truth)
   {
     sim::VehicleRigConfig vc;
     vc.width_px = o.width;
@@ -566,11 +601,13 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     for (std::size_t r = 0; r < std::min(truth_rigs.rigs.size(), body->rigs.size()); ++r) {
       const CalibrationEffect ce =
           calibrationEffect(truth_rigs.rigs[r], body->rigs[r].rig, truth_rigs.T_V_L[r]);
+      true_offset_px.push_back(ce.disparity_offset_px);
       bench::note(
           "  calibration error alone, rig %zu: scale %+.5f, rotation %.4f deg, residual %.4f m "
-          "rms; depth error on the axis %+.4f %% at 2 m, %+.4f %% at 5 m",
+          "rms; depth error on the axis %+.4f %% at 2 m, %+.4f %% at 5 m; disparity offset "
+          "%+.3f px over the view (%+.3f px on the axis)",
           r, ce.scale_minus_1, ce.rotation_deg, ce.residual_rms_m, 100 * ce.depth_error_rel_2m,
-          100 * ce.depth_error_rel_5m);
+          100 * ce.depth_error_rel_5m, ce.disparity_offset_px, ce.disparity_offset_axial_px);
     }
   }
   std::map<std::int64_t, Eigen::Isometry3d> truth;
@@ -595,6 +632,12 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   if (o.sgbm_mode) config.stereo.sgbm_mode = *o.sgbm_mode;
   if (o.max_fused_sigma_m > 0) config.max_fused_sigma_m = o.max_fused_sigma_m;
   if (o.reanchor_m >= 0) config.reanchor_distance_m = o.reanchor_m;
+  if (o.offset_calibration) config.estimate_disparity_offset = *o.offset_calibration;
+  if (o.offset_apply_sigma_px >= 0)
+    config.disparity_offset_apply_sigma_px = o.offset_apply_sigma_px;
+  bench::note("  disparity-offset self-calibration %s (applied below %.3f px 1-sigma)",
+              config.estimate_disparity_offset ? "on" : "off",
+              config.disparity_offset_apply_sigma_px);
   mapping::TsdfVolume volume(volumeConfig());
   mapping::KeyframeStore keyframes;
   LocalTrackingMap map(&volume, &keyframes, config.max_depth_m);
@@ -644,7 +687,9 @@ int runOne(const Options& o, double speed, bench::Report& report) {
                  "sigma_m,ref_k,ref_returning,ref_gap_m,link_x,link_y,link_z,link_rot_deg,"
                  "ref_err_m,link_nees_t,link_nees_r,link_nees_6,link_sigma_t_m,variance_factor,"
                  "chain_sx,chain_sy,chain_sz,scale_sx,scale_sy,scale_sz,chain_nees_t,"
-                 "chain_roll_deg,chain_pitch_deg,chain_yaw_deg,sigma_prior_m,link_nees_t_post\n");
+                 "chain_roll_deg,chain_pitch_deg,chain_yaw_deg,sigma_prior_m,link_nees_t_post,"
+                 "offset0_px,offset0_sigma_px,offset0_applied_px,offset1_px,offset1_sigma_px,"
+                 "offset1_applied_px\n");
   }
   std::map<mapping::ViewId, ViewRecord> view_records;
   const auto t0 = Clock::now();
@@ -758,11 +803,22 @@ int runOne(const Options& o, double speed, bench::Report& report) {
       const Eigen::Matrix3d Cr =
           R_true.transpose() * tracked->chain_covariance.bottomRightCorner<3, 3>() * R_true;
       const double nc = Cc.trace() > 0 ? e.dot(Cc.ldlt().solve(e)) : 0.0;
-      std::fprintf(trace, ",%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.4f,%.4f,%.4f,%.4f,%.5f,%.4f\n",
+      std::fprintf(trace, ",%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.4f,%.4f,%.4f,%.4f,%.5f,%.4f",
                    std::sqrt(Cc(0, 0)), std::sqrt(Cc(1, 1)), std::sqrt(Cc(2, 2)), ss.x(), ss.y(),
                    ss.z(), nc, std::sqrt(Cr(0, 0)) * 180.0 / M_PI,
                    std::sqrt(Cr(1, 1)) * 180.0 / M_PI, std::sqrt(Cr(2, 2)) * 180.0 / M_PI,
                    sigma_prior_m, nees_post);
+      // The disparity-offset self-calibration per rig (empty when off).
+      const DriftStatistics& ds = (*vo)->drift();
+      for (std::size_t r = 0; r < 2; ++r) {
+        if (r < ds.disparity_offset_px.size()) {
+          std::fprintf(trace, ",%.4f,%.4f,%.4f", ds.disparity_offset_px[r],
+                       ds.disparity_offset_sigma_px[r], ds.disparity_offset_applied_px[r]);
+        } else {
+          std::fprintf(trace, ",,,");
+        }
+      }
+      std::fprintf(trace, "\n");
     }
     if (tracked->state != TrackingState::kLost) {
       Status s = fuseInto(returning ? inbound : outbound, *tracked, config.max_depth_m);
@@ -849,6 +905,20 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     report.info("sigma_factor_a_priori_" + tag,
                 std::max(sigma_prior_m / actual_error_m, actual_error_m / sigma_prior_m), 2);
   report.info("lost_frames_" + tag, static_cast<double>(d.lost), 0);
+  // The self-calibrated disparity offsets (VisualOdometryConfig::estimate_disparity_offset)
+  // next to the calibration error's own (CalibrationEffect::disparity_offset_px).
+  for (std::size_t r = 0; r < d.disparity_offset_px.size(); ++r) {
+    const std::string rig = "rig" + std::to_string(r) + "_" + tag;
+    const double truth_px = r < true_offset_px.size() ? true_offset_px[r] : std::nan("");
+    bench::note(
+        "  disparity offset rig %zu: estimated %+.3f +- %.3f px (applied %+.3f, %zu "
+        "observations), calibration error's %+.3f px",
+        r, d.disparity_offset_px[r], d.disparity_offset_sigma_px[r],
+        d.disparity_offset_applied_px[r], d.disparity_offset_observations, truth_px);
+    report.info("disparity_offset_px_" + rig, d.disparity_offset_px[r], 3);
+    report.info("disparity_offset_sigma_px_" + rig, d.disparity_offset_sigma_px[r], 3);
+    report.info("disparity_offset_true_px_" + rig, truth_px, 3);
+  }
   if (d.error_pct_of_distance)  // the tracker's own figure (over its estimated path length)
     report.info("tracker_reported_error_pct_" + tag, *d.error_pct_of_distance, 3);
 
@@ -1059,6 +1129,10 @@ int main(int argc, char** argv) {
       o.trace = argv[++i];
     else if (std::strcmp(argv[i], "--true-calibration") == 0)
       o.true_calibration = true;
+    else if (arg("--offset-calibration"))
+      o.offset_calibration = std::strcmp(argv[++i], "off") != 0;
+    else if (arg("--offset-apply-sigma"))
+      o.offset_apply_sigma_px = std::atof(argv[++i]);
     else if (std::strcmp(argv[i], "--diagnose-map") == 0)
       o.diagnose_map = true;
     else if (arg("--mesh-min-weight"))
@@ -1075,6 +1149,7 @@ int main(int argc, char** argv) {
           "[--height H] [--seed S] [--progress-every N] [--dump K DIR] [--downsample 1|2|4] "
           "[--sgbm-mode 5path|3way|8path|hh4] "
           "[--max-fused-sigma M] [--stop-after N] [--trace FILE.csv] [--true-calibration] "
+          "[--offset-calibration on|off] [--offset-apply-sigma S] "
           "[--reanchor-m M] [--diagnose-map] [--mesh-min-weight W] "
           "[--mesh-weight-sweep W1,W2,...]\n");
       return 2;

@@ -66,6 +66,7 @@ adit_add_test(tracking_tests
           unit/tracking/test_absolute_orientation.cpp
           unit/tracking/test_features.cpp
           unit/tracking/test_visual_odometry.cpp
+          unit/tracking/test_vo_disparity_offset.cpp
           unit/tracking/test_led_tracking.cpp
           unit/tracking/test_tracker_chain.cpp
           unit/tracking/test_registration.cpp

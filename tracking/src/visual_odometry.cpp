@@ -174,6 +174,15 @@ Status VisualOdometryConfig::validate() const {
   if (!(sigma_stereo_yaw_rad >= 0)) {
     return Status::invalidArgument("sigma_stereo_yaw_rad", "must be >= 0");
   }
+  if (!(disparity_offset_apply_sigma_px >= 0) || !std::isfinite(disparity_offset_apply_sigma_px)) {
+    return Status::invalidArgument("disparity_offset_apply_sigma_px", "must be >= 0 and finite");
+  }
+  if (!(disparity_offset_min_sigma_px >= 0) || !std::isfinite(disparity_offset_min_sigma_px)) {
+    return Status::invalidArgument("disparity_offset_min_sigma_px", "must be >= 0 and finite");
+  }
+  if (!(disparity_offset_max_step_px > 0) || !std::isfinite(disparity_offset_max_step_px)) {
+    return Status::invalidArgument("disparity_offset_max_step_px", "must be positive and finite");
+  }
   if (!up_W.allFinite() || up_W.norm() < 1e-9) {
     return Status::invalidArgument("up_W", "must be a finite non-zero vector");
   }
@@ -372,6 +381,157 @@ StatusOr<PoseRefinement> refinePoseMahalanobis(
   return out;
 }
 
+// ----- Disparity-offset self-calibration ----------------------------------------------------
+
+void applyDisparityOffset(const Eigen::Isometry3d& T_B_Cr, double fb_px_m, double delta_px,
+                          Eigen::Vector3d* p_B, Eigen::Matrix3d* cov_B) {
+  if (delta_px == 0 || !(fb_px_m > 0)) return;
+  // d + doffs = f b / Z, so Z' = f b / (f b / Z + delta) = Z / (1 + delta Z / (f b)); the
+  // whole ray scales alike (X = (x - cx) Z / f). In B: p' = s p + (1 - s) t_B_Cr.
+  const double z = (T_B_Cr.inverse() * *p_B).z();
+  const double den = 1.0 + delta_px * z / fb_px_m;
+  if (!(den > 0)) return;  // beyond infinity: left as it is (the horopter never gets there)
+  const double s = 1.0 / den;
+  *p_B = s * *p_B + (1.0 - s) * T_B_Cr.translation();
+  if (cov_B) *cov_B *= s * s;
+}
+
+StatusOr<DisparityOffsetObservation> disparityOffsetObservation(
+    const PointList3d& points_a, const PointList3d& points_b, const PointCovList3d& cov_a,
+    const PointCovList3d& cov_b, const std::vector<std::uint32_t>& rig_a,
+    const std::vector<std::uint32_t>& rig_b, const std::vector<Eigen::Isometry3d>& T_B_Cr,
+    const std::vector<double>& fb_px_m, const Eigen::Isometry3d& T_A_B,
+    const std::vector<bool>& inliers) {
+  const std::size_t n = points_a.size();
+  if (points_b.size() != n)
+    return Status::invalidArgument("points_b", "size differs from points_a");
+  if (cov_a.size() != n) return Status::invalidArgument("cov_a", "one per point");
+  if (cov_b.size() != n) return Status::invalidArgument("cov_b", "one per point");
+  if (rig_a.size() != n) return Status::invalidArgument("rig_a", "one per point");
+  if (rig_b.size() != n) return Status::invalidArgument("rig_b", "one per point");
+  if (!inliers.empty() && inliers.size() != n) {
+    return Status::invalidArgument("inliers", "one per point (or empty)");
+  }
+  if (T_B_Cr.empty()) return Status::invalidArgument("T_B_Cr", "at least one rig");
+  if (fb_px_m.size() != T_B_Cr.size()) return Status::invalidArgument("fb_px_m", "one per rig");
+  for (double fb : fb_px_m) {
+    if (!(fb > 0)) return Status::invalidArgument("fb_px_m", "must be positive");
+  }
+  if (!finitePose(T_A_B)) return Status::invalidArgument("T_A_B", "not finite");
+  const auto R = static_cast<Eigen::Index>(T_B_Cr.size());
+  for (std::size_t i = 0; i < n; ++i) {
+    if (rig_a[i] >= T_B_Cr.size()) return Status::invalidArgument("rig_a", "rig out of range");
+    if (rig_b[i] >= T_B_Cr.size()) return Status::invalidArgument("rig_b", "rig out of range");
+  }
+  // r_i = a_i - (R b_i + t); d r / d xi = M_i = [-I, [R b_i]x] (refinePoseMahalanobis); a
+  // point of rig k at Cr depth z moves by d p / d delta = -(p - t_B_Cr) z / (f b) (first order
+  // of applyDisparityOffset, exact at the linearisation point), so d r / d delta_a = that of
+  // a_i and d r / d delta_b = -R (that of b_i).
+  PoseCovariance6d Hxx = PoseCovariance6d::Zero();
+  Eigen::MatrixXd Hxd = Eigen::MatrixXd::Zero(6, R);
+  Eigen::MatrixXd Hdd = Eigen::MatrixXd::Zero(R, R);
+  Vector6d gx = Vector6d::Zero();
+  Eigen::VectorXd gd = Eigen::VectorXd::Zero(R);
+  const Eigen::Matrix3d& Rot = T_A_B.linear();
+  std::size_t used = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    if (!inliers.empty() && !inliers[i]) continue;
+    const Eigen::Vector3d Rb = Rot * points_b[i];
+    const Eigen::Vector3d r = points_a[i] - (Rb + T_A_B.translation());
+    const Eigen::Matrix3d W = (cov_a[i] + Rot * cov_b[i] * Rot.transpose()).inverse();
+    if (!W.allFinite() || !r.allFinite()) continue;
+    Eigen::Matrix<double, 3, 6> M;
+    M.leftCols<3>() = -Eigen::Matrix3d::Identity();
+    M.rightCols<3>() = skew(Rb);
+    // The two offset columns (rig a's and rig b's; they add when both are one rig), kept in
+    // fixed-size vectors and scattered by hand.
+    const std::size_t ra = rig_a[i], rb = rig_b[i];
+    const Eigen::Isometry3d& Ta = T_B_Cr[ra];
+    const Eigen::Isometry3d& Tb = T_B_Cr[rb];
+    const Eigen::Vector3d da =
+        -(points_a[i] - Ta.translation()) * ((Ta.inverse() * points_a[i]).z() / fb_px_m[ra]);
+    const Eigen::Vector3d db =
+        Rot * (points_b[i] - Tb.translation()) * ((Tb.inverse() * points_b[i]).z() / fb_px_m[rb]);
+    const Eigen::Vector3d Wda = W * da, Wdb = W * db;
+    const Vector6d MWda = M.transpose() * Wda, MWdb = M.transpose() * Wdb;
+    const auto ia = static_cast<Eigen::Index>(ra), ib = static_cast<Eigen::Index>(rb);
+    for (Eigen::Index j = 0; j < 6; ++j) {
+      Hxd(j, ia) += MWda(j);
+      Hxd(j, ib) += MWdb(j);
+    }
+    Hdd(ia, ia) += da.dot(Wda);
+    Hdd(ib, ib) += db.dot(Wdb);
+    Hdd(ia, ib) += da.dot(Wdb);
+    Hdd(ib, ia) += db.dot(Wda);
+    Hxx += M.transpose() * W * M;
+    gx += M.transpose() * W * r;
+    gd(ia) += Wda.dot(r);
+    gd(ib) += Wdb.dot(r);
+    ++used;
+  }
+  if (used < 3) return Status::invalidArgument("inliers", "fewer than 3 usable points");
+  const Eigen::LDLT<PoseCovariance6d> ldlt(Hxx);
+  if (ldlt.info() != Eigen::Success)
+    return Status::invalidArgument("points_b", "degenerate point set");
+  const Eigen::MatrixXd HxxInvHxd = ldlt.solve(Hxd);
+  const Vector6d HxxInvGx = ldlt.solve(gx);
+  DisparityOffsetObservation out;
+  out.information = Hdd - Hxd.transpose() * HxxInvHxd;
+  out.information = 0.5 * (out.information + out.information.transpose());
+  out.gradient = gd - Hxd.transpose() * HxxInvGx;
+  if (!out.information.allFinite() || !out.gradient.allFinite())
+    return Status::invalidArgument("points_b", "degenerate point set");
+  return out;
+}
+
+DisparityOffsetFilter::DisparityOffsetFilter(const std::vector<double>& prior_sigma_px) {
+  const auto R = static_cast<Eigen::Index>(prior_sigma_px.size());
+  information_ = Eigen::MatrixXd::Zero(R, R);
+  eta_ = Eigen::VectorXd::Zero(R);
+  for (Eigen::Index r = 0; r < R; ++r) {
+    const double s = prior_sigma_px[static_cast<std::size_t>(r)];
+    // A zero prior sigma pins the offset at 0 (a huge information); an infinite one is flat.
+    information_(r, r) = s > 0 ? 1.0 / (s * s) : 1e12;
+  }
+  pending_information_ = Eigen::MatrixXd::Zero(R, R);
+  pending_eta_ = Eigen::VectorXd::Zero(R);
+}
+
+void DisparityOffsetFilter::observe(std::uint64_t key,
+                                    const DisparityOffsetObservation& observation,
+                                    const Eigen::VectorXd& linearisation_px) {
+  const Eigen::Index R = information_.rows();
+  if (observation.information.rows() != R || observation.information.cols() != R ||
+      observation.gradient.size() != R || linearisation_px.size() != R)
+    return;
+  if (have_pending_ && key != pending_key_) {
+    information_ += pending_information_;
+    eta_ += pending_eta_;
+    ++committed_;
+  }
+  // The observation of the offsets: z = lin - I^-1 g with information I, i.e. I z = I lin - g.
+  pending_information_ = observation.information;
+  pending_eta_ = observation.information * linearisation_px - observation.gradient;
+  pending_key_ = key;
+  have_pending_ = true;
+}
+
+Eigen::VectorXd DisparityOffsetFilter::estimate() const {
+  if (information_.rows() == 0) return Eigen::VectorXd();
+  const Eigen::MatrixXd I =
+      have_pending_ ? Eigen::MatrixXd(information_ + pending_information_) : information_;
+  const Eigen::VectorXd e = have_pending_ ? Eigen::VectorXd(eta_ + pending_eta_) : eta_;
+  return I.ldlt().solve(e);
+}
+
+Eigen::MatrixXd DisparityOffsetFilter::covariance() const {
+  const Eigen::Index R = information_.rows();
+  if (R == 0) return Eigen::MatrixXd();
+  const Eigen::MatrixXd I =
+      have_pending_ ? Eigen::MatrixXd(information_ + pending_information_) : information_;
+  return I.ldlt().solve(Eigen::MatrixXd::Identity(R, R));
+}
+
 // ----- The tracker ------------------------------------------------------------------------
 
 namespace {
@@ -413,6 +573,10 @@ struct Registration {
   PoseCovariance6d C_W_Br_reported = PoseCovariance6d::Zero();
   MatchStatistics stats;
   std::vector<std::size_t> inliers_per_rig;
+  // What it says about the rigs' disparity offsets (config estimate_disparity_offset), with
+  // the offsets its points were computed with.
+  std::optional<DisparityOffsetObservation> offset_observation;
+  Eigen::VectorXd offset_linearisation;
 };
 
 class VisualOdometryImpl final : public VisualOdometry {
@@ -424,6 +588,23 @@ class VisualOdometryImpl final : public VisualOdometry {
     next_view_ = config_.first_view_id;
     up_W_ = config_.up_W.normalized();
     for (const RigState& rs : rigs_) T_B_Cr_.push_back(rs.T_B_Cr);
+    // The offsets' prior: the calibration's 1-sigma per rig (principal points and the rig's
+    // yaw, see the config).
+    for (const RigState& rs : rigs_) {
+      const double f_sigma_yaw = rs.geometry.fx_px * config_.sigma_stereo_yaw_rad;
+      offset_prior_sigma_.push_back(
+          std::sqrt(config_.sigma_disparity_offset_px * config_.sigma_disparity_offset_px +
+                    f_sigma_yaw * f_sigma_yaw));
+      fb_.push_back(rs.geometry.fx_px * rs.geometry.baseline_m);
+    }
+    offset_applied_.assign(rigs_.size(), 0.0);
+    offset_active_.assign(rigs_.size(), false);
+    if (config_.estimate_disparity_offset) {
+      offset_filter_ = DisparityOffsetFilter(offset_prior_sigma_);
+      drift_.disparity_offset_px.assign(rigs_.size(), 0.0);
+      drift_.disparity_offset_sigma_px = offset_prior_sigma_;
+      drift_.disparity_offset_applied_px.assign(rigs_.size(), 0.0);
+    }
   }
 
   StatusOr<TrackedFrame> process(const StereoFrameSet& frames) override;
@@ -496,6 +677,26 @@ class VisualOdometryImpl final : public VisualOdometry {
   }
   double scale_variance_sum_ = 0;
   std::size_t scale_variance_n_ = 0;
+  // Disparity-offset self-calibration (config estimate_disparity_offset): per rig the prior
+  // 1-sigma, f b, the offset applied to depth, whether the estimate is applied (its sigma
+  // reached the threshold once), and the filter.
+  std::vector<double> offset_prior_sigma_;
+  std::vector<double> fb_;
+  std::vector<double> offset_applied_;
+  std::vector<bool> offset_active_;
+  DisparityOffsetFilter offset_filter_;
+  // The 1-sigma of rig r's remaining offset error: the prior's until the estimate is applied,
+  // then the estimate's own and its distance from the applied offset.
+  double offsetSigma(std::size_t r) const {
+    if (!config_.estimate_disparity_offset || !offset_active_[r]) return offset_prior_sigma_[r];
+    const Eigen::VectorXd e = offset_filter_.estimate();
+    const Eigen::MatrixXd P = offset_filter_.covariance();
+    const auto i = static_cast<Eigen::Index>(r);
+    const double gap = e(i) - offset_applied_[r];
+    const double sigma = std::sqrt(std::max(0.0, P(i, i)) + gap * gap);
+    // Never below the floor the runs support, never above the prior (see the config).
+    return std::min(offset_prior_sigma_[r], std::max(sigma, config_.disparity_offset_min_sigma_px));
+  }
   // Cache of the deserialised reference features.
   mapping::ViewId cached_id_ = mapping::kNoView;
   mapping::Keyframe cached_keyframe_;
@@ -573,7 +774,8 @@ StatusOr<std::vector<RigFrame>> VisualOdometryImpl::perRig(const StereoFrameSet&
     const StereoGeometry& g = rs.geometry;
     rf.depth_m.create(rf.disparity.disparity_px.size(), CV_32FC1);
     const float fb = static_cast<float>(g.fx_px * g.baseline_m);
-    const float doffs = static_cast<float>(g.doffs_px);
+    // The disparity offset as calibrated plus the self-calibrated correction (see the config).
+    const float doffs = static_cast<float>(g.doffs_px + offset_applied_[k]);
     // Fused depth: up to max_depth_m and only where the dense map's 1-sigma depth noise,
     // z^2 s_d / (f b), stays within max_fused_sigma_m.
     const double sigma_d = config_.noise.sigma_disparity_px * config_.stereo.downsample;
@@ -714,6 +916,20 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
   auto matches = matchFeatures(*ref, T_B_Cr_, targets, T_Br_B_pred, C_pred, config_.noise,
                                config_.matching, &stats);
   if (!matches) return reg;
+  // The self-calibrated disparity offsets (see the config): the reference's stored points and
+  // the new frame's are raw (offset 0 relative to the calibration), both corrected alike here.
+  if (config_.estimate_disparity_offset) {
+    for (FeatureMatch& m : *matches) {
+      if (m.ref_rig < rigs_.size()) {
+        applyDisparityOffset(T_B_Cr_[m.ref_rig], fb_[m.ref_rig], offset_applied_[m.ref_rig],
+                             &m.p_ref_B, &m.cov_ref_B);
+      }
+      if (m.new_rig < rigs_.size()) {
+        applyDisparityOffset(T_B_Cr_[m.new_rig], fb_[m.new_rig], offset_applied_[m.new_rig],
+                             &m.p_new_B, &m.cov_new_B);
+      }
+    }
+  }
   reg.stats = stats;
   reg.matched = matches->size();
   if (matches->size() < std::max<std::size_t>(config_.min_inliers, 3)) return reg;
@@ -794,14 +1010,31 @@ Registration VisualOdometryImpl::registerTo(mapping::ViewId reference,
     for (std::size_t r = 0; r < rigs_.size(); ++r) {
       if (count[r] == 0) continue;
       const double w = static_cast<double>(count[r]) / static_cast<double>(n_inliers);
-      const double f_sigma_yaw = rigs_[r].geometry.fx_px * config_.sigma_stereo_yaw_rad;
-      const double sigma_offset =
-          std::sqrt(config_.sigma_disparity_offset_px * config_.sigma_disparity_offset_px +
-                    f_sigma_yaw * f_sigma_yaw);
+      // The prior's 1-sigma, or the self-calibration's residual one where it is applied.
+      const double sigma_offset = offsetSigma(r);
       const double rel = sigma_offset * sum[r] / static_cast<double>(count[r]);
       var += w * w * rel * rel;
     }
     reg.scale_variance = var;
+  }
+  // What this registration says about the offsets (pose marginalised), at the offsets applied.
+  if (config_.estimate_disparity_offset) {
+    std::vector<std::uint32_t> rig_a, rig_b;
+    bool rigs_known = true;
+    for (const FeatureMatch& m : *matches) {
+      rig_a.push_back(m.ref_rig);
+      rig_b.push_back(m.new_rig);
+      rigs_known = rigs_known && m.ref_rig < rigs_.size() && m.new_rig < rigs_.size();
+    }
+    if (rigs_known) {
+      auto obs =
+          disparityOffsetObservation(a, b, ro.cov_a, ro.cov_b, rig_a, rig_b, T_B_Cr_, fb_, T, inl);
+      if (obs) {
+        reg.offset_observation = std::move(*obs);
+        reg.offset_linearisation = Eigen::Map<const Eigen::VectorXd>(
+            offset_applied_.data(), static_cast<Eigen::Index>(offset_applied_.size()));
+      }
+    }
   }
   reg.T_Br_B = T;
   reg.C_Br_B = symmetrised(C);
@@ -1108,6 +1341,30 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
   if (out.state == TrackingState::kTracked) {
     scale_variance_sum_ += reg.scale_variance;
     ++scale_variance_n_;
+  }
+  // Disparity-offset self-calibration: this registration's observation (keyed by its
+  // reference), then the applied offsets move towards a well-determined estimate.
+  if (config_.estimate_disparity_offset) {
+    if (out.state == TrackingState::kTracked && reg.offset_observation) {
+      offset_filter_.observe(reg.reference, *reg.offset_observation, reg.offset_linearisation);
+    }
+    const Eigen::VectorXd e = offset_filter_.estimate();
+    const Eigen::MatrixXd P = offset_filter_.covariance();
+    for (std::size_t r = 0; r < rigs_.size(); ++r) {
+      const auto i = static_cast<Eigen::Index>(r);
+      const double sigma = std::sqrt(std::max(0.0, P(i, i)));
+      if (sigma <= config_.disparity_offset_apply_sigma_px) offset_active_[r] = true;
+      if (offset_active_[r]) {
+        const double step =
+            std::clamp(e(i) - offset_applied_[r], -config_.disparity_offset_max_step_px,
+                       config_.disparity_offset_max_step_px);
+        offset_applied_[r] += step;
+      }
+      drift_.disparity_offset_px[r] = e(i);
+      drift_.disparity_offset_sigma_px[r] = sigma;
+      drift_.disparity_offset_applied_px[r] = offset_applied_[r];
+    }
+    drift_.disparity_offset_observations = offset_filter_.observations();
   }
   drift_.sigma_position_m = std::sqrt(std::max(0.0, out.covariance.topLeftCorner<3, 3>().trace()));
   const double var_heading = up_W_.dot(out.covariance.bottomRightCorner<3, 3>() * up_W_);

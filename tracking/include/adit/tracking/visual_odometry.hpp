@@ -131,6 +131,14 @@ struct DriftStatistics {
   // a percentage of distance travelled. Never used by the tracker, only for scoring.
   std::optional<double> position_error_m;
   std::optional<double> error_pct_of_distance;
+  // Online disparity-offset self-calibration (VisualOdometryConfig::estimate_disparity_offset;
+  // empty when off), per rig: the estimate of delta_r (Z = f b / (d + doffs + delta_r), px),
+  // its 1-sigma (the prior's until registrations inform it), the offset applied to the depth
+  // (registration and fusion) and the registrations that went into the estimate.
+  std::vector<double> disparity_offset_px;
+  std::vector<double> disparity_offset_sigma_px;
+  std::vector<double> disparity_offset_applied_px;
+  std::size_t disparity_offset_observations = 0;
 };
 
 // What the tracker needs from the map it builds: the view-bank query, the keyframes, and
@@ -201,6 +209,58 @@ StatusOr<PoseRefinement> refinePoseMahalanobis(
     const PointList3d& points_a, const PointList3d& points_b, const PointCovList3d& cov_a,
     const PointCovList3d& cov_b, const Eigen::Isometry3d& T_init, std::vector<bool> inliers = {},
     double mahalanobis_threshold_sq = 7.815, int rounds = 3);
+
+// ----- Disparity-offset self-calibration (VisualOdometryConfig::estimate_disparity_offset) --
+
+// A rig point p_B (body frame; the rig's rectified left camera at T_B_Cr, f b = fb_px_m)
+// computed with offset 0 recomputed for offset delta_px: Z' = f b / (f b / Z + delta), i.e.
+// p_Cr' = p_Cr / (1 + delta z / (f b)); the covariance scales by the square of that factor.
+void applyDisparityOffset(const Eigen::Isometry3d& T_B_Cr, double fb_px_m, double delta_px,
+                          Eigen::Vector3d* p_B, Eigen::Matrix3d* cov_B);
+
+// What one registration a_i ~ T_A_B b_i says about the rigs' offsets: the Gauss-Newton system
+// of sum_i r_i^T C_y,i^-1 r_i in (pose, offsets), evaluated at T_A_B and at the offsets the
+// points were computed with, with the pose marginalised by the Schur complement. `rig_a` /
+// `rig_b`: the rig of each point (index into T_B_Cr / fb_px_m); `inliers` empty = all.
+// information = H_dd - H_dx H_xx^-1 H_xd, gradient = g_d - H_dx H_xx^-1 g_x (so the offsets'
+// Gauss-Newton step from the linearisation point is -information^-1 gradient). Errors name the
+// inconsistent input ("rig_a", "T_B_Cr", ...).
+struct DisparityOffsetObservation {
+  Eigen::MatrixXd information;
+  Eigen::VectorXd gradient;
+};
+StatusOr<DisparityOffsetObservation> disparityOffsetObservation(
+    const PointList3d& points_a, const PointList3d& points_b, const PointCovList3d& cov_a,
+    const PointCovList3d& cov_b, const std::vector<std::uint32_t>& rig_a,
+    const std::vector<std::uint32_t>& rig_b, const std::vector<Eigen::Isometry3d>& T_B_Cr,
+    const std::vector<double>& fb_px_m, const Eigen::Isometry3d& T_A_B,
+    const std::vector<bool>& inliers = {});
+
+// Information filter over the rigs' offsets: prior N(0, diag(prior_sigma_px^2)); each
+// observation adds its information and its information-weighted value (linearised at the
+// offsets its points were computed with: information x linearisation - gradient). An
+// observation with the same key as the pending one replaces it (registrations to one
+// reference share that reference's point errors, so only the latest, the longest baseline,
+// counts); a new key commits the pending one. Not thread-safe.
+class DisparityOffsetFilter {
+ public:
+  explicit DisparityOffsetFilter(const std::vector<double>& prior_sigma_px = {});
+  void observe(std::uint64_t key, const DisparityOffsetObservation& observation,
+               const Eigen::VectorXd& linearisation_px);
+  Eigen::VectorXd estimate() const;
+  Eigen::MatrixXd covariance() const;
+  std::size_t observations() const { return committed_ + (have_pending_ ? 1 : 0); }
+  std::size_t rigs() const { return static_cast<std::size_t>(information_.rows()); }
+
+ private:
+  Eigen::MatrixXd information_;
+  Eigen::VectorXd eta_;
+  bool have_pending_ = false;
+  std::uint64_t pending_key_ = 0;
+  Eigen::MatrixXd pending_information_;
+  Eigen::VectorXd pending_eta_;
+  std::size_t committed_ = 0;
+};
 
 // One rig's depth of a tracked frame into a volume, as LocalTrackingMap::fuse does it: the
 // frame's view id, depths up to max_depth_m, weighted by the rig's stereo depth noise (002
@@ -337,6 +397,40 @@ struct VisualOdometryConfig {
   // place instead of adding its own. 0 = off.
   double reanchor_distance_m = 0.3;
   double reanchor_covariance_ratio = 0.9;
+  // Online self-calibration of each rig's disparity offset delta_r (beyond 002, which takes
+  // the calibration as given: its C_y has independent point errors only, so a bias shared by
+  // all of a rig's depths is neither estimated nor in its covariance). A wrong offset scales
+  // depth by 1 / (1 + delta z / (f b)): a depth-DEPENDENT scale, so a frame and its reference,
+  // which see the same features at different depths, disagree in a way no rigid motion
+  // explains, and the two rigidly joined rigs see different depths at once. Each accepted
+  // registration's Mahalanobis system is augmented with the rigs' offsets (the points of both
+  // frames depend on them), the pose is marginalised (Schur complement) and the offsets'
+  // information is accumulated over registrations (DisparityOffsetFilter; one observation per
+  // reference view, its latest registration, since registrations to one reference share its
+  // points' errors). Prior: 0 with sigma_disparity_offset_px and sigma_stereo_yaw_rad above.
+  // Once a rig's 1-sigma is at most disparity_offset_apply_sigma_px, its applied offset moves
+  // towards the estimate by at most disparity_offset_max_step_px per frame set (never a jump)
+  // and enters the depth of later frames (registration: the reference keyframe's stored raw
+  // points and the new frame's, corrected alike; fusion into the map); the calibration scale
+  // term of the reported covariance then uses the estimate's residual uncertainty,
+  // sqrt(sigma^2 + (estimate - applied)^2), clamped to [disparity_offset_min_sigma_px, the
+  // prior's], instead of the prior. Keyframe features stay raw
+  // (the calibration's own depth), so every registration corrects both sides with one offset.
+  // Measured (bench/README.md, tunnel_drift, 2026-12-13 evening): on the Edgar runs the
+  // estimate is NOT the calibration error's offset (seed 1, 0.4 / 0.5 m/s: rig 0 -0.06 / -0.07
+  // +- 0.03 px against -0.36, rig 1 +0.27 / +0.21 +- 0.03 against -0.04; with the true rigs
+  // rig 1 still gets +0.18 +- 0.08 after 300 frame sets), so something in the matched points
+  // that the offset model absorbs is not an offset, and the filter's sigma is an order of
+  // magnitude too small. Applied, it moved drift at the turn 0.88 -> 0.81 % at 0.4 m/s but
+  // 0.62 -> 0.78 % at 0.5 m/s (map RMS 2.68 -> 2.57 / 2.65 -> 2.53 cm). Hence off by default,
+  // and the scale term's residual 1-sigma is floored at disparity_offset_min_sigma_px (the
+  // largest estimate error measured there, 0.31 px), not shrunk to the filter's. The estimator
+  // itself is right where the offset is the only error (tests/unit/tracking/
+  // test_vo_disparity_offset.cpp: synthetic registrations and a rendered corridor).
+  bool estimate_disparity_offset = false;
+  double disparity_offset_apply_sigma_px = 0.1;
+  double disparity_offset_max_step_px = 0.005;
+  double disparity_offset_min_sigma_px = 0.31;
 
   // Names the bad field ("rigs[1].rig.left.fx_px", "reference_min_inlier_ratio", ...).
   Status validate() const;
