@@ -21,7 +21,10 @@
 // images, in the same order: the physical floor), ratio_to_memory_read (target <= 3),
 // opencv_remap_ms_per_pair (cv::remap of both images with precomputed fixed-point maps: what a
 // rectify-first pipeline pays before it has even looked for the stripe), the cold first pass and a
-// per-stage breakdown.
+// per-stage breakdown. previous_kernels_ms_per_pair: the same warm pipeline, alternately with the
+// current one in every repeat, with the kernels this bench's last change replaced (the
+// covariance's Jacobian by central differences; the extraction's earlier code is not kept).
+// --profile N runs only N warm pipeline passes (for perf).
 #include <tbb/global_control.h>
 
 #if defined(__AVX2__)
@@ -116,6 +119,7 @@ int main(int argc, char** argv) {
   fs::path cache;
   std::string scene_name = "plate";
   int pairs_n = 6, repeats = 15, width = 2592, height = 1944;
+  int profile_passes = 0;  // --profile N: only N warm pipeline passes (for perf), no figures
   double voxel_mm = 0.5;
   for (int i = 1; i < argc; ++i) {
     const auto arg = [&](const char* name) {
@@ -137,10 +141,12 @@ int main(int argc, char** argv) {
       height = std::atoi(argv[++i]);
     else if (arg("--voxel-mm"))
       voxel_mm = std::atof(argv[++i]);
+    else if (arg("--profile"))
+      profile_passes = std::atoi(argv[++i]);
     else {
       std::fprintf(stderr,
                    "usage: line_speed_bench [--data DIR] [--cache DIR] [--scene NAME] [--pairs N] "
-                   "[--repeats N] [--width W] [--height H] [--voxel-mm V]\n");
+                   "[--repeats N] [--width W] [--height H] [--voxel-mm V] [--profile N]\n");
       return 2;
     }
   }
@@ -227,6 +233,13 @@ int main(int argc, char** argv) {
   // --- The pipeline objects.
   auto line_scanner = LineScanner::create(scanner->rig, scanner->T_S_L);
   if (!line_scanner) return fail(line_scanner.status().toString());
+  // The previous kernels, run alternately with the current ones in the warm passes (same load):
+  // the covariance's Jacobian by central differences (the extraction's earlier code is not
+  // kept).
+  LineScannerOptions previous_opts;
+  previous_opts.triangulation.jacobian = TriangulationOptions::Jacobian::kCentralDifference;
+  auto previous_scanner = LineScanner::create(scanner->rig, scanner->T_S_L, previous_opts);
+  if (!previous_scanner) return fail(previous_scanner.status().toString());
   mapping::VolumeConfig vc;
   vc.voxel_size_m = voxel_mm * 1e-3;
   vc.truncation_m = 4 * vc.voxel_size_m;
@@ -238,7 +251,7 @@ int main(int argc, char** argv) {
   std::size_t points_total = 0, centres_total = 0, rows_total = 0;
   // One line pair, the timed unit: Eq. 8, process (extraction, rectification of the centres,
   // triangulation), integrateLine (Eq. 9 + TSDF).
-  auto onePair = [&](const Pair& p, mapping::ViewId view) -> Status {
+  auto onePairWith = [&](const LineScanner& ls, const Pair& p, mapping::ViewId view) -> Status {
     auto ao = absoluteOrientation(p.leds_T1, scanner->leds_S);
     if (!ao) return ao.status();
     PoseEstimate pose;
@@ -246,7 +259,7 @@ int main(int argc, char** argv) {
     auto cov = poseCovariance(ao->T_A_B, scanner->leds_S, led_cov, led_cov_S);
     if (!cov) return cov.status();
     pose.cov = *cov;
-    auto m = line_scanner->process(p.stamp_ns, p.left, p.right, pose, view);
+    auto m = ls.process(p.stamp_ns, p.left, p.right, pose, view);
     if (!m) return m.status();
     points_total += m->points_S.size();
     centres_total += m->left_centres + m->right_centres;
@@ -254,6 +267,9 @@ int main(int argc, char** argv) {
     auto changed = integrateLine(**volume, *m);
     if (!changed) return changed.status();
     return Status::ok();
+  };
+  auto onePair = [&](const Pair& p, mapping::ViewId view) {
+    return onePairWith(*line_scanner, p, view);
   };
 
   // Cold pass: first touch of the volume's leaves and of every buffer.
@@ -265,6 +281,15 @@ int main(int argc, char** argv) {
   const double points_per_pair = double(points_total) / double(pairs.size());
   const double centres_per_image = double(centres_total) / double(2 * pairs.size());
   const double rows_found = double(centres_total) / double(rows_total);
+  if (profile_passes > 0) {
+    // For `perf record`: the warm pipeline alone, nothing else after the setup.
+    for (int rep = 0; rep < profile_passes; ++rep)
+      for (std::size_t k = 0; k < pairs.size(); ++k)
+        if (Status s = onePair(pairs[k], static_cast<mapping::ViewId>(k + 1)); !s)
+          return fail(s.toString());
+    std::printf("profile: %d passes of %zu pairs\n", profile_passes, pairs.size());
+    return 0;
+  }
 
   // Warm passes, interleaved with the memory-read floor and the remap peer so all three see the
   // same machine load.
@@ -280,7 +305,7 @@ int main(int argc, char** argv) {
   cv::convertMaps(maps->left_x, maps->left_y, lm1, lm2, CV_16SC2);
   cv::convertMaps(maps->right_x, maps->right_y, rm1, rm2, CV_16SC2);
   cv::Mat lr, rr;
-  std::vector<double> pipeline_ms, read_ms, remap_ms, wall_ms;
+  std::vector<double> pipeline_ms, read_ms, remap_ms, wall_ms, previous_ms;
   std::uint64_t checksum = 0;
   const double np = double(pairs.size());
   for (int rep = 0; rep < repeats; ++rep) {
@@ -291,6 +316,12 @@ int main(int argc, char** argv) {
         return fail(s.toString());
     pipeline_ms.push_back(1e3 * (threadSeconds() - t0) / np);
     wall_ms.push_back(1e3 * seconds(w0, Clock::now()) / np);
+    t0 = threadSeconds();
+    for (std::size_t k = 0; k < pairs.size(); ++k)
+      if (Status s = onePairWith(*previous_scanner, pairs[k], static_cast<mapping::ViewId>(k + 1));
+          !s)
+        return fail(s.toString());
+    previous_ms.push_back(1e3 * (threadSeconds() - t0) / np);
     t0 = threadSeconds();
     for (const Pair& p : pairs) checksum += sumBytes(p.left) + sumBytes(p.right);
     read_ms.push_back(1e3 * (threadSeconds() - t0) / np);
@@ -354,6 +385,7 @@ int main(int argc, char** argv) {
   report.atMost("ms_per_line_pair", ms, 1.5);
   report.atMost("ratio_to_memory_read", ms / read, 3.0, 2);
   report.info("memory_read_ms_per_pair", read);
+  report.info("previous_kernels_ms_per_pair", median(previous_ms));
   report.info("opencv_remap_ms_per_pair", remap);
   report.info("remap_over_line_pair", remap / ms, 2);
   report.info("cold_ms_per_line_pair", cold_ms);

@@ -4,7 +4,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
+#include <type_traits>
 
 #if defined(__AVX2__)
 #include <immintrin.h>
@@ -225,7 +227,18 @@ void sampleWindow(const T* row, int width, int lo, int n, int half, std::vector<
   double* out = w.data();
   if (lo - half >= 0 && lo + n + half <= width) {
     const T* src = row + (lo - half);
-    for (int i = 0; i < m; ++i) out[i] = src[i];
+    int i = 0;
+#if defined(__AVX2__)
+    if constexpr (std::is_same_v<T, std::uint8_t>) {
+      // Four bytes at a time to four doubles (exact, as the scalar conversion).
+      for (; i + 4 <= m; i += 4) {
+        std::int32_t word;
+        std::memcpy(&word, src + i, 4);
+        _mm256_storeu_pd(out + i, _mm256_cvtepi32_pd(_mm_cvtepu8_epi32(_mm_cvtsi32_si128(word))));
+      }
+    }
+#endif
+    for (; i < m; ++i) out[i] = src[i];
   } else {
     for (int i = 0; i < m; ++i) {
       const int c = lo - half + i;
@@ -247,6 +260,8 @@ class FullRowSource {
   FullRowSource(const double* row, int width, const RowKernel& kernel, double fixed_sigma_n = -1)
       : row_(row), width_(width), k_(kernel), fixed_sigma_n_(fixed_sigma_n) {}
   double at(int x) const { return row_[x]; }
+  // Can a sample of the row be >= level? (No pass to find out here: always.)
+  bool mayReach(double /*level*/) const { return true; }
   double sigmaN() const {
     if (fixed_sigma_n_ >= 0) return fixed_sigma_n_;
     const auto n = static_cast<std::size_t>(width_);
@@ -302,7 +317,10 @@ class FullRowSource {
 //    the previous row's three medians as guesses (#(x <= g - 1) <= m < #(x <= g)); a miss
 //    searches by more counting passes, and a value the 8-bit lanes cannot represent exactly
 //    falls back to the sort. Under the image's noise (Noise::kPerImage) the pass counts only
-//    the values (extremes and the background's two counts): one cheap pass per row.
+//    the values (extremes and the background's two counts): one cheap pass per row. The same
+//    pass keeps the lane maxima of each 128-byte group (Prescan::groups), from which the
+//    brightest pixel and the maximum outside the stripe's window are found without reading the
+//    row again.
 //  - DoG responses are computed per block of kBlock columns, only where they can matter. The
 //    response at x is at most pos_sum * (brightest pixel under the positive taps, |j| <=
 //    pos_reach) - neg_sum * (darkest pixel of the row), so a block whose bound is below the
@@ -408,8 +426,9 @@ bool selectRank(const std::uint8_t* row, int width, CountMode mode, int med, std
 // Per image: buffers reused across rows and the previous row's medians as guesses.
 struct WindowScratch {
   std::vector<double> resp;
-  std::vector<std::uint8_t> done;  // per block
-  std::vector<double> window;      // reflected row samples of some blocks, in double
+  std::vector<std::uint8_t> done;       // per block
+  std::vector<double> window;           // reflected row samples of some blocks, in double
+  std::vector<std::uint8_t> group_max;  // the prescan's group maxima (Prescan::groups)
   int guess_background = 0, guess_diff = 0, guess_mad = 1;
 };
 
@@ -420,7 +439,12 @@ struct Prescan {
   std::int64_t value_gt[2] = {0, 0};   // row values > gb - 1, > gb
   std::int64_t diff_gt[2] = {0, 0};    // differences > gd - 1, > gd
   std::int64_t absdev_gt[2] = {0, 0};  // |difference - gd| > gm - 1, > gm
+  // Lane-wise maxima of the row's whole kGroup-byte groups (group g: bytes [g kGroup, (g + 1)
+  // kGroup), g < groups), kept by the same pass so that finding the brightest pixel and the
+  // maximum outside the stripe's window read 32 bytes per group instead of the row again.
+  int groups = 0;
 };
+constexpr int kGroup = 128;
 
 // gb in [0, 255], gd in [-60, 60], gm in [0, 60] (exact in the 8-bit lanes; see countGreater).
 // Two loops (values; differences) so each keeps its counters and thresholds in registers; the
@@ -446,7 +470,9 @@ int hminU8(__m256i v) {
 #endif
 
 // with_noise = false (the image's noise is given): the differences are not counted.
-Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm, bool with_noise) {
+// group_max: room for width / kGroup groups of 32 lane maxima.
+Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm, bool with_noise,
+                std::uint8_t* group_max) {
   Prescan s;
   int x = 0, xd = 0;  // next value / difference not counted
 #if defined(__AVX2__)
@@ -473,12 +499,34 @@ Prescan prescan(const std::uint8_t* row, int width, int gb, int gd, int gm, bool
       c1 = _mm256_sub_epi8(c1, _mm256_and_si256(valid, _mm256_cmpgt_epi8(sa, tb1)));
     };
     const __m256i all = _mm256_set1_epi8(-1);
-    while (x + 32 <= width) {
+    {
+      // Byte counters: flushed before 255 steps. Whole groups first (their maxima stored),
+      // then the remaining whole vectors.
       __m256i c0 = zero, c1 = zero;
-      for (int step = 0; step < 255 && x + 32 <= width; ++step, x += 32, items += 32)
+      int steps = 0;
+      const auto flush = [&] {
+        s.value_gt[0] += sum(c0);
+        s.value_gt[1] += sum(c1);
+        c0 = c1 = zero;
+        steps = 0;
+      };
+      for (; x + kGroup <= width; x += kGroup, items += kGroup) {
+        if (steps > 255 - kGroup / 32) flush();
+        const __m256i g_max = vmax;
+        vmax = zero;
+        for (int v = 0; v < kGroup; v += 32)
+          values(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x + v)), all, c0, c1);
+        steps += kGroup / 32;
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(group_max + s.groups * 32), vmax);
+        ++s.groups;
+        vmax = _mm256_max_epu8(vmax, g_max);
+      }
+      for (; x + 32 <= width; x += 32, items += 32) {
+        if (steps == 255) flush();
         values(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x)), all, c0, c1);
-      s.value_gt[0] += sum(c0);
-      s.value_gt[1] += sum(c1);
+        ++steps;
+      }
+      flush();
     }
     if (x < width) {
       const int x0 = width - 32;
@@ -628,6 +676,46 @@ int firstEqual(const std::uint8_t* row, int width, std::uint8_t v) {
   return width;
 }
 
+// rangeMax and firstEqual from the prescan's group maxima (the same answers).
+int rangeMaxGrouped(const std::uint8_t* row, int lo, int hi, const std::uint8_t* group_max,
+                    int groups) {
+#if defined(__AVX2__)
+  const int g0 = (lo + kGroup - 1) / kGroup, g1 = std::min(groups, hi / kGroup);
+  if (g1 - g0 >= 2) {
+    __m256i v = _mm256_setzero_si256();
+    for (int g = g0; g < g1; ++g)
+      v = _mm256_max_epu8(v,
+                          _mm256_loadu_si256(reinterpret_cast<const __m256i*>(group_max + g * 32)));
+    int m = hmaxU8(v);
+    if (lo < g0 * kGroup) m = std::max(m, rangeMax(row, lo, g0 * kGroup));
+    if (g1 * kGroup < hi) m = std::max(m, rangeMax(row, g1 * kGroup, hi));
+    return m;
+  }
+#else
+  (void)group_max;
+  (void)groups;
+#endif
+  return rangeMax(row, lo, hi);
+}
+
+int firstEqualGrouped(const std::uint8_t* row, int width, std::uint8_t v,
+                      const std::uint8_t* group_max, int groups) {
+#if defined(__AVX2__)
+  const __m256i t = _mm256_set1_epi8(static_cast<char>(v));
+  for (int g = 0; g < groups; ++g) {
+    const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(group_max + g * 32));
+    if (_mm256_movemask_epi8(_mm256_cmpeq_epi8(a, t)) != 0)
+      return g * kGroup + firstEqual(row + g * kGroup, kGroup, v);
+  }
+  const int done = groups * kGroup;
+  return done + firstEqual(row + done, width - done, v);
+#else
+  (void)group_max;
+  (void)groups;
+  return firstEqual(row, width, v);
+#endif
+}
+
 class WindowedSource {
  public:
   // fixed_sigma_n >= 0: the image's noise (LineExtractionOptions::Noise::kPerImage).
@@ -640,7 +728,8 @@ class WindowedSource {
     gb_ = std::clamp(s_.guess_background, 0, 255);
     gd_ = std::clamp(s_.guess_diff, -60, 60);
     gm_ = std::clamp(s_.guess_mad, 0, 60);
-    pre_ = prescan(row, width, gb_, gd_, gm_, fixed_sigma_n < 0);
+    s_.group_max.resize(static_cast<std::size_t>(width / kGroup + 1) * 32);
+    pre_ = prescan(row, width, gb_, gd_, gm_, fixed_sigma_n < 0, s_.group_max.data());
     // The stripe's neighbourhood around the brightest pixel: the positive taps' reach plus
     // one stripe width each side, so the positive taps of the responses outside it see the
     // stripe's tails at most (at a stripe width from its centre a Gaussian profile of that FWHM
@@ -649,6 +738,8 @@ class WindowedSource {
     margin_ = k_.pos_reach + static_cast<int>(std::ceil(stripe_width_px));
   }
   double at(int x) const { return row_[x]; }
+  // Can a sample of the row be >= level? The prescan's maximum says.
+  bool mayReach(double level) const { return pre_.max >= level; }
   double sigmaN() const {
     if (fixed_sigma_n_ >= 0) return fixed_sigma_n_;
     const std::int64_t n = width_ - 1, m = (width_ - 1) / 2;  // median() of width - 1 diffs
@@ -667,7 +758,8 @@ class WindowedSource {
     best_ = -std::numeric_limits<double>::infinity();
     // Around the brightest pixel (the first one) first, then every block of the window that
     // could hold a larger response or one above the contrast level.
-    const int p = firstEqual(row_, width_, static_cast<std::uint8_t>(pre_.max));
+    const int p = firstEqualGrouped(row_, width_, static_cast<std::uint8_t>(pre_.max),
+                                    s_.group_max.data(), pre_.groups);
     w_lo_ = std::max(0, p - margin_) / kBlock;
     w_hi_ = std::min(width_ - 1, p + margin_) / kBlock;
     // The whole window at once: the stripe's blocks all pass their bounds, and one wide pass
@@ -677,9 +769,13 @@ class WindowedSource {
     // [a + pos_reach, z - pos_reach).
     const int a = w_lo_ * kBlock, z = std::min(width_, (w_hi_ + 1) * kBlock);
     int rest_max = 0;
-    if (a > 0) rest_max = std::max(rest_max, rangeMax(row_, 0, std::min(width_, a + k_.pos_reach)));
+    const std::uint8_t* gm = s_.group_max.data();
+    if (a > 0)
+      rest_max = std::max(
+          rest_max, rangeMaxGrouped(row_, 0, std::min(width_, a + k_.pos_reach), gm, pre_.groups));
     if (z < width_)
-      rest_max = std::max(rest_max, rangeMax(row_, std::max(0, z - k_.pos_reach), width_));
+      rest_max = std::max(
+          rest_max, rangeMaxGrouped(row_, std::max(0, z - k_.pos_reach), width_, gm, pre_.groups));
     rest_bound_ = a == 0 && z == width_
                       ? -std::numeric_limits<double>::infinity()
                       : marginBound(k_.pos_sum * rest_max - k_.neg_sum * pre_.min);
@@ -831,8 +927,9 @@ RowResult extractRowWith(Source& src, int width, int row_index, double saturatio
   // Saturation within the kernel support around the peak (a flare is a wide saturated area; a
   // bright stripe with a short saturated top -- 000's trapezoid -- is still fine).
   int saturated = 0;
-  for (int x = std::max(0, peak - half); x <= std::min(width - 1, peak + half); ++x)
-    if (src.at(x) >= saturation_level) ++saturated;
+  if (src.mayReach(saturation_level))
+    for (int x = std::max(0, peak - half); x <= std::min(width - 1, peak + half); ++x)
+      if (src.at(x) >= saturation_level) ++saturated;
   if (saturated > opt.max_saturated_px) {
     out.reason = RejectReason::kSaturated;
     return out;
@@ -880,8 +977,10 @@ RowResult extractRowWith(Source& src, int width, int row_index, double saturatio
       s2 += td * td * r;
     }
     const Eigen::Vector3d Atb(s0, s1, s2);
-    const Eigen::Matrix3d AtA_inv =
-        k == kernel.parabola_k ? kernel.parabola_inv : parabolaNormalInverse(k);
+    // By reference for the usual window (a copy per row was a measurable block move).
+    Eigen::Matrix3d border_inv;
+    if (k != kernel.parabola_k) border_inv = parabolaNormalInverse(k);
+    const Eigen::Matrix3d& AtA_inv = k == kernel.parabola_k ? kernel.parabola_inv : border_inv;
     const Eigen::Vector3d coef = AtA_inv * Atb;
     const double b = coef(1), c = coef(2);
     if (!(c < 0)) {
@@ -1079,6 +1178,8 @@ Status TriangulationOptions::validate() const {
     return Status::invalidArgument("max_reprojection_px", "must be positive");
   if (!std::isfinite(min_depth_m) || min_depth_m < 0)
     return Status::invalidArgument("min_depth_m", "must be >= 0");
+  if (jacobian != Jacobian::kClosedForm && jacobian != Jacobian::kCentralDifference)
+    return Status::invalidArgument("jacobian", "must be kClosedForm or kCentralDifference");
   return Status::ok();
 }
 
@@ -1175,6 +1276,38 @@ bool midpointUnit(const Eigen::Vector3d& d1, const Eigen::Vector3d& d2, const Ei
   return std::isfinite(p_L.x()) && std::isfinite(p_L.y()) && std::isfinite(p_L.z());
 }
 
+// d p / d x_l and d p / d x_r of the midpoint p in closed form, for the rays a + x_l da (through
+// the origin) and b + x_r db (through o2), at x_l = x_r = 0. The midpoint does not depend on the
+// directions' lengths, so the unnormalised rays serve. With f(s, t) = s a - o2 - t b the normal
+// equations are M (s, t) = g, M = [a.a, -a.b; a.b, -b.b], g = (a.o2, b.o2), and p = (s a + o2 +
+// t b) / 2; differentiating them, (ds, dt) = M^-1 (dg - dM (s, t)), and dp = (ds a + dt b + s da
+// + t db) / 2 (only one of da, db nonzero per column). Replaces four more midpoints (central
+// differences of +-0.05 px on the linearised rays, equal to O(h^2): a relative 1e-8 here).
+bool midpointJacobian(const Eigen::Vector3d& a, const Eigen::Vector3d& da, const Eigen::Vector3d& b,
+                      const Eigen::Vector3d& db, const Eigen::Vector3d& o2,
+                      Eigen::Matrix<double, 3, 2>& J) {
+  const double aa = a.dot(a), ab = a.dot(b), bb = b.dot(b), ao = a.dot(o2), bo = b.dot(o2);
+  const double det = ab * ab - aa * bb;  // det M
+  if (!(std::abs(det) > 1e-12 * aa * bb)) return false;
+  const double inv = 1.0 / det;
+  // M^-1 = [-bb, ab; -ab, aa] / det.
+  const double s = inv * (-bb * ao + ab * bo), t = inv * (-ab * ao + aa * bo);
+  const auto solve = [&](double r0, double r1, double& ds, double& dt) {
+    ds = inv * (-bb * r0 + ab * r1);
+    dt = inv * (-ab * r0 + aa * r1);
+  };
+  double ds, dt;
+  // Left: dM = [2 a.da, -da.b; da.b, 0], dg = (da.o2, 0).
+  const double adl = a.dot(da), bdl = b.dot(da);
+  solve(da.dot(o2) - 2 * adl * s + bdl * t, -bdl * s, ds, dt);
+  J.col(0) = 0.5 * (ds * a + dt * b + s * da);
+  // Right: dM = [0, -a.db; a.db, -2 b.db], dg = (0, db.o2).
+  const double adr = a.dot(db), bdr = b.dot(db);
+  solve(adr * t, db.dot(o2) - adr * s + 2 * bdr * t, ds, dt);
+  J.col(1) = 0.5 * (ds * a + dt * b + t * db);
+  return J.allFinite();
+}
+
 enum class Outcome { kOk, kDepth, kReprojection };
 
 // One correspondence from its rays (right ray and derivative already rotated into L): the
@@ -1200,19 +1333,31 @@ Outcome triangulateOne(const StereoRig& rig, const Eigen::Isometry3d& T_R_L,
   if (sp.reprojection_left_px > options.max_reprojection_px ||
       sp.reprojection_right_px > options.max_reprojection_px)
     return Outcome::kReprojection;
-  constexpr double kStep = 0.05;
   Eigen::Matrix<double, 3, 2> J;
-  Eigen::Vector3d pp, pm;
-  if (!midpointUnit((l.ray + kStep * l.d_ray_dx).normalized(), dr, o2, pp) ||
-      !midpointUnit((l.ray - kStep * l.d_ray_dx).normalized(), dr, o2, pm))
+  if (options.jacobian == TriangulationOptions::Jacobian::kCentralDifference) {
+    // The previous path (kept as the reference of the closed form): central differences of
+    // +-0.05 px along the rows on the linearised rays.
+    constexpr double kStep = 0.05;
+    Eigen::Vector3d pp, pm;
+    if (!midpointUnit((l.ray + kStep * l.d_ray_dx).normalized(), dr, o2, pp) ||
+        !midpointUnit((l.ray - kStep * l.d_ray_dx).normalized(), dr, o2, pm))
+      return Outcome::kDepth;
+    J.col(0) = (pp - pm) / (2 * kStep);
+    if (!midpointUnit(dl, (r_L.ray + kStep * r_L.d_ray_dx).normalized(), o2, pp) ||
+        !midpointUnit(dl, (r_L.ray - kStep * r_L.d_ray_dx).normalized(), o2, pm))
+      return Outcome::kDepth;
+    J.col(1) = (pp - pm) / (2 * kStep);
+  } else if (!midpointJacobian(l.ray, l.d_ray_dx, r_L.ray, r_L.d_ray_dx, o2, J)) {
     return Outcome::kDepth;
-  J.col(0) = (pp - pm) / (2 * kStep);
-  if (!midpointUnit(dl, (r_L.ray + kStep * r_L.d_ray_dx).normalized(), o2, pp) ||
-      !midpointUnit(dl, (r_L.ray - kStep * r_L.d_ray_dx).normalized(), o2, pm))
-    return Outcome::kDepth;
-  J.col(1) = (pp - pm) / (2 * kStep);
-  const Eigen::Vector2d var(c.left_sigma_px * c.left_sigma_px, c.right_sigma_px * c.right_sigma_px);
-  sp.cov_L = J * var.asDiagonal() * J.transpose();
+  }
+  const double vl = c.left_sigma_px * c.left_sigma_px, vr = c.right_sigma_px * c.right_sigma_px;
+  // J diag(vl, vr) J^T, symmetric, in scalars.
+  for (int i = 0; i < 3; ++i)
+    for (int k = i; k < 3; ++k) {
+      const double v = vl * J(i, 0) * J(k, 0) + vr * J(i, 1) * J(k, 1);
+      sp.cov_L(i, k) = v;
+      sp.cov_L(k, i) = v;
+    }
   return Outcome::kOk;
 }
 
@@ -1277,12 +1422,15 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
   // solution moved by its first-order change, J^-1 times the pixel step: the Gauss-Newton then
   // converges in one step) and only the centres are rectified: rectifyPoints' arithmetic,
   // KR * ray.
-  auto rays = [](const CameraModel& cam, const LineExtractionResult& r, const Eigen::Matrix3d& KR,
-                 std::vector<PixelRay>& ray, std::vector<Eigen::Vector2d>& rect) {
-    ray.resize(r.points.size());
-    rect.resize(r.points.size());
+  // One image's centre i (the chain of guesses runs along each image's rows).
+  struct RayChain {
+    const CameraModel& cam;
+    const LineExtractionResult& r;
+    Eigen::Matrix3d KR;
+    std::vector<PixelRay>& ray;
+    std::vector<Eigen::Vector2d>& rect;
     Eigen::Vector2d prev_px = Eigen::Vector2d::Zero();
-    for (std::size_t i = 0; i < r.points.size(); ++i) {
+    void step(std::size_t i) {
       const Eigen::Vector2d px(r.points[i].col_px, static_cast<double>(r.points[i].row));
       Eigen::Vector2d guess = Eigen::Vector2d::Zero();
       if (i > 0) {
@@ -1302,23 +1450,64 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
   thread_local std::vector<Eigen::Vector2d> left_rect, right_rect;
   thread_local std::vector<std::size_t> order;
   thread_local std::vector<double> ys;
-  rays(rig.left, left, rectification.P1.leftCols<3>() * rectification.R1, left_ray, left_rect);
-  rays(rig.right, right, rectification.P2.leftCols<3>() * rectification.R2, right_ray, right_rect);
-  // Right centres ordered by rectified row.
+  left_ray.resize(left.points.size());
+  left_rect.resize(left.points.size());
+  right_ray.resize(right.points.size());
+  right_rect.resize(right.points.size());
+  RayChain lc{rig.left, left,      rectification.P1.leftCols<3>() * rectification.R1,
+              left_ray, left_rect, Eigen::Vector2d::Zero()};
+  RayChain rc{rig.right, right,      rectification.P2.leftCols<3>() * rectification.R2,
+              right_ray, right_rect, Eigen::Vector2d::Zero()};
+  // The two images' chains alternately: each undistortion waits on its predecessor's in the
+  // same image (the guess), so interleaving two independent chains lets the core overlap them
+  // (the same arithmetic per centre).
+  const std::size_t n_common = std::min(left.points.size(), right.points.size());
+  for (std::size_t i = 0; i < n_common; ++i) {
+    lc.step(i);
+    rc.step(i);
+  }
+  for (std::size_t i = n_common; i < left.points.size(); ++i) lc.step(i);
+  for (std::size_t i = n_common; i < right.points.size(); ++i) rc.step(i);
+  // Right centres ordered by rectified row (usually already: raw rows ascend and the
+  // rectification keeps their order, so the sort is skipped).
   order.resize(right_rect.size());
-  for (std::size_t i = 0; i < order.size(); ++i) order[i] = i;
-  std::sort(order.begin(), order.end(),
-            [&](std::size_t a, std::size_t b) { return right_rect[a].y() < right_rect[b].y(); });
+  bool ascending = true;
+  for (std::size_t i = 0; i < order.size(); ++i) {
+    order[i] = i;
+    ascending = ascending && (i == 0 || !(right_rect[i].y() < right_rect[i - 1].y()));
+  }
+  if (!ascending)
+    std::sort(order.begin(), order.end(),
+              [&](std::size_t a, std::size_t b) { return right_rect[a].y() < right_rect[b].y(); });
   ys.resize(order.size());
   for (std::size_t i = 0; i < order.size(); ++i) ys[i] = right_rect[order[i]].y();
+  // lower_bound(ys, y), searched forward from the previous answer when y did not decrease (the
+  // left rows ascend too): usually a step or two instead of a binary search.
+  std::size_t cursor = 0;
+  const auto lowerBound = [&](double y) {
+    if (cursor > 0 && !(ys[cursor - 1] < y)) cursor = 0;  // y went back: from the start
+    std::size_t k = cursor;
+    for (int step = 0; step < 8 && k < ys.size() && ys[k] < y; ++step) ++k;
+    if (k < ys.size() && ys[k] < y)
+      k = static_cast<std::size_t>(
+          std::lower_bound(ys.begin() + static_cast<std::ptrdiff_t>(k), ys.end(), y) - ys.begin());
+    cursor = k;
+    return k;
+  };
 
   out.points.reserve(left_rect.size());
   const Eigen::Isometry3d T_R_L = rig.T_L_R.inverse();
   const Eigen::Matrix3d R_L_R = rig.T_L_R.linear();
+  struct Pending {
+    std::size_t i;  // left centre
+    StereoCorrespondence c;
+    PixelRay r_L;  // the interpolated right pixel's ray, in L
+  };
+  thread_local std::vector<Pending> pending;
+  pending.clear();
   for (std::size_t i = 0; i < left_rect.size(); ++i) {
     const double y = left_rect[i].y();
-    const auto it = std::lower_bound(ys.begin(), ys.end(), y);
-    const auto hi = static_cast<std::size_t>(it - ys.begin());
+    const std::size_t hi = lowerBound(y);
     // Exactly on the first/last right row only.
     if ((hi == 0 || hi == ys.size()) && !(hi < ys.size() && ys[hi] == y)) {
       ++out.unpaired;
@@ -1346,11 +1535,14 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
       return Status::invalidArgument("left/right.points", "sigmas must be finite and >= 0");
     // The interpolated right pixel's own ray, from the interpolated rays as the guess.
     const Eigen::Vector2d guess = ((1 - w) * right_ray[a].ray + w * right_ray[b].ray).head<2>();
+    pending.push_back({i, c, rotated(R_L_R, backprojectRay(rig.right, c.right_px, &guess))});
+  }
+  // Triangulated in a second loop: in the first, the pairs' undistortions are independent of
+  // each other and overlap (with triangulateOne between them they did not).
+  for (const Pending& q : pending) {
     StripePoint3 sp;
-    sp.index = i;
-    const Outcome o =
-        triangulateOne(rig, T_R_L, c, left_ray[i],
-                       rotated(R_L_R, backprojectRay(rig.right, c.right_px, &guess)), options, sp);
+    sp.index = q.i;
+    const Outcome o = triangulateOne(rig, T_R_L, q.c, left_ray[q.i], q.r_L, options, sp);
     if (o == Outcome::kOk)
       out.points.push_back(sp);
     else

@@ -172,6 +172,12 @@ struct TriangulationOptions {
   double max_row_gap_px = 2.0;       // right points bracketing a left row may be this far apart
   double max_reprojection_px = 0.5;  // 003, Sect. 3.3: drop points beyond this in either image
   double min_depth_m = 1e-3;         // points must be in front of both cameras
+  // The covariance's Jacobian d p / d(x_l, x_r) on the rays linearised at the two pixels:
+  // kClosedForm (default; the differentiated normal equations of the midpoint) or
+  // kCentralDifference (+-0.05 px, the previous path, four more midpoints; kept as the closed
+  // form's reference in the tests). The two agree to O(h^2), a relative 1e-8 on the scanner.
+  enum class Jacobian { kClosedForm, kCentralDifference };
+  Jacobian jacobian = Jacobian::kClosedForm;
   Status validate() const;
 };
 
@@ -192,9 +198,9 @@ struct TriangulationResult {
 
 // Least-squares intersection (midpoint) of the two pixel rays, then the reprojection check in
 // both raw images (with distortion); covariance J diag(sl^2, sr^2) J^T with J = d p / d(x_l, x_r)
-// by central differences (+-0.05 px) of the midpoint on the rays linearised at the two pixels
-// (each pixel is undistorted once, with an analytic Jacobian of the distortion). Errors: the
-// rig's validate() status, option fields.
+// of the midpoint on the rays linearised at the two pixels (closed form by default, see
+// TriangulationOptions::jacobian; each pixel is undistorted once, with an analytic Jacobian of
+// the distortion). Errors: the rig's validate() status, option fields.
 StatusOr<TriangulationResult> triangulateCorrespondences(
     const StereoRig& rig, const std::vector<StereoCorrespondence>& pairs,
     const TriangulationOptions& options = {});
