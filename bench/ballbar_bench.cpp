@@ -16,10 +16,17 @@
 // fit_residual_max_mm (+-0.2; the largest |distance| of a used point from its fitted sphere,
 // Sect. 5.2.2), and per-placement lines before them. The simulator's noise and calibration-error
 // settings are its defaults (printed), not tuned.
+// --field-calibration: tracker 1 is first calibrated in the field (tracker_calibration.hpp) from
+// one extra dataset (motion "calibration": the scanner's LED body turned through tracker 1's
+// volume, only tracker 1's frames rendered; same seed, so the same instrument), and every
+// placement's chain uses the corrected rig. One calibration serves all placements: the rig's
+// intrinsics and T_L_R do not depend on where the tracker stands, and the simulator puts tracker
+// 1 at the same place for every placement (its orientation follows the scene's height at the
+// path's middle, which differs by a fraction of a degree between placements; printed).
 //   ballbar_bench --data DIR [--placements N (1..10)] [--frames N] [--length-m L]
 //                 [--seed N] [--voxel-mm V] [--outlier-mm D] [--keep] [--cache DIR]
 //                 [--true-scanner-calibration (diagnostics: not the figures)] [--centroid]
-//                 [--gaussian]
+//                 [--gaussian] [--field-calibration]
 #include <unistd.h>
 
 #include <algorithm>
@@ -28,6 +35,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <numbers>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -91,6 +99,7 @@ int main(int argc, char** argv) {
   std::string cache;  // keep and reuse rendered datasets here
   // Diagnostics: the scanner's true calibration instead of the manifest's (not the figures).
   bool true_scanner_calibration = false;
+  bool field_calibration = false;  // tracker 1 calibrated in the field first (header comment)
   // --centroid: 004's gray-weight centroid instead of the DoG parabola; --gaussian: the DoG's
   // detection with Gaussian peak interpolation on the raw profile (LineMethod::kDogGaussian).
   LineScannerOptions line_options;
@@ -102,6 +111,8 @@ int main(int argc, char** argv) {
       line_options.extraction.method = LineMethod::kGrayCentroid;
     else if (a == "--gaussian")
       line_options.extraction.method = LineMethod::kDogGaussian;
+    else if (a == "--field-calibration")
+      field_calibration = true;
     else if (a == "--true-scanner-calibration")
       true_scanner_calibration = true;
     else if (i + 1 < argc && a == "--cache")
@@ -137,20 +148,9 @@ int main(int argc, char** argv) {
   // The placements' settings (each then sets its own placement, motion and frames).
   bench::noteHandheldSimSettings(test::handheldChainSimConfig("ballbar", "", data));
 
-  double radius_err_max = 0, distance_err_max = 0, residual_max = 0;
-  double radius_err_signed_sum = 0, distance_err_signed_sum = 0;
-  double pose_err_max = 0;
-  int fitted_placements = 0, failed = 0;
-  for (int p = 0; p < placements; ++p) {
-    const Placement& pl = kPlacements[p];
-    // With --cache, each placement's dataset is kept under a name of its settings and reused.
-    const std::string key = "placement" + std::to_string(p + 1) + "-seed" + std::to_string(seed) +
-                            "-frames" + std::to_string(frames) + "-length" +
-                            std::to_string(static_cast<int>(std::lround(length_m * 1e4)));
-    const std::filesystem::path dir =
-        cache.empty() ? std::filesystem::temp_directory_path() /
-                            ("adit-ballbar-" + std::to_string(::getpid()) + "-" + key)
-                      : std::filesystem::path(cache) / key;
+  // A placement's simulator settings (the calibration dataset's too: same seed, same sweep, so
+  // the same instrument and the same tracker placement rule).
+  const auto simConfig = [&](const std::filesystem::path& dir, const Placement& pl) {
     sim::SimulationConfig c = test::handheldChainSimConfig("ballbar", dir, data);
     c.seed = seed;
     c.ballbar.bar_x_m = pl.x_m;
@@ -162,29 +162,147 @@ int main(int argc, char** argv) {
         2 * length_m / (2.0 * static_cast<double>(frames) / c.handheld.motion.frame_rate_hz);
     c.handheld.motion.wobble_deg = 0;
     c.max_frames = frames;
-    const auto t0 = Clock::now();
-    const bool cached = !cache.empty() && DatasetReader::open(dir).isOk();
-    if (!cached) {
-      std::error_code ec;
-      std::filesystem::remove_all(dir, ec);  // a run cut short
-      if (!cache.empty()) std::filesystem::create_directories(dir.parent_path(), ec);
-      if (Status s = sim::runSimulation(c); !s) {
-        std::fprintf(stderr, "ballbar_bench: placement %d: %s\n", p + 1, s.toString().c_str());
-        return 1;
-      }
-    }
-    const double render_s = bench::seconds(t0, Clock::now());
-    auto run = test::runHandheldChain(dir, line_options, true_scanner_calibration);
+    return c;
+  };
+  // With --cache, each dataset is kept under a name of its settings and reused.
+  const auto datasetDir = [&](const std::string& key) {
+    return cache.empty() ? std::filesystem::temp_directory_path() /
+                               ("adit-ballbar-" + std::to_string(::getpid()) + "-" + key)
+                         : std::filesystem::path(cache) / key;
+  };
+  const auto render = [&](const sim::SimulationConfig& c) -> Status {
+    const std::filesystem::path& dir = c.out_dir;
+    if (!cache.empty() && DatasetReader::open(dir).isOk()) return Status::ok();
+    std::error_code ec;
+    std::filesystem::remove_all(dir, ec);  // a run cut short
+    if (!cache.empty()) std::filesystem::create_directories(dir.parent_path(), ec);
+    return sim::runSimulation(c);
+  };
+  const auto dropDataset = [&](const std::filesystem::path& dir) {
     if (!keep && cache.empty()) {
       std::error_code ec;
       std::filesystem::remove_all(dir, ec);
     }
+  };
+
+  // --field-calibration: tracker 1 calibrated once from the scanner's LED body (the header).
+  std::optional<test::Tracker1Calibration> cal;
+  if (field_calibration) {
+    const auto t0 = Clock::now();
+    const std::filesystem::path dir = datasetDir("calibration-seed" + std::to_string(seed));
+    sim::SimulationConfig c = simConfig(dir, kPlacements[0]);
+    c.motion = "calibration";
+    c.max_frames = -1;
+    c.handheld.render_scanner_frames = false;  // only tracker 1's LED images are needed
+    c.handheld.render_tracker2_frames = false;
+    if (Status s = render(c); !s) {
+      std::fprintf(stderr, "ballbar_bench: calibration dataset: %s\n", s.toString().c_str());
+      return 1;
+    }
+    auto calibrated = test::calibrateTracker1(dir);
+    dropDataset(dir);
+    if (!calibrated) {
+      std::fprintf(stderr, "ballbar_bench: tracker 1 field calibration: %s\n",
+                   calibrated.status().toString().c_str());
+      return 1;
+    }
+    cal = std::move(*calibrated);
+    const TrackerCalibrationResult& r = cal->result;
+    bench::note(
+        "tracker 1 field calibration: body found in %zu/%zu frames, %zu used, %zu LED images "
+        "(%zu outliers), reprojection rms %.3f -> %.3f px, sigma0 %.3f px, smallest scaled "
+        "eigenvalue %.2e, %d iterations, %.1f s",
+        cal->body_frames, cal->steps, r.frames, r.observations, r.outliers, r.rms_before_px,
+        r.rms_after_px, r.sigma0_px, r.smallest_eigenvalue, r.iterations,
+        bench::seconds(t0, Clock::now()));
+    std::string fixed;
+    for (int k = 0; k < kRigParameterCount; ++k) {
+      if (!r.estimated[static_cast<std::size_t>(k)]) {
+        fixed +=
+            std::string(fixed.empty() ? "" : ", ") + rigParameterName(static_cast<RigParameter>(k));
+      }
+    }
+    bench::note("  fixed parameters: %s", fixed.empty() ? "none" : fixed.c_str());
+    // Per parameter: the correction with its sigma, and (diagnostics, the truth) the manifest's
+    // error and what is left after the calibration (focal scale relative, px, -, rad, m).
+    const auto difference = [](const StereoRig& from, const StereoRig& to) {
+      Eigen::VectorXd v = Eigen::VectorXd::Zero(kRigParameterCount);
+      const auto camera = [&](const CameraModel& a, const CameraModel& b, int o) {
+        v(o) = b.fx_px / a.fx_px - 1;
+        v(o + 1) = b.cx_px - a.cx_px;
+        v(o + 2) = b.cy_px - a.cy_px;
+        v(o + 3) = b.distortion.k1 - a.distortion.k1;
+        v(o + 4) = b.distortion.k2 - a.distortion.k2;
+      };
+      camera(from.left, to.left, 0);
+      camera(from.right, to.right, 5);
+      const Eigen::AngleAxisd dR(to.T_L_R.linear() * from.T_L_R.linear().transpose());
+      v.segment<3>(10) = dR.angle() * dR.axis();
+      v.segment<3>(13) = to.T_L_R.translation() - from.T_L_R.translation();
+      return v;
+    };
+    const Eigen::VectorXd manifest_err = difference(cal->true_rig, cal->manifest_rig);
+    const Eigen::VectorXd calibrated_err = difference(cal->true_rig, r.rig);
+    for (int k = 0; k < kRigParameterCount; ++k) {
+      bench::note(
+          "  %-16s correction %+.3e  sigma %.1e%s  (truth: manifest error %+.3e, after %+.3e)",
+          rigParameterName(static_cast<RigParameter>(k)), r.correction(k), r.sigma(k),
+          r.estimated[static_cast<std::size_t>(k)] ? "" : " (fixed)", manifest_err(k),
+          calibrated_err(k));
+    }
+  }
+
+  double radius_err_max = 0, distance_err_max = 0, residual_max = 0;
+  double radius_err_signed_sum = 0, distance_err_signed_sum = 0;
+  double pose_err_max = 0;
+  int fitted_placements = 0, failed = 0;
+  std::optional<Eigen::Isometry3d> first_T_W_T1;  // tracker 1 at the first placement
+  double tracker_shift_max_m = 0, tracker_turn_max_rad = 0;
+  for (int p = 0; p < placements; ++p) {
+    const Placement& pl = kPlacements[p];
+    const std::string key = "placement" + std::to_string(p + 1) + "-seed" + std::to_string(seed) +
+                            "-frames" + std::to_string(frames) + "-length" +
+                            std::to_string(static_cast<int>(std::lround(length_m * 1e4)));
+    const std::filesystem::path dir = datasetDir(key);
+    const sim::SimulationConfig c = simConfig(dir, pl);
+    const auto t0 = Clock::now();
+    if (Status s = render(c); !s) {
+      std::fprintf(stderr, "ballbar_bench: placement %d: %s\n", p + 1, s.toString().c_str());
+      return 1;
+    }
+    const double render_s = bench::seconds(t0, Clock::now());
+    if (cal) {
+      // The calibration must be of this placement's instrument: the same perturbed tracker 1.
+      auto reader = DatasetReader::open(dir);
+      auto rig = reader ? reader->manifest().stereoRig("tracker1_stereo")
+                        : StatusOr<StereoRig>(reader.status());
+      if (!rig || rig->left.fx_px != cal->manifest_rig.left.fx_px ||
+          rig->right.fx_px != cal->manifest_rig.right.fx_px ||
+          rig->left.cx_px != cal->manifest_rig.left.cx_px ||
+          rig->right.cx_px != cal->manifest_rig.right.cx_px ||
+          !rig->T_L_R.isApprox(cal->manifest_rig.T_L_R, 0)) {
+        std::fprintf(stderr,
+                     "ballbar_bench: placement %d: tracker 1's manifest rig differs from the "
+                     "calibration dataset's (%s)\n",
+                     p + 1, rig ? "another instrument" : rig.status().toString().c_str());
+        return 1;
+      }
+    }
+    auto run = test::runHandheldChain(dir, line_options, true_scanner_calibration,
+                                      cal ? &cal->result.rig : nullptr);
+    dropDataset(dir);
     if (!run) {
       std::fprintf(stderr, "ballbar_bench: placement %d: %s\n", p + 1,
                    run.status().toString().c_str());
       return 1;
     }
     for (double e : run->position_error_m) pose_err_max = std::max(pose_err_max, e);
+    if (!first_T_W_T1) first_T_W_T1 = run->true_T_W_T1;
+    tracker_shift_max_m = std::max(
+        tracker_shift_max_m, (run->true_T_W_T1.translation() - first_T_W_T1->translation()).norm());
+    tracker_turn_max_rad = std::max(
+        tracker_turn_max_rad,
+        Eigen::AngleAxisd(run->true_T_W_T1.linear() * first_T_W_T1->linear().transpose()).angle());
     mapping::VolumeConfig vc;
     vc.voxel_size_m = 1e-3 * voxel_mm;
     vc.truncation_m = 4 * vc.voxel_size_m;
@@ -306,14 +424,21 @@ int main(int argc, char** argv) {
     ++fitted_placements;
     std::vector<double> pe = run->position_error_m;
     std::sort(pe.begin(), pe.end());
+    double rot_max = 0;
+    for (double r : run->rotation_error_rad) rot_max = std::max(rot_max, r);
     bench::note(
-        "placement %d (bar at %.3f, %.3f m, %.0f deg): %zu/%zu poses, pose error median %.3f mm; "
-        "%zu line points, %zu zero crossings; centre distance %.4f mm (error %+.4f mm); rendered "
-        "in %.1f s",
+        "placement %d (bar at %.3f, %.3f m, %.0f deg): %zu/%zu poses, pose error median %.3f mm "
+        "(min %.3f, max %.3f mm, rotation max %.4f deg); %zu line points, %zu zero crossings; "
+        "centre distance %.4f mm (error %+.4f mm); rendered in %.1f s",
         p + 1, pl.x_m, pl.y_m, pl.yaw_deg, run->valid, run->steps,
-        pe.empty() ? 0.0 : 1e3 * pe[pe.size() / 2], run->line_points, surface.size(), 1e3 * d,
-        1e3 * d_err, render_s);
+        pe.empty() ? 0.0 : 1e3 * pe[pe.size() / 2], pe.empty() ? 0.0 : 1e3 * pe.front(),
+        pe.empty() ? 0.0 : 1e3 * pe.back(), rot_max * 180 / std::numbers::pi, run->line_points,
+        surface.size(), 1e3 * d, 1e3 * d_err, render_s);
   }
+  bench::note(
+      "tracker 1 across the placements (truth): position within %.3f mm, orientation within "
+      "%.3f deg of the first placement's",
+      1e3 * tracker_shift_max_m, tracker_turn_max_rad * 180 / std::numbers::pi);
   bench::note("total %.1f s", bench::seconds(t_start, Clock::now()));
   bench::Report report;
   const bool all = failed == 0 && fitted_placements == placements;
@@ -328,6 +453,8 @@ int main(int argc, char** argv) {
   report.info("placements", placements, 0);
   report.info("placements_failed", failed, 0);
   report.info("pose_error_max_mm", 1e3 * pose_err_max);
+  report.info("field_calibration", field_calibration ? 1 : 0, 0);
+  if (cal) report.info("tracker1_calibration_rms_after_px", cal->result.rms_after_px, 3);
   report.info("voxel_mm", voxel_mm, 2);
   report.print();
   return 0;
