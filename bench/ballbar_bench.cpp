@@ -16,17 +16,18 @@
 // fit_residual_max_mm (+-0.2; the largest |distance| of a used point from its fitted sphere,
 // Sect. 5.2.2), and per-placement lines before them. The simulator's noise and calibration-error
 // settings are its defaults (printed), not tuned.
-// --field-calibration: tracker 1 is first calibrated in the field (tracker_calibration.hpp) from
-// one extra dataset (motion "calibration": the scanner's LED body turned through tracker 1's
-// volume, only tracker 1's frames rendered; same seed, so the same instrument), and every
-// placement's chain uses the corrected rig. One calibration serves all placements: the rig's
-// intrinsics and T_L_R do not depend on where the tracker stands, and the simulator puts tracker
-// 1 at the same place for every placement (its orientation follows the scene's height at the
-// path's middle, which differs by a fraction of a degree between placements; printed).
+// Tracker 1 is first calibrated in the field (unless --no-field-calibration)
+// (tracker_calibration.hpp) from one extra dataset (motion "calibration": the scanner's LED body
+// turned through tracker 1's volume, only tracker 1's frames rendered; same seed, so the same
+// instrument), and every placement's chain uses the corrected rig. One calibration serves all
+// placements: the rig's intrinsics and T_L_R do not depend on where the tracker stands, and the
+// simulator puts tracker 1 at the same place for every placement (its orientation follows the
+// scene's height at the path's middle, which differs by a fraction of a degree between placements;
+// printed).
 //   ballbar_bench --data DIR [--placements N (1..10)] [--frames N] [--length-m L]
 //                 [--seed N] [--voxel-mm V] [--outlier-mm D] [--keep] [--cache DIR]
 //                 [--true-scanner-calibration (diagnostics: not the figures)] [--centroid]
-//                 [--gaussian] [--field-calibration]
+//                 [--gaussian] [--no-field-calibration]
 #include <unistd.h>
 
 #include <algorithm>
@@ -99,7 +100,7 @@ int main(int argc, char** argv) {
   std::string cache;  // keep and reuse rendered datasets here
   // Diagnostics: the scanner's true calibration instead of the manifest's (not the figures).
   bool true_scanner_calibration = false;
-  bool field_calibration = false;  // tracker 1 calibrated in the field first (header comment)
+  bool field_calibration = true;  // tracker 1 calibrated in the field first (header comment)
   // --centroid: 004's gray-weight centroid instead of the DoG parabola; --gaussian: the DoG's
   // detection with Gaussian peak interpolation on the raw profile (LineMethod::kDogGaussian).
   LineScannerOptions line_options;
@@ -111,8 +112,8 @@ int main(int argc, char** argv) {
       line_options.extraction.method = LineMethod::kGrayCentroid;
     else if (a == "--gaussian")
       line_options.extraction.method = LineMethod::kDogGaussian;
-    else if (a == "--field-calibration")
-      field_calibration = true;
+    else if (a == "--no-field-calibration")
+      field_calibration = false;
     else if (a == "--true-scanner-calibration")
       true_scanner_calibration = true;
     else if (i + 1 < argc && a == "--cache")
@@ -185,7 +186,7 @@ int main(int argc, char** argv) {
     }
   };
 
-  // --field-calibration: tracker 1 calibrated once from the scanner's LED body (the header).
+  // Tracker 1 calibrated once from the scanner's LED body (the header).
   std::optional<test::Tracker1Calibration> cal;
   if (field_calibration) {
     const auto t0 = Clock::now();
