@@ -226,24 +226,8 @@ int main(int argc, char** argv) {
     bench::note("  fixed parameters: %s", fixed.empty() ? "none" : fixed.c_str());
     // Per parameter: the correction with its sigma, and (diagnostics, the truth) the manifest's
     // error and what is left after the calibration (focal scale relative, px, -, rad, m).
-    const auto difference = [](const StereoRig& from, const StereoRig& to) {
-      Eigen::VectorXd v = Eigen::VectorXd::Zero(kRigParameterCount);
-      const auto camera = [&](const CameraModel& a, const CameraModel& b, int o) {
-        v(o) = b.fx_px / a.fx_px - 1;
-        v(o + 1) = b.cx_px - a.cx_px;
-        v(o + 2) = b.cy_px - a.cy_px;
-        v(o + 3) = b.distortion.k1 - a.distortion.k1;
-        v(o + 4) = b.distortion.k2 - a.distortion.k2;
-      };
-      camera(from.left, to.left, 0);
-      camera(from.right, to.right, 5);
-      const Eigen::AngleAxisd dR(to.T_L_R.linear() * from.T_L_R.linear().transpose());
-      v.segment<3>(10) = dR.angle() * dR.axis();
-      v.segment<3>(13) = to.T_L_R.translation() - from.T_L_R.translation();
-      return v;
-    };
-    const Eigen::VectorXd manifest_err = difference(cal->true_rig, cal->manifest_rig);
-    const Eigen::VectorXd calibrated_err = difference(cal->true_rig, r.rig);
+    const Eigen::VectorXd manifest_err = rigParameterDifference(cal->true_rig, cal->manifest_rig);
+    const Eigen::VectorXd calibrated_err = rigParameterDifference(cal->true_rig, r.rig);
     for (int k = 0; k < kRigParameterCount; ++k) {
       bench::note(
           "  %-16s correction %+.3e  sigma %.1e%s  (truth: manifest error %+.3e, after %+.3e)",

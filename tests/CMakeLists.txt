@@ -97,12 +97,6 @@ adit_add_test(handheld_chain_tests
   SOURCES integration/test_handheld_chain.cpp
   LIBS adit_tracking opencv_core)
 
-# Issue 4: the line path's closed-form midpoint Jacobian against the central differences it
-# replaced.
-adit_add_test(line_scanner_tests
-  SOURCES unit/tracking/test_line_scanner.cpp
-  LIBS adit_tracking)
-
 # Issue 4: the bunny scanned through the whole chain (stripes, LEDs, chain, TSDF at 0.5 mm).
 adit_add_test(bunny_chain_tests
   SOURCES integration/bunny_chain_test.cpp

@@ -284,24 +284,8 @@ TEST_F(BunnyChain, SelfCalibratedTrackerOne) {
     std::printf(" %zu/%zu", cal->leds[k], cal->body_leds[k]);
   std::printf("\n");
   // Against the truth: the manifest's error and the calibration's, per parameter, with sigma.
-  const auto correction = [](const StereoRig& from, const StereoRig& to) {
-    Eigen::VectorXd v = Eigen::VectorXd::Zero(kRigParameterCount);
-    const auto cam = [&](const CameraModel& a, const CameraModel& b, int o) {
-      v(o) = b.fx_px / a.fx_px - 1;
-      v(o + 1) = b.cx_px - a.cx_px;
-      v(o + 2) = b.cy_px - a.cy_px;
-      v(o + 3) = b.distortion.k1 - a.distortion.k1;
-      v(o + 4) = b.distortion.k2 - a.distortion.k2;
-    };
-    cam(from.left, to.left, 0);
-    cam(from.right, to.right, 5);
-    const Eigen::AngleAxisd dR(to.T_L_R.linear() * from.T_L_R.linear().transpose());
-    v.segment<3>(10) = dR.angle() * dR.axis();
-    v.segment<3>(13) = to.T_L_R.translation() - from.T_L_R.translation();
-    return v;
-  };
-  const Eigen::VectorXd manifest_err = correction(cal->true_rig, cal->manifest_rig);
-  const Eigen::VectorXd calibrated_err = correction(cal->true_rig, r.rig);
+  const Eigen::VectorXd manifest_err = rigParameterDifference(cal->true_rig, cal->manifest_rig);
+  const Eigen::VectorXd calibrated_err = rigParameterDifference(cal->true_rig, r.rig);
   int beyond_4_sigma = 0;
   for (int k = 0; k < kRigParameterCount; ++k) {
     std::printf("  %-20s manifest error %+.3e  calibrated error %+.3e  sigma %.1e\n",

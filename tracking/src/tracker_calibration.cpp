@@ -263,6 +263,25 @@ int levenbergMarquardt(StereoRig& rig, std::vector<Eigen::Isometry3d>& poses, co
 
 }  // namespace
 
+Eigen::VectorXd rigParameterDifference(const StereoRig& from, const StereoRig& to) {
+  Eigen::VectorXd v = Eigen::VectorXd::Zero(kRigParameterCount);
+  const auto camera = [&](const CameraModel& a, const CameraModel& b, RigParameter first) {
+    const int o = static_cast<int>(first);
+    v(o) = b.fx_px / a.fx_px - 1.0;
+    v(o + 1) = b.cx_px - a.cx_px;
+    v(o + 2) = b.cy_px - a.cy_px;
+    v(o + 3) = b.distortion.k1 - a.distortion.k1;
+    v(o + 4) = b.distortion.k2 - a.distortion.k2;
+  };
+  camera(from.left, to.left, RigParameter::kLeftFocalScale);
+  camera(from.right, to.right, RigParameter::kRightFocalScale);
+  const Eigen::AngleAxisd dR(to.T_L_R.linear() * from.T_L_R.linear().transpose());
+  v.segment<3>(static_cast<int>(RigParameter::kRotationX)) = dR.angle() * dR.axis();
+  v.segment<3>(static_cast<int>(RigParameter::kTranslationX)) =
+      to.T_L_R.translation() - from.T_L_R.translation();
+  return v;
+}
+
 const char* rigParameterName(RigParameter p) {
   switch (p) {
     case RigParameter::kLeftFocalScale:
@@ -520,20 +539,7 @@ StatusOr<TrackerCalibrationResult> calibrateTrackerWithBody(
       }
     }
   }
-  out.correction = Eigen::VectorXd::Zero(kN);
-  const auto camCorr = [&](const CameraModel& c0, const CameraModel& c1, int o) {
-    out.correction(o) = c1.fx_px / c0.fx_px - 1.0;
-    out.correction(o + 1) = c1.cx_px - c0.cx_px;
-    out.correction(o + 2) = c1.cy_px - c0.cy_px;
-    out.correction(o + 3) = c1.distortion.k1 - c0.distortion.k1;
-    out.correction(o + 4) = c1.distortion.k2 - c0.distortion.k2;
-  };
-  camCorr(rig.left, cur.left, static_cast<int>(RigParameter::kLeftFocalScale));
-  camCorr(rig.right, cur.right, static_cast<int>(RigParameter::kRightFocalScale));
-  const Eigen::AngleAxisd dR(cur.T_L_R.linear() * rig.T_L_R.linear().transpose());
-  out.correction.segment<3>(static_cast<int>(RigParameter::kRotationX)) = dR.angle() * dR.axis();
-  out.correction.segment<3>(static_cast<int>(RigParameter::kTranslationX)) =
-      cur.T_L_R.translation() - rig.T_L_R.translation();
+  out.correction = rigParameterDifference(rig, cur);
   out.rig = cur;
   out.T_T_B.assign(frames.size(), Eigen::Isometry3d::Identity());
   out.frame_used.assign(frames.size(), false);

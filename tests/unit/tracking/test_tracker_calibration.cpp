@@ -87,25 +87,6 @@ std::vector<BodyCalibrationFrame> makeFrames(const StereoRig& truth,
   return frames;
 }
 
-// The correction that takes `cal` to `truth`, in RigParameter order.
-Eigen::VectorXd trueCorrection(const StereoRig& cal, const StereoRig& truth) {
-  Eigen::VectorXd c = Eigen::VectorXd::Zero(kRigParameterCount);
-  const auto cam = [&](const CameraModel& a, const CameraModel& t, int o) {
-    c(o) = t.fx_px / a.fx_px - 1.0;
-    c(o + 1) = t.cx_px - a.cx_px;
-    c(o + 2) = t.cy_px - a.cy_px;
-    c(o + 3) = t.distortion.k1 - a.distortion.k1;
-    c(o + 4) = t.distortion.k2 - a.distortion.k2;
-  };
-  cam(cal.left, truth.left, static_cast<int>(RigParameter::kLeftFocalScale));
-  cam(cal.right, truth.right, static_cast<int>(RigParameter::kRightFocalScale));
-  const Eigen::AngleAxisd dR(truth.T_L_R.linear() * cal.T_L_R.linear().transpose());
-  c.segment<3>(static_cast<int>(RigParameter::kRotationX)) = dR.angle() * dR.axis();
-  c.segment<3>(static_cast<int>(RigParameter::kTranslationX)) =
-      truth.T_L_R.translation() - cal.T_L_R.translation();
-  return c;
-}
-
 // RMS error of points triangulated as the LED tracker does (rectifyPoints, then
 // triangulateRectifiedLed on the rig's own rectification) from exact projections through the
 // true rig, over a grid of points in the working volume.
@@ -174,7 +155,7 @@ TEST(TrackerCalibration, RecoversThePerturbedRigWithinItsCovariance) {
     EXPECT_NEAR(r->sigma0_px, 0.05, 0.01);
     // Every parameter within 4 sigma, and the whole vector by its Mahalanobis distance
     // (chi-square with 16 dof: 99.9 % at 39.3).
-    const Eigen::VectorXd truth_corr = trueCorrection(cal, truth);
+    const Eigen::VectorXd truth_corr = rigParameterDifference(cal, truth);
     Eigen::VectorXd err(static_cast<Eigen::Index>(r->estimated_index.size()));
     for (std::size_t i = 0; i < r->estimated_index.size(); ++i) {
       const int k = static_cast<int>(r->estimated_index[i]);
@@ -278,7 +259,7 @@ TEST(TrackerCalibration, OneDepthFixesWhatItCannotSee) {
     std::printf("; smallest eigenvalue %.3g\n", r->smallest_eigenvalue);
     EXPECT_GE(r->smallest_eigenvalue, TrackerCalibrationOptions{}.min_eigenvalue);
     EXPECT_LE(r->sigma(static_cast<int>(RigParameter::kLeftFocalScale)), 5e-4);
-    const Eigen::VectorXd truth_corr = trueCorrection(cal, truth);
+    const Eigen::VectorXd truth_corr = rigParameterDifference(cal, truth);
     for (RigParameter p : r->estimated_index) {
       const int k = static_cast<int>(p);
       EXPECT_LT(std::abs(r->correction(k) - truth_corr(k)), 5 * r->sigma(k)) << rigParameterName(p);

@@ -92,6 +92,10 @@ enum class RigParameter : int {
 };
 inline constexpr int kRigParameterCount = static_cast<int>(RigParameter::kCount);
 const char* rigParameterName(RigParameter p);
+// The change, in RigParameter order, that takes rig `from` to rig `to` (focal scale
+// to.fx / from.fx - 1, pixels, dimensionless, the rotation vector of R_to R_from^T in L, metres):
+// TrackerCalibrationResult::correction is rigParameterDifference(input rig, result rig).
+Eigen::VectorXd rigParameterDifference(const StereoRig& from, const StereoRig& to);
 
 // One identified LED of the body in one stereo frame: raw (distorted) pixels in both images.
 struct BodyLedImage {
