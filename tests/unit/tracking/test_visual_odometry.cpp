@@ -99,14 +99,10 @@ TEST(SelectReferenceView, TakesTheClosestPoseAmongViewsWithEnoughVotes) {
 
 // ----- Mahalanobis refinement and its covariance against Monte Carlo ----------------------
 
-TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
-  std::mt19937_64 rng(3);
-  std::normal_distribution<double> n01(0, 1);
+// Stereo-like points 2-8 m ahead with depth-elongated covariances: C for a, cb_scale C for b.
+void stereoLikePoints(std::mt19937_64& rng, int n, double cb_scale, PointList3d& b,
+                      PointCovList3d& ca, PointCovList3d& cb) {
   std::uniform_real_distribution<double> u(-1, 1);
-  // Stereo-like points 2-8 m ahead with depth-elongated covariances.
-  const int n = 40;
-  PointList3d b;
-  PointCovList3d ca, cb;
   for (int i = 0; i < n; ++i) {
     const Eigen::Vector3d p(2 * u(rng), u(rng), 5 + 3 * u(rng));
     b.push_back(p);
@@ -115,8 +111,17 @@ TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
     const Eigen::Matrix3d C =
         sx * sx * Eigen::Matrix3d::Identity() + (sz * sz - sx * sx) * dir * dir.transpose();
     ca.push_back(C);
-    cb.push_back(0.5 * C);
+    cb.push_back(cb_scale * C);
   }
+}
+
+TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
+  std::mt19937_64 rng(3);
+  std::normal_distribution<double> n01(0, 1);
+  const int n = 40;
+  PointList3d b;
+  PointCovList3d ca, cb;
+  stereoLikePoints(rng, n, 0.5, b, ca, cb);
   Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
   T.linear() = Eigen::AngleAxisd(0.1, Eigen::Vector3d(0.2, 1, 0.1).normalized()).toRotationMatrix();
   T.translation() = Eigen::Vector3d(0.3, -0.1, 0.8);
@@ -178,20 +183,10 @@ TEST(RefinePoseMahalanobis, CovarianceMatchesMonteCarlo) {
 TEST(VisualOdometryCovariance, APosterioriIsCalibratedWhateverTheNoiseScale) {
   std::mt19937_64 rng(5);
   std::normal_distribution<double> n01(0, 1);
-  std::uniform_real_distribution<double> u(-1, 1);
   const int n = 60;
   PointList3d b;
   PointCovList3d ca, cb;
-  for (int i = 0; i < n; ++i) {
-    const Eigen::Vector3d p(2 * u(rng), u(rng), 5 + 3 * u(rng));
-    b.push_back(p);
-    const Eigen::Vector3d dir = p.normalized();
-    const double sz = 0.002 * p.z() * p.z(), sx = 0.002;
-    const Eigen::Matrix3d C =
-        sx * sx * Eigen::Matrix3d::Identity() + (sz * sz - sx * sx) * dir * dir.transpose();
-    ca.push_back(C);
-    cb.push_back(0.7 * C);
-  }
+  stereoLikePoints(rng, n, 0.7, b, ca, cb);
   Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
   T.linear() =
       Eigen::AngleAxisd(0.05, Eigen::Vector3d(0.1, 1, 0.2).normalized()).toRotationMatrix();
