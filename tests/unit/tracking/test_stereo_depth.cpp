@@ -53,6 +53,48 @@ StereoMatchingOptions baseOptions(StereoMatcherKind kind) {
   return o;
 }
 
+// Two fronto-parallel layers: background texture at disparity d_bg everywhere, a foreground slab
+// at d_fg over left columns [fg_begin, fg_end). The slab covers right columns [fg_begin - d_fg,
+// fg_end - d_fg), so the background left pixels just left of the slab, whose match it hides,
+// are occluded in the right view.
+struct TwoLayerPair {
+  int w, h, fg_begin, fg_end, d_bg, d_fg;
+  cv::Mat left, right;
+
+  TwoLayerPair(const Texture& bg, const Texture& fg, int w_px, int h_px, int fg_begin_px,
+               int fg_end_px, int d_bg_px, int d_fg_px)
+      : w(w_px),
+        h(h_px),
+        fg_begin(fg_begin_px),
+        fg_end(fg_end_px),
+        d_bg(d_bg_px),
+        d_fg(d_fg_px),
+        left(h_px, w_px, CV_8UC1),
+        right(h_px, w_px, CV_8UC1) {
+    for (int v = 0; v < h; ++v)
+      for (int u = 0; u < w; ++u) {
+        const bool in_fg = u >= fg_begin && u < fg_end;
+        left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
+        const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
+        right.at<std::uint8_t>(v, u) =
+            cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
+      }
+  }
+  // The occluded background columns, one pixel in from each end: [begin, end).
+  int occludedBegin() const { return fg_begin - (d_fg - d_bg) + 1; }
+  int occludedEnd() const { return fg_begin - 1; }
+  // Occluded pixels (rows 10 px in from the borders) and how many of them `flags` calls measured.
+  std::pair<int, int> occludedMeasured(const cv::Mat& flags) const {
+    int occluded = 0, measured = 0;
+    for (int v = 10; v < h - 10; ++v)
+      for (int u = occludedBegin(); u < occludedEnd(); ++u) {
+        ++occluded;
+        if (flags.at<std::uint8_t>(v, u) == kDisparityMeasured) ++measured;
+      }
+    return {occluded, measured};
+  }
+};
+
 class BothMatchers : public ::testing::TestWithParam<StereoMatcherKind> {};
 
 TEST_P(BothMatchers, RecoversSubpixelShiftOverTheInterior) {
@@ -218,18 +260,9 @@ TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
   // Background at d = 8 everywhere, a foreground slab at d = 20 over left columns [80, 120).
   // The slab covers right columns [60, 100), so background left pixels u in [68, 80) (whose
   // match u - 8 lies in [60, 72)) are hidden in the right view.
-  const Texture bg(3), fg(4);
-  const int w = 200, h = 80;
-  const int fg_begin = 80, fg_end = 120, d_bg = 8, d_fg = 20;
-  cv::Mat left(h, w, CV_8UC1), right(h, w, CV_8UC1);
-  for (int v = 0; v < h; ++v)
-    for (int u = 0; u < w; ++u) {
-      const bool in_fg = u >= fg_begin && u < fg_end;
-      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
-      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
-      right.at<std::uint8_t>(v, u) =
-          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
-    }
+  const TwoLayerPair pair(Texture(3), Texture(4), 200, 80, 80, 120, 8, 20);
+  const int w = pair.w, h = pair.h, fg_begin = pair.fg_begin, fg_end = pair.fg_end;
+  const int d_bg = pair.d_bg, d_fg = pair.d_fg;
   // SGBM with either source of the right map (its own costs: one matcher run), the SAD matcher.
   // SGBM's own right map is the weaker test (it keeps a left pixel whenever that map has no
   // value there): measured 45 of 600 occluded pixels kept against <= 30 with the mirrored pair,
@@ -258,15 +291,16 @@ TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
     o.lr_source = variant.lr;
     o.sgbm_mode = variant.mode;
     o.speckle_window_px = 0;
-    auto r = computeDisparity(left, right, o);
+    auto r = computeDisparity(pair.left, pair.right, o);
     ASSERT_TRUE(r.isOk());
     int occluded = 0, occluded_measured = 0, occluded_filled_bg = 0;
     for (int v = 10; v < h - 10; ++v)
-      for (int u = fg_begin - (d_fg - d_bg) + 1; u < fg_begin - 1; ++u) {
+      for (int u = pair.occludedBegin(); u < pair.occludedEnd(); ++u) {
         ++occluded;
         const auto f = r->flags.at<std::uint8_t>(v, u);
         if (f == kDisparityMeasured) ++occluded_measured;
-        if (f == kDisparityFilled && std::abs(r->disparity_px.at<float>(v, u) - d_bg) <= 1.0)
+        if (f == kDisparityFilled &&
+            std::abs(r->disparity_px.at<float>(v, u) - static_cast<float>(d_bg)) <= 1.0)
           ++occluded_filled_bg;
       }
     EXPECT_LE(occluded_measured, occluded * variant.max_kept_per_mille / 1000) << "of " << occluded;
@@ -321,25 +355,15 @@ TEST(StereoDepth, LeftRightCheckRejectsOccludedPixels) {
 // lr_refine_where_decisive, probe_search_range) against the plain pipeline on the two-layer
 // scene with a horopter five times wider than the scene's disparities, as in a tunnel.
 TEST(StereoDepth, SpeedUpsKeepTheLeftRightCheck) {
-  const Texture bg(5), fg(6);
-  const int w = 240, h = 90;
-  const int fg_begin = 110, fg_end = 150, d_bg = 9, d_fg = 22;
-  cv::Mat left(h, w, CV_8UC1), right(h, w, CV_8UC1);
-  for (int v = 0; v < h; ++v)
-    for (int u = 0; u < w; ++u) {
-      const bool in_fg = u >= fg_begin && u < fg_end;
-      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
-      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
-      right.at<std::uint8_t>(v, u) =
-          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
-    }
+  const TwoLayerPair pair(Texture(5), Texture(6), 240, 90, 110, 150, 9, 22);
+  const int w = pair.w, h = pair.h;
   StereoMatchingOptions plain = baseOptions(StereoMatcherKind::kSemiGlobal);
   plain.max_disparity_px = 111;
   plain.fill_holes = false;
   plain.lr_narrow_right_search = false;
   plain.lr_refine_where_decisive = false;
   plain.probe_search_range = false;
-  auto reference = computeDisparity(left, right, plain);
+  auto reference = computeDisparity(pair.left, pair.right, plain);
   ASSERT_TRUE(reference.isOk());
   ASSERT_GT(reference->measured, static_cast<std::size_t>(w * h / 2));
 
@@ -356,7 +380,7 @@ TEST(StereoDepth, SpeedUpsKeepTheLeftRightCheck) {
     o.lr_narrow_right_search = variant.narrow;
     o.lr_refine_where_decisive = variant.lazy;
     o.probe_search_range = variant.probe;
-    auto r = computeDisparity(left, right, o);
+    auto r = computeDisparity(pair.left, pair.right, o);
     ASSERT_TRUE(r.isOk());
     // The same pixels pass the test, up to a few; the left map itself is untouched by the
     // right map's options (bit-identical where both measured), and the probe moves it little.
@@ -383,12 +407,7 @@ TEST(StereoDepth, SpeedUpsKeepTheLeftRightCheck) {
     }
     EXPECT_LE(off, both / 200) << "of " << both;
     // The occluded background (left columns whose match the slab hides) stays rejected.
-    int occluded = 0, occluded_measured = 0;
-    for (int v = 10; v < h - 10; ++v)
-      for (int u = fg_begin - (d_fg - d_bg) + 1; u < fg_begin - 1; ++u) {
-        ++occluded;
-        if (r->flags.at<std::uint8_t>(v, u) == kDisparityMeasured) ++occluded_measured;
-      }
+    const auto [occluded, occluded_measured] = pair.occludedMeasured(r->flags);
     EXPECT_LE(occluded_measured, occluded / 20) << "of " << occluded;
   }
 }
