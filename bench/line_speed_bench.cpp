@@ -22,9 +22,10 @@
 // opencv_remap_ms_per_pair (cv::remap of both images with precomputed fixed-point maps: what a
 // rectify-first pipeline pays before it has even looked for the stripe), the cold first pass and a
 // per-stage breakdown. previous_kernels_ms_per_pair: the same warm pipeline, alternately with the
-// current one in every repeat, with the kernels this bench's last change replaced (the
-// covariance's Jacobian by central differences; the extraction's earlier code is not kept).
-// --profile N runs only N warm pipeline passes (for perf).
+// current one in every repeat, with the kernels this bench's last change replaced (the DoG in
+// double, LineExtractionOptions::DogArithmetic::kDouble, and the undistortion's confirming
+// evaluation, TriangulationOptions::Undistortion::kConfirmed; the other changes of that step
+// are not optional). --profile N runs only N warm pipeline passes (for perf).
 #include <tbb/global_control.h>
 
 #if defined(__AVX2__)
@@ -234,10 +235,11 @@ int main(int argc, char** argv) {
   auto line_scanner = LineScanner::create(scanner->rig, scanner->T_S_L);
   if (!line_scanner) return fail(line_scanner.status().toString());
   // The previous kernels, run alternately with the current ones in the warm passes (same load):
-  // the covariance's Jacobian by central differences (the extraction's earlier code is not
-  // kept).
+  // the DoG in double (LineExtractionOptions::dog_arithmetic) and the undistortion's
+  // confirming evaluation (TriangulationOptions::undistortion).
   LineScannerOptions previous_opts;
-  previous_opts.triangulation.jacobian = TriangulationOptions::Jacobian::kCentralDifference;
+  previous_opts.extraction.dog_arithmetic = LineExtractionOptions::DogArithmetic::kDouble;
+  previous_opts.triangulation.undistortion = TriangulationOptions::Undistortion::kConfirmed;
   auto previous_scanner = LineScanner::create(scanner->rig, scanner->T_S_L, previous_opts);
   if (!previous_scanner) return fail(previous_scanner.status().toString());
   mapping::VolumeConfig vc;

@@ -99,6 +99,8 @@ Status LineExtractionOptions::validate() const {
     return Status::invalidArgument("row_end", "must be 0 or > row_begin");
   if (noise != Noise::kPerImage && noise != Noise::kPerRow)
     return Status::invalidArgument("noise", "must be kPerImage or kPerRow");
+  if (dog_arithmetic != DogArithmetic::kFloat && dog_arithmetic != DogArithmetic::kDouble)
+    return Status::invalidArgument("dog_arithmetic", "must be kFloat or kDouble");
   if (noise_row_stride < 1 || noise_row_stride > 4096)
     return Status::invalidArgument("noise_row_stride", "must be in [1, 4096]");
   return Status::ok();
@@ -111,6 +113,8 @@ namespace {
 // taps[j + centre] for j in [-half, half].
 struct RowKernel {
   std::vector<double> taps;
+  std::vector<float> taps_f;  // taps[centre - half .. centre + half] in float (DogArithmetic)
+  bool use_float = true;      // LineExtractionOptions::dog_arithmetic == kFloat
   int centre = 0;
   int half = 0;
   double norm = 0;     // ||kernel||_2 over the used taps
@@ -151,6 +155,8 @@ RowKernel rowKernel(const LineExtractionOptions& opt, int width) {
       k.neg_sum -= v;
   }
   k.norm = std::sqrt(n2);
+  k.use_float = opt.dog_arithmetic == LineExtractionOptions::DogArithmetic::kFloat;
+  for (int j = -k.half; j <= k.half; ++j) k.taps_f.push_back(static_cast<float>(k.tap(j)));
   k.parabola_k = opt.parabola_half_window_px;
   k.parabola_inv = parabolaNormalInverse(k.parabola_k);
   return k;
@@ -218,18 +224,88 @@ void dogRange(const double* w, const RowKernel& k, int nb, double* out) {
   }
 }
 
+// The float kernel (DogArithmetic::kFloat, the default): eight columns per 256-bit vector, G
+// vectors at once, and each column's sum split into two partial sums over the even and the odd
+// taps (counted from -half), added at the end. Why: the double kernel above is bound by the FMA
+// latency (the window around the stripe is only 5-6 blocks, fewer independent accumulators
+// than latency x throughput), and float halves the instructions; the split gives 2 G
+// independent chains. The order of a column's arithmetic depends on nothing but the column's
+// samples, so both sources still compute the same numbers bit for bit. The responses are
+// stored as double (everything downstream is unchanged); float rounding of a 31-tap sum of
+// 8-bit samples is below 1e-3 DN, which moves a parabola centre by about 1e-6 px (tests:
+// LaserLineFloatDog.*).
+constexpr int kFloatGroup = 8;                            // columns per vector
+constexpr int kFloatMaxGroups = 4;                        // 8 accumulators
+constexpr int kFloatPad = kFloatGroup * kFloatMaxGroups;  // window samples past the last column
+// Stores the first `valid` (a multiple of 4) of the 8 G responses.
+template <int G>
+void dogGroupsF(const float* w, const RowKernel& k, int valid, double* out) {
+  const int n = 2 * k.half + 1;
+  const float* taps = k.taps_f.data();
+#if defined(__AVX2__) && defined(__FMA__)
+  __m256 even[G], odd[G];
+  for (int g = 0; g < G; ++g) even[g] = odd[g] = _mm256_setzero_ps();
+  int j = 0;
+  for (; j + 2 <= n; j += 2) {
+    const __m256 ke = _mm256_broadcast_ss(taps + j), ko = _mm256_broadcast_ss(taps + j + 1);
+    for (int g = 0; g < G; ++g) {
+      even[g] = _mm256_fmadd_ps(ke, _mm256_loadu_ps(w + j + kFloatGroup * g), even[g]);
+      odd[g] = _mm256_fmadd_ps(ko, _mm256_loadu_ps(w + j + 1 + kFloatGroup * g), odd[g]);
+    }
+  }
+  if (j < n) {
+    const __m256 ke = _mm256_broadcast_ss(taps + j);
+    for (int g = 0; g < G; ++g)
+      even[g] = _mm256_fmadd_ps(ke, _mm256_loadu_ps(w + j + kFloatGroup * g), even[g]);
+  }
+  for (int g = 0; g < G; ++g) {
+    const __m256 sum = _mm256_add_ps(even[g], odd[g]);
+    if (kFloatGroup * g < valid)
+      _mm256_storeu_pd(out + kFloatGroup * g, _mm256_cvtps_pd(_mm256_castps256_ps128(sum)));
+    if (kFloatGroup * g + 4 < valid)
+      _mm256_storeu_pd(out + kFloatGroup * g + 4, _mm256_cvtps_pd(_mm256_extractf128_ps(sum, 1)));
+  }
+#else
+  for (int col = 0; col < valid; ++col) {
+    float s[2] = {0, 0};
+    for (int j = 0; j < n; ++j) s[j & 1] += taps[j] * w[col + j];
+    out[col] = static_cast<double>(s[0] + s[1]);
+  }
+#endif
+}
+
+// ncols (a multiple of 4) responses into out from the float samples w (ncols + 2 half of
+// them, then kFloatPad more that may be anything: lanes past ncols are computed and dropped).
+void dogRangeF(const float* w, const RowKernel& k, int ncols, double* out) {
+  for (int c = 0; c < ncols;) {
+    const int left = ncols - c;
+    const int g = std::min(kFloatMaxGroups, (left + kFloatGroup - 1) / kFloatGroup);
+    const int valid = std::min(left, kFloatGroup * g);
+    if (g == 4)
+      dogGroupsF<4>(w + c, k, valid, out + c);
+    else if (g == 3)
+      dogGroupsF<3>(w + c, k, valid, out + c);
+    else if (g == 2)
+      dogGroupsF<2>(w + c, k, valid, out + c);
+    else
+      dogGroupsF<1>(w + c, k, valid, out + c);
+    c += valid;
+  }
+}
+
 // The samples dogRange needs for the n columns from lo of a row: w[i] = row[lo - half + i]
 // reflected (0 past the reflectable range; those columns are dropped).
-template <typename T>
-void sampleWindow(const T* row, int width, int lo, int n, int half, std::vector<double>& w) {
+template <typename T, typename V>
+void sampleWindow(const T* row, int width, int lo, int n, int half, std::vector<V>& w) {
   const int m = n + 2 * half;
-  w.resize(static_cast<std::size_t>(m));
-  double* out = w.data();
+  // The float kernel reads up to kFloatPad samples past the window (dropped lanes).
+  w.resize(static_cast<std::size_t>(m + (std::is_same_v<V, float> ? kFloatPad : 0)));
+  V* out = w.data();
   if (lo - half >= 0 && lo + n + half <= width) {
     const T* src = row + (lo - half);
     int i = 0;
 #if defined(__AVX2__)
-    if constexpr (std::is_same_v<T, std::uint8_t>) {
+    if constexpr (std::is_same_v<T, std::uint8_t> && std::is_same_v<V, double>) {
       // Four bytes at a time to four doubles (exact, as the scalar conversion).
       for (; i + 4 <= m; i += 4) {
         std::int32_t word;
@@ -237,13 +313,38 @@ void sampleWindow(const T* row, int width, int lo, int n, int half, std::vector<
         _mm256_storeu_pd(out + i, _mm256_cvtepi32_pd(_mm_cvtepu8_epi32(_mm_cvtsi32_si128(word))));
       }
     }
+    if constexpr (std::is_same_v<T, std::uint8_t> && std::is_same_v<V, float>) {
+      // Eight bytes at a time to eight floats (exact).
+      for (; i + 8 <= m; i += 8) {
+        std::int64_t word;
+        std::memcpy(&word, src + i, 8);
+        _mm256_storeu_ps(out + i,
+                         _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_cvtsi64_si128(word))));
+      }
+    }
 #endif
-    for (; i < m; ++i) out[i] = src[i];
+    for (; i < m; ++i) out[i] = static_cast<V>(src[i]);
   } else {
     for (int i = 0; i < m; ++i) {
       const int c = lo - half + i;
-      out[i] = c > -width && c < 2 * width - 1 ? row[reflect(c, width)] : 0.0;
+      out[i] = c > -width && c < 2 * width - 1 ? static_cast<V>(row[reflect(c, width)]) : V(0);
     }
+  }
+  // The float kernel's pad past m is left as it is (zeros or an earlier row's samples): the
+  // lanes that read it are dropped.
+}
+
+// The responses of the n = kLanes * nb columns from lo of a row, by the kernel's arithmetic
+// (RowKernel::use_float); `wd` / `wf` are the caller's sample buffers.
+template <typename T>
+void responses(const T* row, int width, int lo, int nb, const RowKernel& k, std::vector<double>& wd,
+               std::vector<float>& wf, double* out) {
+  if (k.use_float) {
+    sampleWindow(row, width, lo, nb * kLanes, k.half, wf);
+    dogRangeF(wf.data(), k, nb * kLanes, out);
+  } else {
+    sampleWindow(row, width, lo, nb * kLanes, k.half, wd);
+    dogRange(wd.data(), k, nb, out);
   }
 }
 
@@ -276,9 +377,9 @@ class FullRowSource {
   void findPeak(double /*level*/, int& peak, double& r_peak) {
     const int nb = (width_ + kLanes - 1) / kLanes;
     resp_.resize(static_cast<std::size_t>(nb * kLanes));
-    std::vector<double> w;
-    sampleWindow(row_, width_, 0, nb * kLanes, k_.half, w);
-    dogRange(w.data(), k_, nb, resp_.data());
+    std::vector<double> wd;
+    std::vector<float> wf;
+    responses(row_, width_, 0, nb, k_, wd, wf, resp_.data());
     peak = 0;
     for (int x = 1; x < width_; ++x)
       if (resp_[static_cast<std::size_t>(x)] > resp_[static_cast<std::size_t>(peak)]) peak = x;
@@ -428,8 +529,11 @@ struct WindowScratch {
   std::vector<double> resp;
   std::vector<std::uint8_t> done;       // per block
   std::vector<double> window;           // reflected row samples of some blocks, in double
+  std::vector<float> window_f;          // the same in float (DogArithmetic::kFloat)
   std::vector<std::uint8_t> group_max;  // the prescan's group maxima (Prescan::groups)
   int guess_background = 0, guess_diff = 0, guess_mad = 1;
+  // The blocks of `done` the last row set (only those are cleared for the next row).
+  int done_lo = 0, done_hi = std::numeric_limits<int>::max() - 1;
 };
 
 // One pass over the row: its extremes and, for the three medians, #(x > t) at the two
@@ -698,6 +802,44 @@ int rangeMaxGrouped(const std::uint8_t* row, int lo, int hi, const std::uint8_t*
   return rangeMax(row, lo, hi);
 }
 
+#if defined(__AVX2__)
+// rangeMaxGrouped's maximum of row[lo, hi) as 32 lane maxima (zero lanes where there is
+// nothing; width >= 32): whole groups from their stored maxima, the ends by (masked) loads.
+__m256i rangeMaxLanes(const std::uint8_t* row, int width, int lo, int hi,
+                      const std::uint8_t* group_max, int groups) {
+  __m256i v = _mm256_setzero_si256();
+  const auto bytes = [&](int x0, int x1) {
+    int x = x0;
+    for (; x + 32 <= x1; x += 32)
+      v = _mm256_max_epu8(v, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + x)));
+    if (x < x1) {
+      // The last partial vector: the 32 bytes from s, lanes outside [x, x1) zeroed.
+      const int s = std::min(x, width - 32);
+      const __m256i lane =
+          _mm256_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20,
+                           21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31);
+      const __m256i keep =
+          _mm256_and_si256(_mm256_cmpgt_epi8(lane, _mm256_set1_epi8(static_cast<char>(x - s - 1))),
+                           _mm256_cmpgt_epi8(_mm256_set1_epi8(static_cast<char>(x1 - s)), lane));
+      v = _mm256_max_epu8(
+          v, _mm256_and_si256(keep, _mm256_loadu_si256(reinterpret_cast<const __m256i*>(row + s))));
+    }
+  };
+  if (lo >= hi) return v;
+  const int g0 = (lo + kGroup - 1) / kGroup, g1 = std::min(groups, hi / kGroup);
+  if (g1 > g0) {
+    for (int g = g0; g < g1; ++g)
+      v = _mm256_max_epu8(v,
+                          _mm256_loadu_si256(reinterpret_cast<const __m256i*>(group_max + g * 32)));
+    bytes(lo, g0 * kGroup);
+    bytes(g1 * kGroup, hi);
+  } else {
+    bytes(lo, hi);
+  }
+  return v;
+}
+#endif
+
 int firstEqualGrouped(const std::uint8_t* row, int width, std::uint8_t v,
                       const std::uint8_t* group_max, int groups) {
 #if defined(__AVX2__)
@@ -724,7 +866,14 @@ class WindowedSource {
       : row_(row), width_(width), k_(kernel), s_(s), fixed_sigma_n_(fixed_sigma_n) {
     nb_ = (width + kBlock - 1) / kBlock;
     s_.resp.resize(static_cast<std::size_t>(nb_ * kBlock));
-    s_.done.assign(static_cast<std::size_t>(nb_), 0);
+    if (s_.done.size() != static_cast<std::size_t>(nb_)) {
+      s_.done.assign(static_cast<std::size_t>(nb_), 0);
+    } else if (s_.done_lo <= s_.done_hi) {
+      const int hi = std::min(s_.done_hi, nb_ - 1);
+      std::fill(s_.done.begin() + s_.done_lo, s_.done.begin() + hi + 1, std::uint8_t{0});
+    }
+    s_.done_lo = std::numeric_limits<int>::max();
+    s_.done_hi = -1;
     gb_ = std::clamp(s_.guess_background, 0, 255);
     gd_ = std::clamp(s_.guess_diff, -60, 60);
     gm_ = std::clamp(s_.guess_mad, 0, 60);
@@ -770,12 +919,21 @@ class WindowedSource {
     const int a = w_lo_ * kBlock, z = std::min(width_, (w_hi_ + 1) * kBlock);
     int rest_max = 0;
     const std::uint8_t* gm = s_.group_max.data();
-    if (a > 0)
-      rest_max = std::max(
-          rest_max, rangeMaxGrouped(row_, 0, std::min(width_, a + k_.pos_reach), gm, pre_.groups));
-    if (z < width_)
-      rest_max = std::max(
-          rest_max, rangeMaxGrouped(row_, std::max(0, z - k_.pos_reach), width_, gm, pre_.groups));
+    const int left_hi = a > 0 ? std::min(width_, a + k_.pos_reach) : 0;
+    const int right_lo = z < width_ ? std::max(0, z - k_.pos_reach) : width_;
+#if defined(__AVX2__)
+    if (width_ >= 32) {
+      // Both sides' lane maxima first, one horizontal maximum at the end (the same value).
+      rest_max =
+          hmaxU8(_mm256_max_epu8(rangeMaxLanes(row_, width_, 0, left_hi, gm, pre_.groups),
+                                 rangeMaxLanes(row_, width_, right_lo, width_, gm, pre_.groups)));
+    } else
+#endif
+    {
+      if (left_hi > 0) rest_max = rangeMaxGrouped(row_, 0, left_hi, gm, pre_.groups);
+      if (right_lo < width_)
+        rest_max = std::max(rest_max, rangeMaxGrouped(row_, right_lo, width_, gm, pre_.groups));
+    }
     rest_bound_ = a == 0 && z == width_
                       ? -std::numeric_limits<double>::infinity()
                       : marginBound(k_.pos_sum * rest_max - k_.neg_sum * pre_.min);
@@ -837,8 +995,11 @@ class WindowedSource {
 
  private:
   bool done(int b) const { return s_.done[static_cast<std::size_t>(b)] != 0; }
-  // Margins cover the rounding of the computed sums (a few ulps of terms <= 255).
-  static double marginBound(double bound) { return bound + 1e-9 * (std::abs(bound) + 255.0); }
+  // Margins cover the rounding of the computed sums: a few ulps of terms <= 255 in double; in
+  // float (31 taps, |taps| summing to < 2) at most about 31 * 2^-24 * 510 < 1e-3 DN.
+  double marginBound(double bound) const {
+    return bound + (k_.use_float ? 1e-5 : 1e-9) * (std::abs(bound) + 255.0);
+  }
   // Upper bound of the responses of block b: the positive taps against the brightest pixel
   // they reach, the negative ones against the row's darkest (reflected border columns are
   // within the range).
@@ -859,14 +1020,15 @@ class WindowedSource {
   void computeBlocks(int b0, int b1) {
     const int lo = b0 * kBlock;
     const int nb = b1 - b0 + 1;
-    sampleWindow(row_, width_, lo, nb * kBlock, k_.half, s_.window);
     double* resp = s_.resp.data() + lo;  // sized to whole blocks
-    dogRange(s_.window.data(), k_, nb, resp);
+    responses(row_, width_, lo, nb, k_, s_.window, s_.window_f, resp);
     const int n = std::min(width_ - lo, nb * kBlock);
     best_ = std::max(best_, rangeMaxD(resp, n));
     for (int b = b0; b <= b1; ++b) s_.done[static_cast<std::size_t>(b)] = 1;
     first_ = std::min(first_, b0);
     last_ = std::max(last_, b1);
+    s_.done_lo = first_;
+    s_.done_hi = last_;
   }
   void computeBlock(int b) { computeBlocks(b, b); }
 
@@ -1100,7 +1262,10 @@ Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& optio
     return Status::invalidArgument("row_begin", "beyond the image height");
   const double full_scale = image.type() == CV_8UC1 ? 255.0 : 65535.0;
   const double sat = options.saturation_level > 0 ? options.saturation_level : full_scale;
-  const RowKernel kernel = rowKernel(options, image.cols);
+  RowKernel kernel = rowKernel(options, image.cols);
+  // 16-bit rows keep the double kernel: their samples use up to 16 of float's 24 bits, so the
+  // sums' rounding would no longer be far below the noise of the brightest stripes.
+  if (image.type() == CV_16UC1) kernel.use_float = false;
   out.points.reserve(static_cast<std::size_t>(row_end - options.row_begin));
   const auto add = [&out](const RowResult& rr) {
     ++out.rows_processed;
@@ -1180,6 +1345,8 @@ Status TriangulationOptions::validate() const {
     return Status::invalidArgument("min_depth_m", "must be >= 0");
   if (jacobian != Jacobian::kClosedForm && jacobian != Jacobian::kCentralDifference)
     return Status::invalidArgument("jacobian", "must be kClosedForm or kCentralDifference");
+  if (undistortion != Undistortion::kNewtonStep && undistortion != Undistortion::kConfirmed)
+    return Status::invalidArgument("undistortion", "must be kNewtonStep or kConfirmed");
   return Status::ok();
 }
 
@@ -1216,8 +1383,18 @@ inline Distorted distortWithJacobian(const Distortion& d, double x, double y) {
 // with an analytic Jacobian, a starting guess (a neighbouring centre's solution converges in
 // one or two steps) and the derivative of the ray along the row, d ray / d u = J^-1 (1/fx, 0).
 // The Jacobian of the converging evaluation is the one at the solution (no extra evaluation).
+//
+// small_step (TriangulationOptions::Undistortion::kNewtonStep, the default): a step shorter
+// than kSmallStep ends the iteration without the evaluation that would confirm it. Why: with a
+// guess that close the iteration is Newton's (the Jacobian is exact), so the error after the
+// step is about |J^-1 D^2 f| / 2 |step|^2 <= 5e-14 for |J^-1 D^2 f| <= 10 (Brown-Conrady
+// inside the image: about 6 |k1| r + ...), below the 1e-12 the confirmation would check; the
+// chained and interpolated guesses of triangulateStripe are that close for nearly every centre,
+// so each costs one evaluation instead of two (tested: LineTriangulationNewtonStep.*). The
+// Jacobian is then the one at the guess, 1e-7 from the solution (a relative ~1e-8 in d_ray_dx).
+constexpr double kSmallStep = 1e-7;  // normalised image coordinates (about 2e-4 px at f = 2000)
 PixelRay backprojectRay(const CameraModel& cam, const Eigen::Vector2d& px,
-                        const Eigen::Vector2d* guess = nullptr) {
+                        const Eigen::Vector2d* guess = nullptr, bool small_step = false) {
   const double xdx = (px.x() - cam.cx_px) / cam.fx_px, xdy = (px.y() - cam.cy_px) / cam.fy_px;
   PixelRay out;
   if (cam.distortion.isZero()) {
@@ -1247,8 +1424,14 @@ PixelRay backprojectRay(const CameraModel& cam, const Eigen::Vector2d& px,
         break;
       }
       const double inv_det = 1.0 / (e.j00 * e.j11 - e.j01 * e.j10);
-      x -= (e.j11 * ex - e.j01 * ey) * inv_det;
-      y -= (e.j00 * ey - e.j10 * ex) * inv_det;
+      const double sx = (e.j11 * ex - e.j01 * ey) * inv_det;
+      const double sy = (e.j00 * ey - e.j10 * ex) * inv_det;
+      x -= sx;
+      y -= sy;
+      if (small_step && sx * sx + sy * sy < kSmallStep * kSmallStep) {
+        converged = true;
+        break;
+      }
     }
   }
   if (!converged) e = distortWithJacobian(dist, x, y);
@@ -1381,6 +1564,7 @@ StatusOr<TriangulationResult> triangulateCorrespondences(
   out.points.reserve(pairs.size());
   const Eigen::Isometry3d T_R_L = rig.T_L_R.inverse();
   const Eigen::Matrix3d R_L_R = rig.T_L_R.linear();
+  const bool newton = options.undistortion == TriangulationOptions::Undistortion::kNewtonStep;
   for (std::size_t i = 0; i < pairs.size(); ++i) {
     const StereoCorrespondence& c = pairs[i];
     if (!c.left_px.allFinite() || !c.right_px.allFinite() || !std::isfinite(c.left_sigma_px) ||
@@ -1389,9 +1573,9 @@ StatusOr<TriangulationResult> triangulateCorrespondences(
                                      "pixels and sigmas must be finite, sigmas >= 0");
     StripePoint3 sp;
     sp.index = i;
-    const Outcome o =
-        triangulateOne(rig, T_R_L, c, backprojectRay(rig.left, c.left_px),
-                       rotated(R_L_R, backprojectRay(rig.right, c.right_px)), options, sp);
+    const Outcome o = triangulateOne(
+        rig, T_R_L, c, backprojectRay(rig.left, c.left_px, nullptr, newton),
+        rotated(R_L_R, backprojectRay(rig.right, c.right_px, nullptr, newton)), options, sp);
     if (o == Outcome::kOk)
       out.points.push_back(sp);
     else
@@ -1426,6 +1610,7 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
   struct RayChain {
     const CameraModel& cam;
     const LineExtractionResult& r;
+    bool newton;
     Eigen::Matrix3d KR;
     std::vector<PixelRay>& ray;
     std::vector<Eigen::Vector2d>& rect;
@@ -1439,7 +1624,7 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
                 q.d_ray_dy * (px.y() - prev_px.y());
       }
       prev_px = px;
-      ray[i] = backprojectRay(cam, px, i > 0 ? &guess : nullptr);
+      ray[i] = backprojectRay(cam, px, i > 0 ? &guess : nullptr, newton);
       const Eigen::Vector3d h = KR * ray[i].ray;
       rect[i] = Eigen::Vector2d(h.x() / h.z(), h.y() / h.z());
     }
@@ -1454,10 +1639,21 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
   left_rect.resize(left.points.size());
   right_ray.resize(right.points.size());
   right_rect.resize(right.points.size());
-  RayChain lc{rig.left, left,      rectification.P1.leftCols<3>() * rectification.R1,
-              left_ray, left_rect, Eigen::Vector2d::Zero()};
-  RayChain rc{rig.right, right,      rectification.P2.leftCols<3>() * rectification.R2,
-              right_ray, right_rect, Eigen::Vector2d::Zero()};
+  const bool newton = options.undistortion == TriangulationOptions::Undistortion::kNewtonStep;
+  RayChain lc{rig.left,
+              left,
+              newton,
+              rectification.P1.leftCols<3>() * rectification.R1,
+              left_ray,
+              left_rect,
+              Eigen::Vector2d::Zero()};
+  RayChain rc{rig.right,
+              right,
+              newton,
+              rectification.P2.leftCols<3>() * rectification.R2,
+              right_ray,
+              right_rect,
+              Eigen::Vector2d::Zero()};
   // The two images' chains alternately: each undistortion waits on its predecessor's in the
   // same image (the guess), so interleaving two independent chains lets the core overlap them
   // (the same arithmetic per centre).
@@ -1535,7 +1731,8 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
       return Status::invalidArgument("left/right.points", "sigmas must be finite and >= 0");
     // The interpolated right pixel's own ray, from the interpolated rays as the guess.
     const Eigen::Vector2d guess = ((1 - w) * right_ray[a].ray + w * right_ray[b].ray).head<2>();
-    pending.push_back({i, c, rotated(R_L_R, backprojectRay(rig.right, c.right_px, &guess))});
+    pending.push_back(
+        {i, c, rotated(R_L_R, backprojectRay(rig.right, c.right_px, &guess, newton))});
   }
   // Triangulated in a second loop: in the first, the pairs' undistortions are independent of
   // each other and overlap (with triangulateOne between them they did not).

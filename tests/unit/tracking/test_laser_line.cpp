@@ -236,10 +236,18 @@ TEST(LaserLine, ImageCountsAndSixteenBit) {
   auto res16 = extractLaserLine(img16, o16);
   ASSERT_TRUE(res16) << res16.status().toString();
   ASSERT_EQ(res16->points.size(), 30u);
+  // 16-bit images are filtered in double: scale-invariant to 1e-9 against the 8-bit image in
+  // double, and to float's rounding against the default (float) 8-bit kernel.
+  LineExtractionOptions o8d;
+  o8d.dog_arithmetic = LineExtractionOptions::DogArithmetic::kDouble;
+  auto res8d = extractLaserLine(img8, o8d);
+  ASSERT_TRUE(res8d) << res8d.status().toString();
+  ASSERT_EQ(res8d->points.size(), 30u);
   for (std::size_t i = 0; i < 30; ++i) {
     EXPECT_EQ(res8->points[i].row, static_cast<int>(i));
     EXPECT_NEAR(res8->points[i].col_px, 100.0 + 0.37 * static_cast<double>(i), 0.15);
-    EXPECT_NEAR(res16->points[i].col_px, res8->points[i].col_px, 1e-9);
+    EXPECT_NEAR(res16->points[i].col_px, res8d->points[i].col_px, 1e-9);
+    EXPECT_NEAR(res16->points[i].col_px, res8->points[i].col_px, 1e-5);
   }
 }
 

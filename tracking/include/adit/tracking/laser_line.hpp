@@ -91,6 +91,14 @@ struct LineExtractionOptions {
   // where a response could decide the peak or the ambiguity check (extractRowWindowed). Same
   // centres, sigmas and rejections as the full-row path (false), which is the reference.
   bool windowed = true;
+  // The DoG's arithmetic (both sources, so they still agree bit for bit): kFloat (default;
+  // eight columns per vector, four partial sums per column: about half the cost of the window's
+  // responses, bench/run line_speed) or kDouble (the previous kernel, kept as its reference in
+  // the tests and the bench's previous_kernels_ms_per_pair). The responses' float rounding is
+  // below 1e-3 DN; centres move by about 1e-6 px (tested to 1e-3 px). The parabola fit and
+  // every rule stay in double. CV_16UC1 images always use kDouble.
+  enum class DogArithmetic { kFloat, kDouble };
+  DogArithmetic dog_arithmetic = DogArithmetic::kFloat;
   // Where extractLaserLine takes the noise sigma_n of the contrast rule (and of sigma_px) from:
   // kPerImage (default): the median over every noise_row_stride-th processed row (at least 16
   // rows, or all) of each row's estimate above. The read and shot noise are properties of the
@@ -178,6 +186,13 @@ struct TriangulationOptions {
   // form's reference in the tests). The two agree to O(h^2), a relative 1e-8 on the scanner.
   enum class Jacobian { kClosedForm, kCentralDifference };
   Jacobian jacobian = Jacobian::kClosedForm;
+  // The undistortion of each centre (Gauss-Newton on the distortion to 1e-12): kNewtonStep
+  // (default) stops after a step below 1e-7 (normalised), whose remaining error is then below
+  // 5e-14; kConfirmed (the previous path, the reference in the tests) evaluates the distortion
+  // once more to confirm. One distortion evaluation instead of two per centre; the points agree
+  // to 1e-10 m.
+  enum class Undistortion { kNewtonStep, kConfirmed };
+  Undistortion undistortion = Undistortion::kNewtonStep;
   Status validate() const;
 };
 
