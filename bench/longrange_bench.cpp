@@ -1,5 +1,7 @@
 // longrange_bench: the long-range tracking experiment of 000_ffe26f2a8e264b69.txt, Sect. 3.2.
-// The simulator's handheld rig, motion "longrange": the scanner moves from 2 m to 16 m from
+// The simulator's handheld rig, motion "longrange" on the bare "hall" floor (nothing between the
+// trackers and the scanner: "we suppose all LED markers can be seen during the moving process";
+// the scanner's stripe images are not rendered): the scanner moves from 2 m to 16 m from
 // tracker 1; tracker 2 stands 6 m down the line. The LED chain runs twice on the same frames:
 // with both trackers (hand-over by emergence, 000 Sect. 2.2.2) and with tracker 1 alone; the
 // tracking error E_t (mean change of the scanner's marker-graph edge lengths against the
@@ -7,19 +9,24 @@
 // its default noise and calibration-error settings (printed). Ground truth is used only to
 // score the poses (pose_error_* figures), never fed into the chain.
 //   longrange_bench --data DIR [--dataset DIR (reuse a rendered run)] [--keep] [--seed N]
-//                   [--scene plate] [--motion longrange] [--frames N] [--tracker-px WxH]
-//                   [--et-min-leds N (E_t reference with N LEDs; default all)]
-//                   [--verbose (a line per step)]
+//                   [--scene hall] [--motion longrange] [--frames N] [--tracker-px WxH]
+//                   [--et-min-leds N (E_t reference with N LEDs, 0 = all; default 6)]
+//                   [--start-m S] [--length-m L] [--window T0] [--max-missed N]
+//                   [--verbose (a line per step)] [--diagnose (per step and tracker, with
+//                   counts against the truth)]
 #include <unistd.h>
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
+#include <fstream>
 #include <map>
+#include <sstream>
 #include <string>
 #include <vector>
 
@@ -59,17 +66,46 @@ double errorAt(const RunResult& r, double d, double half, int* count) {
   return n > 0 ? sum / n : std::numeric_limits<double>::quiet_NaN();
 }
 
+// Diagnostics only (--diagnose): the scanner's true LEDs in W per stamp, from the simulator's
+// ground_truth/leds_W.csv (never fed into the chain).
+std::map<std::int64_t, std::vector<Eigen::Vector3d>> readTrueScannerLeds(
+    const std::string& dataset_dir) {
+  std::map<std::int64_t, std::vector<Eigen::Vector3d>> out;
+  std::ifstream in(std::filesystem::path(dataset_dir) / "ground_truth" / "leds_W.csv");
+  std::string line;
+  std::getline(in, line);  // header
+  while (std::getline(in, line)) {
+    std::stringstream ss(line);
+    std::string body, stamp, id, x, y, z;
+    if (!std::getline(ss, body, ',') || body != "scanner") continue;
+    std::getline(ss, stamp, ',');
+    std::getline(ss, id, ',');
+    std::getline(ss, x, ',');
+    std::getline(ss, y, ',');
+    std::getline(ss, z, ',');
+    out[std::stoll(stamp)].emplace_back(std::stod(x), std::stod(y), std::stod(z));
+  }
+  return out;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
-  std::string data = "../shared/data", dataset_dir, scene = "plate";
+  std::string data = "../shared/data", dataset_dir, scene = "hall";
   bool keep = false, verbose = false;
   std::uint64_t seed = 1;
   std::int64_t frames = -1;
   std::string motion = "longrange";
-  int et_min_leds = 0;                 // 0: all (000 Sect. 3.2 assumes every LED seen at t0)
+  // E_t's reference t0: the first step with this many of the scanner's LEDs identified (0: all,
+  // as 000 Sect. 3.2 assumes). Not all: 2 m from tracker 1 the scanner's saturated LEDs that are
+  // 6-7 px apart in a 5 MP image merge into one elongated blob (rejected), so only about 6 of
+  // the 12 are ever seen apart there (measured with --diagnose against the truth); t0 = the
+  // first step with at least the hand-over's 6, its graph the H edges among them.
+  int et_min_leds = 6;
   double start_m = -1, length_m = -1;  // < 0: the simulator's defaults (2 m, 14 m)
   bool diagnose = false;
+  int window_frames = LedTrackingOptions{}.window_frames;
+  int max_missed = LedTrackingOptions{}.max_missed_frames;
   // The paper's trackers: 5-megapixel cameras behind 16 mm lenses, 50 deg FOV (000, Sect. 3).
   int tracker_w = 2592, tracker_h = 1944;
   for (int i = 1; i < argc; ++i) {
@@ -92,6 +128,10 @@ int main(int argc, char** argv) {
       scene = argv[++i];
     else if (i + 1 < argc && a == "--seed")
       seed = std::stoull(argv[++i]);
+    else if (i + 1 < argc && a == "--window")
+      window_frames = std::stoi(argv[++i]);
+    else if (i + 1 < argc && a == "--max-missed")
+      max_missed = std::stoi(argv[++i]);
     else if (i + 1 < argc && a == "--et-min-leds")
       et_min_leds = std::stoi(argv[++i]);
     else if (i + 1 < argc && a == "--motion")
@@ -115,6 +155,8 @@ int main(int argc, char** argv) {
   sc.data_dir = data;
   sc.seed = seed;
   sc.max_frames = frames;
+  // Only the trackers' LED images are used here: the scanner's stripe images are not rendered.
+  sc.handheld.render_scanner_frames = false;
   sc.handheld.tracker.width_px = tracker_w;
   sc.handheld.tracker.height_px = tracker_h;
   if (start_m >= 0) sc.handheld.motion.long_range_start_m = start_m;
@@ -140,8 +182,17 @@ int main(int argc, char** argv) {
   }
   const auto* rect1 = m.findRig("tracker1_stereo");
   const auto* rect2 = m.findRig("tracker2_stereo");
-  auto led1 = LedStereoTracker::create(*rig1, *rect1->rectification);
-  auto led2 = LedStereoTracker::create(*rig2, *rect2->rectification);
+  // The rigs are the manifest's "calibrated" ones, with the simulator's default calibration
+  // errors. No field calibration (calibrateTrackerWithBody): E_t compares edge lengths, which
+  // tracker 2's errors set at 14 m, and no calibration dataset exists in tracker 2's view.
+  bench::note("  tracker calibration: the dataset's rigs as calibrated (no field calibration)");
+  LedTrackingOptions led_options;
+  led_options.window_frames = window_frames;
+  led_options.max_missed_frames = max_missed;
+  bench::note("  LED tracking: descriptor window T0 %d frames, tracks end after %d missed frames",
+              led_options.window_frames, led_options.max_missed_frames);
+  auto led1 = LedStereoTracker::create(*rig1, *rect1->rectification, led_options);
+  auto led2 = LedStereoTracker::create(*rig2, *rect2->rectification, led_options);
   if (!led1 || !led2) {
     std::fprintf(stderr, "longrange_bench: %s\n",
                  (!led1 ? led1.status() : led2.status()).toString().c_str());
@@ -162,6 +213,13 @@ int main(int argc, char** argv) {
   // Ground truth for scoring only.
   const std::vector<GroundTruthPose> gt_S = reader->groundTruthPoses("scanner");
   const std::vector<GroundTruthPose> gt_T1 = reader->groundTruthPoses("tracker1");
+  const std::vector<GroundTruthPose> gt_T2 = reader->groundTruthPoses("tracker2");
+
+  const auto true_leds_W = diagnose ? readTrueScannerLeds(dataset_dir)
+                                    : std::map<std::int64_t, std::vector<Eigen::Vector3d>>{};
+  std::vector<Eigen::Vector3d> t2_leds_W;  // tracker 2's LEDs (control points), diagnostics
+  for (const auto& cp : m.ground_truth.control_points)
+    if (cp.id.rfind("tracker2_led", 0) == 0) t2_leds_W.push_back(cp.p_W);
 
   RunResult r2, r1;
   std::size_t t1_leds_total = 0, t2_leds_total = 0;
@@ -242,11 +300,62 @@ int main(int argc, char** argv) {
             }
           }
         }
+        // Against the truth: the scanner's LEDs that are apart from every other LED by at least
+        // 3 px in both images (separable), those triangulated (an observation within 30 mm of the
+        // true LED) and the observations near no true LED (wrong pairs).
+        int separable = 0, hit = 0, wrong = 0;
+        std::string seps;  // per scanner LED: the nearest other LED in either image (px)
+        const auto it_true = true_leds_W.find(l1->stamp_ns);
+        if (it_true != true_leds_W.end()) {
+          const Eigen::Isometry3d T_T_W = (t == 0 ? gt_T1[k] : gt_T2[k]).T_W_S.inverse();
+          const StereoRig& rig = t == 0 ? *rig1 : *rig2;
+          std::vector<Eigen::Vector3d> all_T, scan_T;
+          for (const auto& p : it_true->second) scan_T.push_back(T_T_W * p);
+          all_T = scan_T;
+          if (t == 0)
+            for (const auto& p : t2_leds_W) all_T.push_back(T_T_W * p);
+          const auto px = [&](const Eigen::Vector3d& p, int cam) {
+            return cam == 0 ? rig.left.project(p) : rig.right.project(rig.T_L_R.inverse() * p);
+          };
+          for (std::size_t i = 0; i < scan_T.size(); ++i) {
+            double sep = 1e9;
+            for (int cam = 0; cam < 2; ++cam)
+              for (std::size_t j = 0; j < all_T.size(); ++j)
+                if (j != i) sep = std::min(sep, (px(scan_T[i], cam) - px(all_T[j], cam)).norm());
+            separable += sep >= 3.0 ? 1 : 0;
+            char b[16];
+            std::snprintf(b, sizeof(b), " %.1f", sep);
+            seps += b;
+            for (const auto& o : f.leds)
+              if ((o.p_T - scan_T[i]).norm() < 0.03) {
+                ++hit;
+                break;
+              }
+          }
+          for (const auto& o : f.leds) {
+            double best = 1e9;
+            for (const auto& p : all_T) best = std::min(best, (o.p_T - p).norm());
+            wrong += best > 0.03 ? 1 : 0;
+          }
+        }
+        std::string rej;  // blob rejections per image (too small, large, border, elongated)
+        for (const cv::Mat* img : t == 0 ? std::array<const cv::Mat*, 2>{&l1->image, &r1f->image}
+                                         : std::array<const cv::Mat*, 2>{&l2->image, &r2f->image}) {
+          auto bd = detectBlobs(*img, lt.options().blobs);
+          if (!bd) continue;
+          char b[64];
+          std::snprintf(b, sizeof(b), " %zu/%zu/%zu/%zu", bd->rejected[0], bd->rejected[1],
+                        bd->rejected[2], bd->rejected[3]);
+          rej += b;
+        }
         bench::note(
-            "  diag t%d: blobs %zu/%zu tracks %zu/%zu (left aged>=5: %zu) leds %zu ambiguous %zu "
-            "rejected_depth %zu row_offset %.3f px; dy:%s",
-            t + 1, f.left_blobs, f.right_blobs, f.left_tracks, f.right_tracks, aged, f.leds.size(),
-            f.ambiguous, f.rejected_depth, lt.rowOffsetPx(), dys.c_str());
+            "  diag t%d: rejected%s blobs %zu/%zu tracks %zu/%zu (left aged>=5: %zu) leds %zu "
+            "ambiguous %zu "
+            "rejected_depth %zu row_offset %.3f px; truth: scanner separable %d triangulated %d, "
+            "wrong pairs %d; separation px:%s; dy:%s",
+            t + 1, rej.c_str(), f.left_blobs, f.right_blobs, f.left_tracks, f.right_tracks, aged,
+            f.leds.size(), f.ambiguous, f.rejected_depth, lt.rowOffsetPx(), separable, hit, wrong,
+            seps.c_str(), dys.c_str());
       }
     }
     if (k % 30 == 0 || p2->handed_over || verbose) {

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <limits>
 #include <numbers>
+#include <opencv2/core.hpp>
 #include <string>
 
 #include "adit/tracking/laser_line.hpp"
@@ -23,6 +24,48 @@ constexpr double kBootstrapDensity = 3.0;
 
 bool positiveFinite(double v) { return std::isfinite(v) && v > 0; }
 
+double pixelAt(const cv::Mat& image, int v, int u) {
+  return image.depth() == CV_16U ? static_cast<double>(image.at<std::uint16_t>(v, u))
+                                 : static_cast<double>(image.at<std::uint8_t>(v, u));
+}
+
+// The centre of a blob by the Gaussian-weighted centroid, iterated to its fixed point (the
+// weight centred on the previous estimate, width the blob's sigma, at least 0.8 px): for a
+// symmetric spot the fixed point is its centre, and the weight keeps the noise of the window's
+// far pixels out. detectBlobs' centroid weighs every pixel of its window (the box plus a
+// margin) equally; far from the tracker, where an LED's energy falls as 1/Z^2, that window's
+// noise dominates (about 0.05 px for a 9 x 9 px window with 1 DN of noise and 470 DN of energy,
+// an LED 8 m away), ten times the Cramer-Rao bound, and the triangulated depth error, Z^2 / (f b)
+// times it, grows as Z^4. Falls back to detectBlobs' centre when the weighted sum is not
+// positive or the estimate wanders more than 1.5 px from it (a neighbour, not this LED).
+Eigen::Vector2d gaussianWeightedCentroid(const cv::Mat& image, const Blob& b, double background,
+                                         int iterations) {
+  const double sw = std::clamp(b.sigma_px, 0.8, 3.0);
+  const int half = static_cast<int>(std::ceil(3.0 * sw));
+  const double k = -0.5 / (sw * sw);
+  Eigen::Vector2d c = b.centre_px;
+  for (int it = 0; it < iterations; ++it) {
+    const int u0 = static_cast<int>(std::lround(c.x())), v0 = static_cast<int>(std::lround(c.y()));
+    double s0 = 0, su = 0, sv = 0;
+    for (int v = std::max(0, v0 - half); v <= std::min(image.rows - 1, v0 + half); ++v) {
+      for (int u = std::max(0, u0 - half); u <= std::min(image.cols - 1, u0 + half); ++u) {
+        const double du = u - c.x(), dv = v - c.y();
+        const double w = std::exp(k * (du * du + dv * dv)) * (pixelAt(image, v, u) - background);
+        s0 += w;
+        su += w * u;
+        sv += w * v;
+      }
+    }
+    if (!(s0 > 0)) return b.centre_px;
+    const Eigen::Vector2d next(su / s0, sv / s0);
+    if ((next - b.centre_px).norm() > 1.5) return b.centre_px;
+    const bool done = (next - c).norm() < 1e-4;
+    c = next;
+    if (done) break;
+  }
+  return c;
+}
+
 }  // namespace
 
 Status LedTrackingOptions::validate() const {
@@ -38,7 +81,15 @@ Status LedTrackingOptions::validate() const {
     return Status::invalidArgument("max_missed_frames", "must be in [0, 1000]");
   if (window_frames < 1 || window_frames > 10000)
     return Status::invalidArgument("window_frames", "must be in [1, 10000]");
+  if (gaussian_centroid_iterations < 0 || gaussian_centroid_iterations > 100)
+    return Status::invalidArgument("gaussian_centroid_iterations", "must be in [0, 100]");
   if (row_offset_samples < 0) return Status::invalidArgument("row_offset_samples", "must be >= 0");
+  if (!std::isfinite(local_row_offset_radius_frac) || local_row_offset_radius_frac < 0)
+    return Status::invalidArgument("local_row_offset_radius_frac", "must be >= 0");
+  if (!positiveFinite(local_row_offset_range_px))
+    return Status::invalidArgument("local_row_offset_range_px", "must be positive");
+  if (local_row_offset_frames < 1)
+    return Status::invalidArgument("local_row_offset_frames", "must be >= 1");
   if (row_offset_min_samples < 1)
     return Status::invalidArgument("row_offset_min_samples", "must be >= 1");
   if (!std::isfinite(max_row_offset_px) || max_row_offset_px < 0)
@@ -120,6 +171,8 @@ StatusOr<LedStereoTracker> LedStereoTracker::create(const StereoRig& rig,
 void LedStereoTracker::reset() {
   left_.clear();
   right_.clear();
+  local_samples_.clear();
+  local_offset_.clear();
 }
 
 Eigen::Vector2d LedStereoTracker::projectRectified(const Eigen::Vector3d& p_T, bool right) const {
@@ -139,7 +192,11 @@ StatusOr<LedFrame> LedStereoTracker::process(std::int64_t stamp_ns, const cv::Ma
     if (!d) return Status(d.status().code(), d.status().message(), field);
     std::vector<Eigen::Vector2d> raw;
     raw.reserve(d->blobs.size());
-    for (const Blob& b : d->blobs) raw.push_back(b.centre_px);
+    for (const Blob& b : d->blobs)
+      raw.push_back(options_.gaussian_centroid_iterations > 0
+                        ? gaussianWeightedCentroid(image, b, d->background_dn,
+                                                   options_.gaussian_centroid_iterations)
+                        : b.centre_px);
     const std::vector<Eigen::Vector2d> rect = rectifyPoints(camera, R, P, raw);
     out.clear();
     for (std::size_t i = 0; i < rect.size(); ++i) {
@@ -293,13 +350,14 @@ double LedStereoTracker::descriptorRms(const Track& l, const Track& r, int& fram
   const std::uint64_t first = frame_ + 1 >= window ? frame_ + 1 - window : 0;
   double sum = 0;
   frames = 0;
+  const double offset = offsetFor(l);
   auto ir = r.samples.begin();
   for (const Sample& s : l.samples) {
     if (s.frame < first) continue;
     while (ir != r.samples.end() && ir->frame < s.frame) ++ir;
     if (ir == r.samples.end()) break;
     if (ir->frame != s.frame) continue;
-    const double dy = s.px.y() - ir->px.y() - row_offset_px_;
+    const double dy = s.px.y() - ir->px.y() - offset;
     sum += dy * dy;
     ++frames;
   }
@@ -310,11 +368,70 @@ bool LedStereoTracker::pairConsistent(const Track& l, const Track& r) const {
   if (!l.seenAt(frame_) || !r.seenAt(frame_)) return false;
   const Sample& a = l.samples.back();
   const Sample& b = r.samples.back();
-  if (std::abs(a.px.y() - b.px.y() - row_offset_px_) > options_.row_tolerance_px) return false;
+  if (std::abs(a.px.y() - b.px.y() - offsetFor(l)) > options_.row_tolerance_px) return false;
   const double dd = a.px.x() - b.px.x() + geometry_.doffs_px;
   if (!(dd > 0)) return false;
   const double z = geometry_.fx_px * geometry_.baseline_m / dd;
   return z >= options_.min_depth_m && z <= options_.max_depth_m;
+}
+
+double LedStereoTracker::offsetFor(const Track& l) const {
+  for (const auto& [id, offset] : local_offset_)
+    if (id == l.id) return offset;
+  return row_offset_px_;
+}
+
+void LedStereoTracker::updateLocalOffsets(std::uint64_t frame) {
+  local_offset_.clear();
+  const double radius = options_.local_row_offset_radius_frac * rig_.left.width_px;
+  if (!(radius > 0) || !row_offset_known_ || options_.row_offset_samples <= 0) {
+    local_samples_.clear();
+    return;
+  }
+  const double range = options_.local_row_offset_range_px;
+  for (const Track& l : left_) {
+    if (!l.seenAt(frame)) continue;
+    for (const Track& r : right_) {
+      if (!r.seenAt(frame)) continue;
+      const Sample& a = l.samples.back();
+      const Sample& b = r.samples.back();
+      const double dy = a.px.y() - b.px.y();
+      if (std::abs(dy - row_offset_px_) > range) continue;
+      const double dd = a.px.x() - b.px.x() + geometry_.doffs_px;
+      if (!(dd > 0)) continue;
+      const double z = geometry_.fx_px * geometry_.baseline_m / dd;
+      if (z < options_.min_depth_m || z > options_.max_depth_m) continue;
+      local_samples_.push_back({a.px, dy, frame});
+    }
+  }
+  const auto frames = static_cast<std::uint64_t>(options_.local_row_offset_frames);
+  while (!local_samples_.empty() && local_samples_.front().frame + frames <= frame)
+    local_samples_.pop_front();
+  std::vector<double> v;
+  for (const Track& l : left_) {
+    if (!l.seenAt(frame)) continue;
+    const Eigen::Vector2d p = l.samples.back().px;
+    v.clear();
+    for (const OffsetSample& s : local_samples_)
+      if ((s.left_px - p).squaredNorm() <= radius * radius) v.push_back(s.dy);
+    if (v.size() < static_cast<std::size_t>(options_.row_offset_min_samples)) continue;
+    std::sort(v.begin(), v.end());
+    std::size_t best_lo = 0, best_n = 0;
+    for (std::size_t i = 0, j = 0; i < v.size(); ++i) {
+      j = std::max(j, i);
+      while (j < v.size() && v[j] - v[i] <= 2 * kBootstrapHalfWidthPx) ++j;
+      if (j - i > best_n) {
+        best_n = j - i;
+        best_lo = i;
+      }
+    }
+    const double uniform = static_cast<double>(v.size()) * 2 * kBootstrapHalfWidthPx /
+                           std::max(2 * range, 2 * kBootstrapHalfWidthPx);
+    if (best_n < static_cast<std::size_t>(options_.row_offset_min_samples) ||
+        static_cast<double>(best_n) < kBootstrapDensity * uniform)
+      continue;
+    local_offset_.emplace_back(l.id, v[best_lo + best_n / 2]);
+  }
 }
 
 StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
@@ -432,6 +549,7 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
       row_offset_known_ = true;
     }
   }
+  updateLocalOffsets(frame);
   // Until the offset is known, only isolated pairs are accepted: a pair among close rows could
   // be the wrong one by the very offset not yet removed.
   const bool isolated_only = options_.row_offset_samples > 0 && !row_offset_known_;

@@ -298,6 +298,10 @@ Status TrackerChainOptions::validate() const {
     return Status::invalidArgument("tracking_error_min_leds", "must be 0 (all) or >= 2");
   if (!std::isfinite(stationary_factor) || stationary_factor <= 0)
     return Status::invalidArgument("stationary_factor", "must be positive");
+  if (!std::isfinite(predict_max_gap_s) || predict_max_gap_s < 0)
+    return Status::invalidArgument("predict_max_gap_s", "must be >= 0");
+  if (!std::isfinite(predict_sigma_m) || predict_sigma_m <= 0)
+    return Status::invalidArgument("predict_sigma_m", "must be positive");
   return Status::ok();
 }
 
@@ -323,6 +327,7 @@ StatusOr<TrackerChain> TrackerChain::create(
   const std::size_t n = c.links_.size() + 1;
   c.scanner_identity_.resize(n);
   c.emerged_frames_.assign(n, 0);
+  c.last_pose_.assign(n, LastPose{});
   const std::size_t ns = c.scanner_leds_S_.size();
   c.reference_d_.assign(ns * ns, std::numeric_limits<double>::quiet_NaN());
   return c;
@@ -403,6 +408,54 @@ StatusOr<PoseEstimate> TrackerChain::trackerPose(std::size_t k) {
   return P;
 }
 
+void TrackerChain::identifyByPrediction(std::size_t k, std::int64_t stamp_ns,
+                                        const std::vector<LedObservation>& leds,
+                                        std::vector<int>& known, std::vector<char>& seen) const {
+  const LastPose& lp = last_pose_[k];
+  if (lp.count == 0 || options_.predict_max_gap_s <= 0) return;
+  const double gap_s = 1e-9 * static_cast<double>(stamp_ns - lp.stamp_ns);
+  if (gap_s > options_.predict_max_gap_s) return;
+  const auto n_known = std::count_if(known.begin(), known.end(), [](int q) { return q >= 0; });
+  if (n_known >= options_.fit.min_leds) return;
+  // Constant velocity of the translation from the two last poses; the rotation of the last.
+  Eigen::Isometry3d T = lp.T_T_S;
+  if (lp.count == 2 && lp.stamp_ns > lp.prev_stamp_ns) {
+    const double a = static_cast<double>(stamp_ns - lp.stamp_ns) /
+                     static_cast<double>(lp.stamp_ns - lp.prev_stamp_ns);
+    T.translation() += a * (lp.T_T_S.translation() - lp.prev_T_T_S.translation());
+  }
+  const double motion_var = options_.predict_sigma_m * options_.predict_sigma_m;
+  const std::size_t nb = scanner_leds_S_.size();
+  std::vector<int> claim(nb, -1);  // observation claiming each body LED (-2: more than one)
+  std::vector<int> pick(leds.size(), -1);
+  for (std::size_t i = 0; i < leds.size(); ++i) {
+    if (known[i] >= 0) continue;
+    const Eigen::LDLT<Eigen::Matrix3d> C(leds[i].cov_T + motion_var * Eigen::Matrix3d::Identity());
+    int best = -1, within = 0;
+    double best_chi2 = options_.fit.gate_chi2;
+    for (std::size_t j = 0; j < nb; ++j) {
+      if (seen[j]) continue;
+      const Eigen::Vector3d r = leds[i].p_T - T * scanner_leds_S_[j];
+      const double chi2 = r.dot(C.solve(r));
+      if (chi2 > options_.fit.gate_chi2) continue;
+      ++within;
+      if (chi2 <= best_chi2) {
+        best_chi2 = chi2;
+        best = static_cast<int>(j);
+      }
+    }
+    if (within != 1) continue;  // none, or ambiguous
+    pick[i] = best;
+    int& c = claim[static_cast<std::size_t>(best)];
+    c = c == -1 ? static_cast<int>(i) : -2;
+  }
+  for (std::size_t i = 0; i < leds.size(); ++i) {
+    if (pick[i] < 0 || claim[static_cast<std::size_t>(pick[i])] != static_cast<int>(i)) continue;
+    known[i] = pick[i];
+    seen[static_cast<std::size_t>(pick[i])] = 1;
+  }
+}
+
 StatusOr<ScannerPoseEstimate> TrackerChain::update(std::int64_t stamp_ns,
                                                    const std::vector<const LedFrame*>& frames) {
   const std::size_t n = trackerCount();
@@ -432,6 +485,7 @@ StatusOr<ScannerPoseEstimate> TrackerChain::update(std::int64_t stamp_ns,
       known[i] = it->second;
       seen[static_cast<std::size_t>(it->second)] = 1;
     }
+    identifyByPrediction(k, stamp_ns, leds, known, seen);
     StatusOr<BodyFit> fit = fitBody(leds, scanner_leds_S_, known, options_.fit);
     if (!fit) {
       // Too few LEDs for a pose this step (merged or hidden for a moment): the identities the
@@ -446,6 +500,12 @@ StatusOr<ScannerPoseEstimate> TrackerChain::update(std::int64_t stamp_ns,
     identity.clear();
     for (std::size_t i = 0; i < leds.size(); ++i)
       if (fit->body_index[i] >= 0) identity[leds[i].left_track] = fit->body_index[i];
+    LastPose& lp = last_pose_[k];
+    lp.prev_T_T_S = lp.T_T_S;
+    lp.prev_stamp_ns = lp.stamp_ns;
+    lp.T_T_S = fit->T_T_B.T;
+    lp.stamp_ns = stamp_ns;
+    lp.count = std::min(lp.count + 1, 2);
     out.identified[k] = fit->used;
     fits[k] = std::move(*fit);
   }

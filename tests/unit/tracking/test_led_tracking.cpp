@@ -369,6 +369,94 @@ TEST(LedTracking, RenderedLedsAreTriangulatedToAMillimetreRms) {
   EXPECT_LT(worst, 2.5e-3);
 }
 
+// The residual row offset varies over the image (calibration errors of focal length, principal
+// point and distortion): 0.45 px on the left, 0.95 px on the right. Two LEDs on the right whose
+// rows differ by 0.45 px are paired the wrong way round by the global offset and the right way by
+// the local one.
+TEST(LedTracking, RowOffsetIsEstimatedLocally) {
+  struct Led {
+    double x, y, d, offset;
+  };
+  const std::vector<Led> leds = {
+      {60, 60, 70, 0.45},     {100, 140, 90, 0.45},   {140, 220, 50, 0.45}, {180, 380, 110, 0.45},
+      {220, 100, 60, 0.45},   {260, 420, 80, 0.45},   {540, 340, 70, 0.95}, {600, 260, 50, 0.95},
+      {560, 300.0, 80, 0.95}, {580, 300.45, 60, 0.95}};
+  const auto blobs = [&] {
+    Synth s;
+    for (const Led& l : leds) {
+      s.left.push_back({Eigen::Vector2d(l.x, l.y), 0.05});
+      s.right.push_back({Eigen::Vector2d(l.x - l.d, l.y - l.offset), 0.05});
+    }
+    return s;
+  };
+  for (int local = 0; local < 2; ++local) {
+    LedTrackingOptions o;
+    if (!local) o.local_row_offset_radius_frac = 0;
+    LedStereoTracker t = makeTracker(o);
+    int correct = 0;
+    for (int k = 0; k < 30; ++k) {
+      const Synth s = blobs();
+      auto f = t.processBlobs(k, s.left, s.right);
+      ASSERT_TRUE(f.isOk());
+      if (k < 29) continue;
+      EXPECT_NEAR(t.rowOffsetPx(), 0.45, 1e-9);
+      for (const Led& l : {leds[8], leds[9]}) {
+        const LedObservation* ob = byLeftX(*f, l.x);
+        if (ob && std::abs(ob->left_rect_px.x() - ob->right_rect_px.x() - l.d) < 1e-9) ++correct;
+      }
+    }
+    if (local)
+      EXPECT_EQ(correct, 2);
+    else
+      EXPECT_LT(correct, 2);
+  }
+}
+
+// Far away (an LED's energy a few hundred DN) the Gaussian-weighted centroid is several times
+// more precise than the flat window centroid of detectBlobs, and so is the triangulated depth.
+TEST(LedTracking, GaussianCentroidsTriangulateFarLedsBetter) {
+  StereoRig rig = testRig();
+  auto scene = sim::Scene::create(sim::makePlaneScene({0, 0, 30}, {0, 0, -1}));
+  ASSERT_TRUE(scene.isOk());
+  sim::LedConfig lc;
+  lc.energy_dn_at_1m = 2500;  // about 400 DN at 2.5 m
+  const sim::LedRenderer renderer(*scene, lc);
+  const std::vector<Eigen::Vector3d> leds = {{-0.12, 0.05, 2.4},
+                                             {0.10, -0.08, 2.5},
+                                             {0.02, 0.12, 2.45},
+                                             {0.15, 0.10, 2.6},
+                                             {-0.05, -0.11, 2.35}};
+  double rms[2] = {0, 0};
+  for (int gaussian = 0; gaussian < 2; ++gaussian) {
+    LedTrackingOptions o;
+    o.gaussian_centroid_iterations = gaussian ? 10 : 0;
+    auto t = LedStereoTracker::create(rig, o);
+    ASSERT_TRUE(t.isOk());
+    double sum2 = 0;
+    std::size_t seen = 0;
+    for (int k = 0; k < 12; ++k) {
+      std::vector<Eigen::Vector3d> pts;
+      for (const auto& p : leds) pts.push_back(p + Eigen::Vector3d(0.01 * k, 0.004 * k, 0.0));
+      auto l = renderer.render(rig.left, Eigen::Isometry3d::Identity(), pts, 10 + k);
+      auto r = renderer.render(rig.right, rig.T_L_R, pts, 100 + k);
+      ASSERT_TRUE(l.isOk() && r.isOk());
+      auto f = t->process(k * 66'666'667, l->image, r->image);
+      ASSERT_TRUE(f.isOk()) << f.status().toString();
+      for (const auto& p : pts) {
+        const LedObservation* ob = nearest(*f, p, 0.02);
+        if (ob == nullptr) continue;
+        ++seen;
+        sum2 += (ob->p_T - p).squaredNorm();
+      }
+    }
+    ASSERT_GT(seen, 30u);
+    rms[gaussian] = std::sqrt(sum2 / static_cast<double>(seen));
+  }
+  std::printf("triangulation RMS: flat window %.3f mm, Gaussian-weighted %.3f mm\n", 1e3 * rms[0],
+              1e3 * rms[1]);
+  EXPECT_LT(rms[1], 0.6 * rms[0]);
+}
+
 TEST(LedTracking, BadInputIsNamed) {
   LedTrackingOptions bad;
   bad.window_frames = 0;

@@ -1101,6 +1101,62 @@ TEST(SimScanner, MotionsFollowThePaper) {
   EXPECT_EQ(makeScannerMotion(*scene, "out-and-back", mc).status().field(), "motion");
 }
 
+// The long-range experiment's scene (000_ffe26f2a8e264b69.txt, Sect. 3.2: all LEDs seen while the
+// scanner moves 14 m): on the bare hall floor the "longrange" motion keeps the working distance
+// and every scanner LED stays in tracker 1's view with a free line of sight, and in tracker 2's
+// once the scanner is past it.
+TEST(SimScanner, LongRangeInTheHallKeepsEveryLedInView) {
+  auto named = makeNamedScene("hall", kData);
+  ASSERT_TRUE(named.isOk()) << named.status().toString();
+  EXPECT_EQ(named->description.name, "hall");
+  auto scene = build(named->description);
+  ASSERT_TRUE(scene);
+  ScannerMotionConfig mc;
+  auto lr = makeScannerMotion(*scene, "longrange", mc);
+  ASSERT_TRUE(lr.isOk()) << lr.status().toString();
+  auto scanner = makeHandheldScanner(HandheldScannerConfig{}, 1);
+  ASSERT_TRUE(scanner.isOk()) << scanner.status().toString();
+  ASSERT_EQ(scanner->leds_S.size(), 12u);
+  const StereoRig rig = makeStereoTracker("tracker1", StereoTrackerConfig{});
+  LedRenderer renderer(scene, LedConfig{});
+  const Eigen::Vector3d t1 = lr->T_W_T1.translation();
+  std::size_t seen_by_2 = 0;
+  for (std::size_t k = 0; k < lr->T_W_S.size(); ++k) {
+    const Eigen::Vector3d p = lr->T_W_S[k].translation();
+    const SceneHit h = scene->intersect(p, -Eigen::Vector3d::UnitZ());
+    ASSERT_GE(h.geometry, 0) << "step " << k;
+    EXPECT_NEAR(h.t, mc.working_distance_m, 1e-6) << "step " << k;  // a flat floor
+    // The first 0.2 m (2.0-2.2 m from tracker 1) has one or two LEDs beside the right camera's
+    // view (the scanner near its edge); tracker 2 (1.3 m beside the line) has the scanner in
+    // view from about 3 m past it.
+    const bool seen_1 = p.x() - t1.x() > 2.2;
+    const bool past_2 = p.x() - lr->T_W_T2.translation().x() > 3.0;
+    seen_by_2 += past_2 ? 1 : 0;
+    for (int t = seen_1 ? 0 : 1; t < (past_2 ? 2 : 1); ++t) {
+      const Eigen::Isometry3d& T_W_T = t == 0 ? lr->T_W_T1 : lr->T_W_T2;
+      for (std::size_t i = 0; i < scanner->leds_S.size(); ++i) {
+        const Eigen::Vector3d led_W = lr->T_W_S[k] * scanner->leds_S[i];
+        EXPECT_TRUE(renderer.ledVisible(T_W_T.translation(), led_W))
+            << "tracker " << t + 1 << " step " << k << " led " << i;
+        for (int cam = 0; cam < 2; ++cam) {
+          const Eigen::Isometry3d T_W_C = cam == 0 ? T_W_T : T_W_T * rig.T_L_R;
+          const Eigen::Vector3d p_C = T_W_C.inverse() * led_W;
+          ASSERT_GT(p_C.z(), 0);
+          const Eigen::Vector2d px = (cam == 0 ? rig.left : rig.right).project(p_C);
+          EXPECT_TRUE(px.x() > 0 && px.x() < rig.left.width_px && px.y() > 0 &&
+                      px.y() < rig.left.height_px)
+              << "tracker " << t + 1 << " camera " << cam << " step " << k << " led " << i;
+        }
+      }
+    }
+  }
+  EXPECT_NEAR(lr->T_W_S.back().translation().x() - t1.x(), 16.0, 0.01);
+  EXPECT_GT(seen_by_2, lr->T_W_S.size() / 3);
+  // Nothing but the floor.
+  EXPECT_EQ(named->description.primitives.size(), 1u);
+  EXPECT_TRUE(named->description.meshes.empty());
+}
+
 TEST(SimRun, HandheldDatasetReadsBack) {
   const auto dir = uniqueTempDir("handheld");
   SimulationConfig c;

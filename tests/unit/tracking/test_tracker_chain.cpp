@@ -297,6 +297,48 @@ TEST(TrackerChain, TrackingErrorIsTheMeanEdgeLengthChange) {
   EXPECT_NEAR(chain->trackingError().mean_m, 0.5 * sum / edges, 1e-12);
 }
 
+// Far away every LED track ends at once (the LEDs merged for a frame) and half the LEDs stay
+// hidden: the new tracks take their identities from the scanner's pose predicted from the last
+// two, where graph matching of the far, noisy body (depth sigma about 20 mm at 14 m) cannot.
+TEST(TrackerChain, FarScannerIsReidentifiedByPrediction) {
+  const std::vector<Eigen::Vector3d> scanner = layout(7);
+  Noise far;  // a 5 MP tracker with a 0.5 m baseline and 0.1 px centroids
+  far.lateral_per_m = 3.6e-5;
+  far.depth_per_m2 = 1e-4;
+  const auto T_at = [](int k) {
+    // 0.5 m/s away from the tracker at 15 frames/s, with a slow turn.
+    return pose({0.2, 0.3, 2.0 + 0.5 * k / 15.0}, {0.05 * std::sin(0.02 * k), 0.1, 1.5});
+  };
+  for (int predict = 0; predict < 2; ++predict) {
+    TrackerChainOptions opt;
+    opt.predict_max_gap_s = predict ? 1.0 : 0.0;
+    auto chain = TrackerChain::create(scanner, {}, opt);
+    ASSERT_TRUE(chain.isOk());
+    std::mt19937_64 rng(5);
+    LedFrame f;
+    const int last = 360;  // 14 m
+    for (int k = 0; k < last; ++k) {
+      f.leds = observe(T_at(k), scanner, 1, far, &rng);
+      auto p = chain->update(static_cast<std::int64_t>(k) * 66'666'667, {&f});
+      ASSERT_TRUE(p.isOk() && p->valid) << k;
+    }
+    f.leds = observe(T_at(last), scanner, 1000, far, &rng, {0, 2, 4, 6, 8, 10});
+    auto p = chain->update(static_cast<std::int64_t>(last) * 66'666'667, {&f});
+    ASSERT_TRUE(p.isOk());
+    const double err =
+        p->valid ? (p->T_Tw_S.T.translation() - T_at(last).translation()).norm() : 1e9;
+    if (predict) {
+      ASSERT_TRUE(p->valid);
+      EXPECT_EQ(p->leds_used, 6);
+      EXPECT_LT(err, 0.03);
+      EXPECT_TRUE(std::isfinite(p->tracking_error_m));
+      EXPECT_LT(p->tracking_error_m, 0.03);
+    } else {
+      EXPECT_FALSE(p->valid && p->leds_used == 6 && err < 0.03) << "graph matching found it";
+    }
+  }
+}
+
 // With tracking_error_min_leds, t0 may come while some LEDs are hidden; H counts their edges.
 TEST(TrackerChain, TrackingErrorReferenceWithHiddenLeds) {
   const std::vector<Eigen::Vector3d> scanner = layout(7);

@@ -9,8 +9,9 @@
 // several LEDs share a row at one instant. After matching, the LED is triangulated.
 //
 // Pipeline per stereo frame (LedStereoTracker::process):
-//  1. detectBlobs (markers.hpp) on the raw images; sub-pixel centroids are rectified point by
-//     point (rectifyPoints, laser_line.hpp) instead of remapping whole images.
+//  1. detectBlobs (markers.hpp) on the raw images; the centres refined by the Gaussian-weighted
+//     centroid (gaussian_centroid_iterations) and rectified point by point (rectifyPoints,
+//     laser_line.hpp) instead of remapping whole images.
 //  2. Per camera, blobs are associated with tracks in rectified pixels. The paper uses KLT; the
 //     detected centroids are already sub-pixel and an LED is a blob, not a texture patch, so we
 //     associate the centroids directly: a track with a velocity claims the nearest blob within
@@ -29,7 +30,8 @@
 //     ambiguity_gap_px more (LEDs that move in parallel on one row stay unmatched: no descriptor
 //     can tell them apart). Accepted pairs are kept while both tracks live and stay consistent.
 //     The rows are compared after removing the residual row offset of the two rectified views
-//     (calibration error; estimated online from isolated pairs, see LedTrackingOptions).
+//     (calibration error; estimated online from isolated pairs, and locally where it varies over
+//     the image, see LedTrackingOptions).
 //  4. Triangulation on the rectified geometry, Z = f b / d (StereoGeometry), rotated back into
 //     the tracker frame T (the left camera's frame, as in the dataset format) by R1^T; the 3x3
 //     covariance is first order from the two centroid sigmas (x_l, x_r independent, row from
@@ -49,6 +51,7 @@
 #include <cstdint>
 #include <deque>
 #include <opencv2/core/mat.hpp>
+#include <utility>
 #include <vector>
 
 #include "adit/mapping/status.hpp"
@@ -67,6 +70,10 @@ struct LedTrackingOptions {
     b.max_elongation = 1.6;
     return b;
   }();
+  // Blob centres refined by the Gaussian-weighted centroid iterated this many times (see
+  // gaussianWeightedCentroid in led_tracking.cpp: near the Cramer-Rao bound where detectBlobs'
+  // flat window centroid is dominated by the noise of its window); 0: detectBlobs' centre.
+  int gaussian_centroid_iterations = 10;
   // --- Tracks (per camera, rectified pixels).
   // A track with a velocity claims the nearest blob within this of its prediction.
   double gate_px = 4.0;
@@ -93,6 +100,21 @@ struct LedTrackingOptions {
   int row_offset_samples = 200;
   int row_offset_min_samples = 5;
   double max_row_offset_px = 2.0;
+  // The residual row offset is not one number: a focal length, a principal point or a distortion
+  // coefficient of one camera off by its calibration error shifts the right rows by an amount that
+  // varies over the image (about 0.5 px more at the edge of a 5 MP view than at its centre with
+  // the simulator's default errors, where the scanner sits 2 m from tracker 1), more than
+  // max_descriptor_rms_px, so one global offset leaves the LEDs away from the centre unmatched.
+  // Once the global offset is known, every left/right pair seen in a frame with y_l - y_r within
+  // +-local_row_offset_range_px of it and a depth in range is kept (its left position and y_l -
+  // y_r) for local_row_offset_frames frames; a left track's offset is the median of the densest
+  // +-0.2 px cluster of the kept samples within local_row_offset_radius_frac x the image width of
+  // it (the correct pairs of all LEDs nearby pile up there, each wrong pair spreads on its own),
+  // when that cluster holds row_offset_min_samples and is kBootstrapDensity times denser than a
+  // uniform spread; else the global offset. 0 radius: the global offset everywhere.
+  double local_row_offset_radius_frac = 0.08;
+  double local_row_offset_range_px = 1.0;
+  int local_row_offset_frames = 60;
   // --- Triangulation.
   double min_depth_m = 0.2;
   double max_depth_m = 100.0;
@@ -190,6 +212,9 @@ class LedStereoTracker {
   // RMS of y_l - y_r over the common frames of the window; frames = their count (0: none).
   double descriptorRms(const Track& l, const Track& r, int& frames) const;
   bool pairConsistent(const Track& l, const Track& r) const;
+  // The row offset for left track l this frame (local estimate, else the global one).
+  double offsetFor(const Track& l) const;
+  void updateLocalOffsets(std::uint64_t frame);
 
   StereoRig rig_;
   StereoRectification rect_;
@@ -201,6 +226,13 @@ class LedStereoTracker {
   double row_offset_px_ = 0;
   bool row_offset_known_ = false;
   std::deque<double> row_offset_samples_;
+  struct OffsetSample {
+    Eigen::Vector2d left_px;
+    double dy;
+    std::uint64_t frame;
+  };
+  std::deque<OffsetSample> local_samples_;
+  std::vector<std::pair<std::uint64_t, double>> local_offset_;  // left track id -> offset
   std::deque<double>
       bootstrap_samples_;  // y_l - y_r of every candidate pair until the offset is known
   bool have_stamp_ = false;

@@ -11,12 +11,14 @@
 //    are identified by the graph matching of Algorithm 1 (matchMarkerGraph) when no identities
 //    are known, otherwise the known identities (carried by the LED tracks from frame to frame:
 //    000 Sect. 2.2.2 combines KLT tracks and graph matching) are used and unknown observations are
-//    identified by prediction from the pose. The pose minimises sum r_i^T C_i^-1 r_i over the
-//    identified LEDs (C_i = the triangulation covariance plus the body's calibration sigma): the
-//    closed-form Horn solution (absoluteOrientation) starts Gauss-Newton steps, since a tracker's
-//    depth errors are far larger than its lateral ones and a scalar weight cannot express that.
-//    Identified LEDs whose residual fails a chi-square gate are dropped. The covariance is the
-//    first-order (M^T C^-1 M)^-1 (002_520b8a1c6b683a35.txt Eq. 5 with W = C^-1).
+//    identified by prediction from the pose (and, in TrackerChain, from the scanner's last poses
+//    when the tracks carry too few identities: TrackerChainOptions::predict_max_gap_s). The pose
+//    minimises sum r_i^T C_i^-1 r_i over the identified LEDs (C_i = the triangulation covariance
+//    plus the body's calibration sigma): the closed-form Horn solution (absoluteOrientation) starts
+//    Gauss-Newton steps, since a tracker's depth errors are far larger than its lateral ones and a
+//    scalar weight cannot express that. Identified LEDs whose residual fails a chi-square gate are
+//    dropped. The covariance is the first-order (M^T C^-1 M)^-1 (002_520b8a1c6b683a35.txt Eq. 5
+//    with W = C^-1).
 //  - TrackerChain: the links Gamma_{tau_k tau_k-1} (Eq. 4-5) from tracker k - 1's observations
 //    of tracker k's LEDs, averaged per LED track over frames (the trackers stand still,
 //    000 Sect. 3.2), the chain P_k = Gamma_{tau_2 tau_1} ... Gamma_{tau_k tau_k-1} (Eq. 6) with
@@ -121,6 +123,19 @@ struct TrackerChainOptions {
   // the H edges among those.
   int tracking_error_min_leds = 0;
   double stationary_factor = 9.0;
+  // Re-identification by prediction. When the live tracks of a tracker carry fewer than
+  // fit.min_leds of the scanner's identities (tracks ended: LEDs merged into one blob for a few
+  // frames, or hidden), the scanner's LEDs are predicted from its last pose in that tracker
+  // (constant velocity from the two last poses) if that pose is at most predict_max_gap_s old,
+  // and an unidentified observation takes the identity of the one predicted LED whose chi-square
+  // distance (observation covariance plus predict_sigma_m^2 I for the motion since) is within
+  // fit.gate_chi2 -- none when two are. Why not Algorithm 1 of 000 there: its threshold (1 mm)
+  // and the body's distance gaps (1.5 mm in the simulator) are far below a far tracker's
+  // triangulation noise (sigma_z = Z^2 sigma_d / (f b): about 20 mm at 14 m for a 5 MP tracker
+  // with a 0.5 m baseline), so graph matching of a far body finds nothing or the wrong
+  // identities, while the prediction is as good as the last pose. 0 s: off.
+  double predict_max_gap_s = 1.0;
+  double predict_sigma_m = 0.005;
   Status validate() const;  // names the bad field
 };
 
@@ -201,12 +216,25 @@ class TrackerChain {
     PoseEstimate estimate;
   };
   TrackerChain() = default;
+  // Fills `known` (and `seen`, per body LED) from the scanner's predicted pose in tracker k (see
+  // TrackerChainOptions::predict_max_gap_s).
+  void identifyByPrediction(std::size_t k, std::int64_t stamp_ns,
+                            const std::vector<LedObservation>& leds, std::vector<int>& known,
+                            std::vector<char>& seen) const;
 
   std::vector<Eigen::Vector3d> scanner_leds_S_;
   std::vector<Link> links_;
   TrackerChainOptions options_;
   std::vector<std::map<std::uint64_t, int>> scanner_identity_;  // per tracker: track -> LED
   std::vector<int> emerged_frames_;                             // per tracker
+  // Per tracker: the scanner's last two poses (for the re-identification by prediction).
+  struct LastPose {
+    int count = 0;  // poses held (0, 1 or 2)
+    std::int64_t stamp_ns = 0, prev_stamp_ns = 0;
+    Eigen::Isometry3d T_T_S = Eigen::Isometry3d::Identity();
+    Eigen::Isometry3d prev_T_T_S = Eigen::Isometry3d::Identity();
+  };
+  std::vector<LastPose> last_pose_;
   std::size_t working_ = 0;
   bool have_stamp_ = false;
   std::int64_t last_stamp_ns_ = 0;

@@ -148,6 +148,24 @@ StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
     s.route_W = straightRoute({-12, 0, 0}, {-5.5, 0, 0});
     return s;
   }
+  if (name == "hall") {
+    // The long-range tracking experiment of 000_ffe26f2a8e264b69.txt, Sect. 3.2: a hall floor
+    // and nothing on it, so nothing stands between the trackers and the scanner's LEDs ("we
+    // suppose all LED markers can be seen during the moving process"). The floor (40 m x 10 m,
+    // textured) carries the scanner's stripe and the vehicle route.
+    SceneDescription d;
+    d.name = "hall";
+    AnalyticPrimitive floor;
+    floor.kind = AnalyticPrimitive::Kind::kRectangle;
+    floor.name = "floor";
+    floor.half_x = 20.0;
+    floor.half_y = 5.0;
+    floor.material = Material{Material::Kind::kNoise, 0.3, 0.5, 0.3, 5, 0.6, 53};
+    d.primitives.push_back(floor);
+    s.description = std::move(d);
+    s.route_W = straightRoute({-12, 0, 0}, {-5.5, 0, 0});
+    return s;
+  }
   if (name == "bunny") {
     // The Stanford bunny (y up, metres) scaled to 150 mm tall, standing on the origin, on a
     // textured floor 1 mm below its lowest vertex.
@@ -202,7 +220,8 @@ StatusOr<SimulatorScene> makeNamedScene(const std::string& name,
     std::error_code ec;
     if (!std::filesystem::is_regular_file(mesh, ec)) {
       return Status(StatusCode::kNotFound,
-                    "unknown scene (edgar, edgar-section, tunnel, ballbar, plate or a mesh file)",
+                    "unknown scene (edgar, edgar-section, tunnel, ballbar, plate, bunny, hall or a "
+                    "mesh file)",
                     "scene");
     }
   }

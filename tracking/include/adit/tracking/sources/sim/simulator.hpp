@@ -35,7 +35,9 @@ struct SimulatorScene {
 // Scene names: "edgar" (edgar_mine.dae, a route through a drive, an intersection and back),
 // "edgar-section" (edgar_section_03.dae, centimetre units), "tunnel" (procedural, route into
 // the muck bay), "ballbar", "plate", "bunny" (meshes/stanford-bunny.obj scaled to 150 mm tall,
-// on a floor), or a path to a mesh file (.dae/.obj/.ply; route found
+// on a floor), "hall" (a bare 40 m x 10 m floor: the long-range tracking experiment of
+// 000_ffe26f2a8e264b69.txt, Sect. 3.2, nothing between the trackers and the scanner), or a path
+// to a mesh file (.dae/.obj/.ply; route found
 // between the floor cell with most clearance and the farthest cell reachable from it).
 // `data_dir` holds mines/ (the shared data directory). kNotFound for an unknown name or a
 // missing file; kNotFound naming "route" when no drivable route is found. `ballbar` configures
