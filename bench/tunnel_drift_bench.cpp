@@ -49,6 +49,7 @@
 #include "adit/tracking/sources/dataset.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "adit/tracking/sources/survey.hpp"
+#include "adit/tracking/survey_calibration.hpp"
 #include "adit/tracking/visual_odometry.hpp"
 #include "report.hpp"
 #include "stereo_flags.hpp"
@@ -95,6 +96,11 @@ struct Options {
   // config's); --offset-apply-sigma S: disparity_offset_apply_sigma_px.
   std::optional<bool> offset_calibration;
   double offset_apply_sigma_px = -1;
+  // --self-calibrate N: bundle-adjust both rigs' intrinsics and relative poses from the first N
+  // frame sets' images (survey_calibration.hpp), then track the whole run with the refined
+  // rigs (0 = off).
+  std::int64_t self_calibrate = 0;
+  int self_calibrate_track_frames = -1;  // --self-calibrate-track-frames N: max_track_frames
   double reanchor_m = -1;  // --reanchor-m M: VisualOdometryConfig::reanchor_distance_m (0 = off)
   // --diagnose-map: why seen ground truth is missing from the true-pose map and what its 5-30
   // cm samples are (map_evaluation.hpp, diagnoseMapCompletion / diagnoseMapAccuracy); keeps a
@@ -537,6 +543,113 @@ std::string metadataValue(const DatasetManifest& m, const std::string& key) {
   return "?";
 }
 
+// --self-calibrate N: the rigs refined from the first N frame sets (images only; the truth only
+// scores the result), printed as the calibration error's effect before and after.
+int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag, SurveyBody* body,
+                  bench::Report& report) {
+  const auto t0 = Clock::now();
+  auto reader = DatasetReader::open(dir);
+  if (!reader) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", reader.status().toString().c_str());
+    return 1;
+  }
+  auto source = SurveyFrameSource::create(&*reader, *body);
+  if (!source) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", source.status().toString().c_str());
+    return 1;
+  }
+  SurveyTrackOptions track_options;
+  if (o.self_calibrate_track_frames > 0)
+    track_options.max_track_frames = o.self_calibrate_track_frames;
+  auto builder = SurveyTrackBuilder::create(body->rigs, track_options);
+  if (!builder) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", builder.status().toString().c_str());
+    return 1;
+  }
+  for (std::int64_t k = 0; k < o.self_calibrate; ++k) {
+    auto next = source->next();
+    if (!next) {
+      std::fprintf(stderr, "tunnel_drift: %s\n", next.status().toString().c_str());
+      return 1;
+    }
+    if (!next->has_value()) break;
+    if (Status st = builder->add(**next); !st) {
+      std::fprintf(stderr, "tunnel_drift: self-calibration: %s\n", st.toString().c_str());
+      return 1;
+    }
+    if (o.progress_every > 0 && k % o.progress_every == 0) {
+      std::string line;
+      for (const auto& c : builder->lastCounts())
+        line += " " + std::to_string(c.tracked) + "/" + std::to_string(c.started) + "/" +
+                std::to_string(c.candidates) + "/" + std::to_string(c.stereo);
+      std::fprintf(stderr, "self-calibration frame %lld: tracked/new/candidates/stereo per rig%s\n",
+                   static_cast<long long>(k), line.c_str());
+    }
+  }
+  const std::vector<SurveyTrack> tracks = builder->tracks();
+  const double t_tracks = seconds(t0, Clock::now());
+  auto res = calibrateSurveyRigs(body->rigs, tracks);
+  if (!res) {
+    std::fprintf(stderr, "tunnel_drift: self-calibration refused: %s\n",
+                 res.status().toString().c_str());
+    return 1;
+  }
+  bench::note(
+      "  self-calibration from %zu frame sets (%zu left out; %.2f m travelled): %zu tracks, %zu "
+      "points, %zu "
+      "observations, %zu outliers; reprojection rms %.3f -> %.3f px (sigma0 %.3f), %d "
+      "iterations, smallest scaled eigenvalue %.2e; %.1f s tracks + %.1f s adjustment",
+      builder->frames(), res->frames_left_out, res->travel_m, tracks.size(), res->points,
+      res->observations, res->outliers, res->rms_before_px, res->rms_after_px, res->sigma0_px,
+      res->iterations, res->smallest_eigenvalue, t_tracks, seconds(t0, Clock::now()) - t_tracks);
+  std::string fixed;
+  for (const std::string& f : res->fixed_unobservable) fixed += " " + f;
+  bench::note("  fixed as unobservable:%s", fixed.empty() ? " none" : fixed.c_str());
+  std::string held;
+  for (const std::string& f : res->prior_dominated) held += " " + f;
+  bench::note("  held by the prior (data barely moved them):%s",
+              held.empty() ? " none" : held.c_str());
+  sim::VehicleRigConfig vc;
+  vc.width_px = o.width;
+  vc.height_px = o.height;
+  const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+  for (std::size_t r = 0; r < body->rigs.size() && r < truth_rigs.rigs.size(); ++r) {
+    const Eigen::VectorXd true_corr = rigParameterDifference(body->rigs[r].rig, truth_rigs.rigs[r]);
+    for (int k = 0; k < kSurveyRigParameters; ++k) {
+      const int idx = static_cast<int>(r) * kSurveyRigParameters + k;
+      const auto i = static_cast<Eigen::Index>(idx);
+      const bool est = res->estimated[static_cast<std::size_t>(idx)];
+      if (!est) continue;
+      if (k < kRigParameterCount)
+        bench::note("    %-28s %+.3e +- %.1e (truth %+.3e)", surveyParameterName(idx).c_str(),
+                    res->correction(i), res->sigma(i), true_corr(k));
+      else
+        bench::note("    %-28s %+.3e +- %.1e", surveyParameterName(idx).c_str(), res->correction(i),
+                    res->sigma(i));
+    }
+    const CalibrationEffect before =
+        calibrationEffect(truth_rigs.rigs[r], body->rigs[r].rig, truth_rigs.T_V_L[r]);
+    const CalibrationEffect after =
+        calibrationEffect(truth_rigs.rigs[r], res->rigs[r].rig, truth_rigs.T_V_L[r]);
+    bench::note(
+        "  rig %zu before -> after self-calibration: scale %+.5f -> %+.5f, depth error on the "
+        "axis at 2 m %+.4f -> %+.4f %%, at 5 m %+.4f -> %+.4f %%, disparity offset %+.3f -> "
+        "%+.3f px, residual %.4f -> %.4f m rms",
+        r, before.scale_minus_1, after.scale_minus_1, 100 * before.depth_error_rel_2m,
+        100 * after.depth_error_rel_2m, 100 * before.depth_error_rel_5m,
+        100 * after.depth_error_rel_5m, before.disparity_offset_px, after.disparity_offset_px,
+        before.residual_rms_m, after.residual_rms_m);
+    const std::string suffix = "_rig" + std::to_string(r) + "_" + tag;
+    report.info("selfcal_scale_before" + suffix, before.scale_minus_1, 5);
+    report.info("selfcal_scale_after" + suffix, after.scale_minus_1, 5);
+    report.info("selfcal_disparity_offset_before_px" + suffix, before.disparity_offset_px, 3);
+    report.info("selfcal_disparity_offset_after_px" + suffix, after.disparity_offset_px, 3);
+  }
+  report.info("selfcal_rms_after_px_" + tag, res->rms_after_px, 3);
+  for (std::size_t r = 0; r < body->rigs.size(); ++r) body->rigs[r] = res->rigs[r];
+  return 0;
+}
+
 int runOne(const Options& o, double speed, bench::Report& report) {
   const std::string tag = speedTag(speed);
   std::int64_t max_frames = o.frames;
@@ -609,6 +722,9 @@ int runOne(const Options& o, double speed, bench::Report& report) {
           r, ce.scale_minus_1, ce.rotation_deg, ce.residual_rms_m, 100 * ce.depth_error_rel_2m,
           100 * ce.depth_error_rel_5m, ce.disparity_offset_px, ce.disparity_offset_axial_px);
     }
+  }
+  if (o.self_calibrate > 0) {
+    if (int rc = selfCalibrate(o, *dir, tag, &*body, report); rc != 0) return rc;
   }
   std::map<std::int64_t, Eigen::Isometry3d> truth;
   for (const GroundTruthPose& p : surveyGroundTruth(*reader, *body)) truth[p.stamp_ns] = p.T_W_S;
@@ -1139,6 +1255,10 @@ int main(int argc, char** argv) {
       o.mesh_min_weight = std::atof(argv[++i]);
     else if (arg("--mesh-weight-sweep"))
       o.mesh_weight_sweep = parseList(argv[++i]);
+    else if (arg("--self-calibrate-track-frames"))
+      o.self_calibrate_track_frames = std::atoi(argv[++i]);
+    else if (arg("--self-calibrate"))
+      o.self_calibrate = std::strtoll(argv[++i], nullptr, 10);
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
     else {
@@ -1151,7 +1271,8 @@ int main(int argc, char** argv) {
           "[--max-fused-sigma M] [--stop-after N] [--trace FILE.csv] [--true-calibration] "
           "[--offset-calibration on|off] [--offset-apply-sigma S] "
           "[--reanchor-m M] [--diagnose-map] [--mesh-min-weight W] "
-          "[--mesh-weight-sweep W1,W2,...]\n");
+          "[--mesh-weight-sweep W1,W2,...] [--self-calibrate N] [--self-calibrate-track-frames "
+          "N]\n");
       return 2;
     }
   }

@@ -108,6 +108,11 @@ adit_add_test(tracker_calibration_tests
   SOURCES unit/tracking/test_tracker_calibration.cpp
   LIBS adit_tracking)
 
+# Issue 5: self-calibration of the survey vehicle's two stereo rigs by bundle adjustment.
+adit_add_test(survey_calibration_tests
+  SOURCES unit/tracking/test_survey_calibration.cpp
+  LIBS adit_tracking)
+
 # Live Aravis cameras against arv-fake-gv-camera-0.8 processes on 127.0.0.1. Serial: only one
 # fake GigE Vision camera can serve UDP 127.0.0.1:3956 at a time.
 adit_add_test(live_camera_tests

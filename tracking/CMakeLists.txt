@@ -13,6 +13,7 @@ set(ADIT_TRACKING_CORE_SOURCES
   src/led_tracking.cpp
   src/tracker_chain.cpp
   src/tracker_calibration.cpp
+  src/survey_calibration.cpp
   src/line_scanner.cpp
   src/sphere_fit.cpp
 )

@@ -1,0 +1,284 @@
+// Self-calibration of the survey vehicle's two stereo rigs by bundle adjustment
+// (survey_calibration.hpp): synthetic tunnel points projected through the simulator's TRUE
+// vehicle rigs with 0.1 px noise, the calibration started from the simulator's perturbed
+// ("calibrated") rigs with its default calibration error draws.
+#include "adit/tracking/survey_calibration.hpp"
+
+#include <gtest/gtest.h>
+
+#include <Eigen/Geometry>
+#include <cmath>
+#include <cstdio>
+#include <random>
+#include <tuple>
+
+#include "adit/tracking/sources/sim/renderer.hpp"
+#include "adit/tracking/sources/sim/vehicle.hpp"
+
+namespace adit::tracking {
+namespace {
+
+constexpr double kPi = 3.14159265358979323846;
+
+std::vector<BodyRig> bodyRigs(const sim::VehicleRig& v) {
+  std::vector<BodyRig> out;
+  for (std::size_t r = 0; r < v.rigs.size(); ++r) out.push_back({v.rigs[r], v.T_V_L[r]});
+  return out;
+}
+
+sim::VehicleRig trueVehicle() {
+  sim::VehicleRigConfig c;
+  c.width_px = 640;
+  c.height_px = 512;
+  return sim::makeVehicleRig(c);
+}
+
+// The simulator's default calibration error (sim::CalibrationErrorConfig{}), one draw per rig.
+std::vector<BodyRig> perturbed(const sim::VehicleRig& truth, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::vector<BodyRig> out = bodyRigs(truth);
+  for (BodyRig& r : out) r.rig = sim::perturbRig(r.rig, sim::CalibrationErrorConfig{}, rng);
+  return out;
+}
+
+Eigen::Vector3d midpoint(const StereoRig& rig, const Eigen::Vector2d& uL,
+                         const Eigen::Vector2d& uR) {
+  const Eigen::Vector3d dL = rig.left.backproject(uL);
+  const Eigen::Vector3d dR = rig.T_L_R.linear() * rig.right.backproject(uR);
+  const Eigen::Vector3d oR = rig.T_L_R.translation();
+  const double a = dL.dot(dL), b = dL.dot(dR), c = dR.dot(dR), d = dL.dot(oR), e = dR.dot(oR);
+  const double den = a * c - b * b;
+  return 0.5 * ((d * c - b * e) / den * dL + oR + (b * d - a * e) / den * dR);
+}
+
+// RMS relative depth error (Z' - Z) / Z of the true rig's pixels triangulated with `rig` over
+// a 7 x 7 grid of the view at 1-8 m (as the tunnel_drift bench's calibrationEffect).
+double relativeDepthErrorRms(const StereoRig& truth, const StereoRig& rig) {
+  double ss = 0;
+  int n = 0;
+  for (double depth : {1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0})
+    for (int iy = 1; iy < 8; ++iy)
+      for (int ix = 1; ix < 8; ++ix) {
+        const Eigen::Vector2d px(truth.left.width_px * ix / 8.0, truth.left.height_px * iy / 8.0);
+        const Eigen::Vector3d p_L = truth.left.backproject(px) * depth;
+        const Eigen::Vector3d p_R = truth.T_L_R.inverse() * p_L;
+        const Eigen::Vector2d uR = truth.right.project(p_R);
+        if (uR.x() < 0 || uR.x() >= truth.right.width_px) continue;
+        const Eigen::Vector3d q = midpoint(rig, truth.left.project(p_L), uR);
+        const double e = (q.z() - p_L.z()) / p_L.z();
+        ss += e * e;
+        ++n;
+      }
+  return std::sqrt(ss / n);
+}
+
+struct Drive {
+  std::vector<Eigen::Isometry3d> T_W_V;
+};
+
+// A vehicle driving `length_m` along a tunnel (x forward, y left, z up) with gentle yaw, pitch
+// and roll and some sway, as a mine vehicle on a rough floor does.
+Drive forwardDrive(int frames, double length_m) {
+  Drive d;
+  for (int f = 0; f < frames; ++f) {
+    const double s = static_cast<double>(f) / (frames - 1);
+    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+    T.translation() = Eigen::Vector3d(length_m * s, 0.15 * std::sin(2 * kPi * s), 0.02 * s);
+    const double yaw = 4.0 * kPi / 180 * std::sin(2 * kPi * s);
+    const double pitch = 1.5 * kPi / 180 * std::sin(3 * kPi * s);
+    const double roll = 1.0 * kPi / 180 * std::cos(2.5 * kPi * s);
+    T.linear() = (Eigen::AngleAxisd(yaw, Eigen::Vector3d::UnitZ()) *
+                  Eigen::AngleAxisd(pitch, Eigen::Vector3d::UnitY()) *
+                  Eigen::AngleAxisd(roll, Eigen::Vector3d::UnitX()))
+                     .toRotationMatrix();
+    d.T_W_V.push_back(T);
+  }
+  return d;
+}
+
+// Points on the walls, floor and roof of a 4.5 m wide, 3.5 m high tunnel from x = -1 to 16 m.
+std::vector<Eigen::Vector3d> tunnelPoints(std::size_t n, std::mt19937_64& rng) {
+  std::uniform_real_distribution<double> ux(-1.0, 16.0), uy(-2.25, 2.25), uz(0.0, 3.5),
+      side(0.0, 1.0);
+  std::vector<Eigen::Vector3d> pts;
+  for (std::size_t i = 0; i < n; ++i) {
+    const double s = side(rng);
+    if (s < 0.35)
+      pts.emplace_back(ux(rng), 2.25, uz(rng));
+    else if (s < 0.7)
+      pts.emplace_back(ux(rng), -2.25, uz(rng));
+    else if (s < 0.85)
+      pts.emplace_back(ux(rng), uy(rng), 0.0);
+    else
+      pts.emplace_back(ux(rng), uy(rng), 3.5);
+  }
+  return pts;
+}
+
+// Stereo observations of every point through the TRUE rigs, with Gaussian pixel noise; one
+// track per point and rig (frames where both images see it at 0.8-10 m).
+std::vector<SurveyTrack> observe(const sim::VehicleRig& truth, const Drive& drive,
+                                 const std::vector<Eigen::Vector3d>& pts, double noise_px,
+                                 std::mt19937_64& rng) {
+  std::normal_distribution<double> n01(0.0, 1.0);
+  std::vector<SurveyTrack> tracks;
+  const auto inside = [](const CameraModel& c, const Eigen::Vector2d& u) {
+    return u.x() >= 5 && u.y() >= 5 && u.x() <= c.width_px - 6 && u.y() <= c.height_px - 6;
+  };
+  for (std::size_t r = 0; r < truth.rigs.size(); ++r) {
+    const StereoRig& rig = truth.rigs[r];
+    for (const Eigen::Vector3d& X : pts) {
+      SurveyTrack t;
+      t.rig = r;
+      for (std::size_t f = 0; f < drive.T_W_V.size(); ++f) {
+        const Eigen::Vector3d p_L = (drive.T_W_V[f] * truth.T_V_L[r]).inverse() * X;
+        if (p_L.z() < 0.8 || p_L.z() > 10) continue;
+        const Eigen::Vector3d p_R = rig.T_L_R.inverse() * p_L;
+        if (p_R.z() < 0.8) continue;
+        Eigen::Vector2d uL = rig.left.project(p_L), uR = rig.right.project(p_R);
+        if (!inside(rig.left, uL) || !inside(rig.right, uR)) continue;
+        uL += noise_px * Eigen::Vector2d(n01(rng), n01(rng));
+        uR += noise_px * Eigen::Vector2d(n01(rng), n01(rng));
+        t.observations.push_back({f, uL, uR});
+      }
+      if (t.observations.size() >= 3) tracks.push_back(std::move(t));
+    }
+  }
+  return tracks;
+}
+
+// (seed, with the prior): the prior is the simulator's calibration error (the default); without
+// it the observability analysis fixes the weak directions instead.
+class SurveyCalibrationSeeds : public ::testing::TestWithParam<std::tuple<std::uint64_t, bool>> {};
+
+TEST_P(SurveyCalibrationSeeds, RefinedRigsCutTheDepthErrorAndMatchTheTruthWithinFourSigma) {
+  const std::uint64_t seed = std::get<0>(GetParam());
+  const bool with_prior = std::get<1>(GetParam());
+  const sim::VehicleRig truth = trueVehicle();
+  const std::vector<BodyRig> input = perturbed(truth, seed);
+  std::mt19937_64 rng(100 + seed);
+  const Drive drive = forwardDrive(40, 4.0);
+  const std::vector<Eigen::Vector3d> pts = tunnelPoints(2500, rng);
+  const std::vector<SurveyTrack> tracks = observe(truth, drive, pts, 0.1, rng);
+  SurveyCalibrationOptions options;
+  options.pixel_sigma_px = 0.1;
+  if (!with_prior) options.prior = SurveyCalibrationPrior{0, 0, 0, 0, 0, 0, 0, 0};
+  auto res = calibrateSurveyRigs(input, tracks, options);
+  ASSERT_TRUE(res.isOk()) << res.status().toString();
+  std::printf(
+      "seed %llu: %zu frames, %zu points, %zu observations, %zu outliers, rms %.3f -> "
+      "%.3f px, sigma0 %.3f px, %d iterations, smallest eigenvalue %.2e\n",
+      static_cast<unsigned long long>(seed), res->frames, res->points, res->observations,
+      res->outliers, res->rms_before_px, res->rms_after_px, res->sigma0_px, res->iterations,
+      res->smallest_eigenvalue);
+  for (const std::string& f : res->fixed_unobservable) std::printf("  fixed: %s\n", f.c_str());
+  for (const std::string& f : res->prior_dominated)
+    std::printf("  prior-dominated: %s\n", f.c_str());
+  // Rig 0's left principal point is a rotation of the body frame (a gauge): without a prior it
+  // must be fixed, with one it stays at the prior.
+  if (!with_prior) {
+    EXPECT_FALSE(res->fixed_unobservable.empty());
+  }
+  EXPECT_LT(res->rms_after_px, 0.13);
+  EXPECT_GT(res->rms_before_px, res->rms_after_px);
+
+  // The depth error of both rigs together must drop at least 3x, each rig's must drop: a draw
+  // whose rig is almost right already (seed 2, rig 0: 0.15 %) meets the floor the 0.1 px noise
+  // leaves (about 0.03-0.06 %).
+  double before_ss = 0, after_ss = 0;
+  for (std::size_t r = 0; r < truth.rigs.size(); ++r) {
+    const double before = relativeDepthErrorRms(truth.rigs[r], input[r].rig);
+    const double after = relativeDepthErrorRms(truth.rigs[r], res->rigs[r].rig);
+    std::printf("  rig %zu: relative depth error rms %.5f -> %.5f (x%.1f)\n", r, before, after,
+                before / after);
+    EXPECT_LT(after, before) << "rig " << r;
+    before_ss += before * before;
+    after_ss += after * after;
+    // Gauge-free parameters (focal scales, distortion, the baseline's length): the estimate
+    // within 4 sigma of the truth. (Principal points and rotations trade against the fixed
+    // gauge parameters, so their truth is not the estimate's target.)
+    const Eigen::VectorXd truth_corr = rigParameterDifference(input[r].rig, truth.rigs[r]);
+    for (RigParameter p :
+         {RigParameter::kLeftFocalScale, RigParameter::kRightFocalScale, RigParameter::kLeftK1,
+          RigParameter::kRightK1, RigParameter::kLeftK2, RigParameter::kRightK2}) {
+      const int k = static_cast<int>(r) * kSurveyRigParameters + static_cast<int>(p);
+      const auto ki = static_cast<Eigen::Index>(k);
+      if (!res->estimated[static_cast<std::size_t>(k)]) continue;
+      const double est = res->correction(ki), tru = truth_corr(static_cast<int>(p));
+      std::printf("    %-24s est %+.3e true %+.3e sigma %.1e (%.1f sigma)\n",
+                  surveyParameterName(k).c_str(), est, tru, res->sigma(ki),
+                  (est - tru) / res->sigma(ki));
+      EXPECT_LT(std::abs(est - tru), 4 * res->sigma(ki)) << surveyParameterName(k);
+      EXPECT_GT(res->sigma(ki), 0) << surveyParameterName(k);
+    }
+    const double b_true = truth.rigs[r].baselineM(), b_est = res->rigs[r].rig.baselineM();
+    EXPECT_NEAR(b_est, b_true, 4 * 2e-4 + 1e-6);  // not estimated more precisely than measured
+  }
+  EXPECT_LT(3 * std::sqrt(after_ss), std::sqrt(before_ss));
+  // The vehicle's poses come out too (W = the body at frame 0).
+  const Eigen::Isometry3d T_true = drive.T_W_V.front().inverse() * drive.T_W_V.back();
+  EXPECT_LT((res->T_W_B.back().translation() - T_true.translation()).norm(), 0.01);
+}
+
+INSTANTIATE_TEST_SUITE_P(SimulatorDefaultErrors, SurveyCalibrationSeeds,
+                         ::testing::Values(std::make_tuple(1, true), std::make_tuple(2, true),
+                                           std::make_tuple(3, true), std::make_tuple(1, false)));
+
+TEST(SurveyCalibration, OneFrameIsRefused) {
+  const sim::VehicleRig truth = trueVehicle();
+  std::mt19937_64 rng(7);
+  const Drive drive = forwardDrive(1, 0.0);
+  const auto tracks = observe(truth, drive, tunnelPoints(800, rng), 0.1, rng);
+  // observe() keeps tracks of 3+ frames: none with one frame. Add single-frame tracks by hand.
+  std::vector<SurveyTrack> single;
+  for (const Eigen::Vector3d& X : tunnelPoints(800, rng)) {
+    const Eigen::Vector3d p_L = truth.T_V_L[0].inverse() * X;
+    if (p_L.z() < 1) continue;
+    const Eigen::Vector2d uL = truth.rigs[0].left.project(p_L);
+    const Eigen::Vector2d uR = truth.rigs[0].right.project(truth.rigs[0].T_L_R.inverse() * p_L);
+    single.push_back({0, {{0, uL, uR}}});
+  }
+  EXPECT_TRUE(tracks.empty());
+  auto res = calibrateSurveyRigs(perturbed(truth, 1), single);
+  ASSERT_FALSE(res.isOk());
+  EXPECT_EQ(res.status().code(), StatusCode::kFailedPrecondition);
+  EXPECT_EQ(res.status().field(), "frames");
+}
+
+TEST(SurveyCalibration, PureRotationIsRefused) {
+  const sim::VehicleRig truth = trueVehicle();
+  std::mt19937_64 rng(8);
+  Drive drive;
+  for (int f = 0; f < 30; ++f) {
+    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+    T.linear() =
+        Eigen::AngleAxisd(10.0 * kPi / 180 * std::sin(f / 29.0 * 2 * kPi), Eigen::Vector3d::UnitZ())
+            .toRotationMatrix();
+    drive.T_W_V.push_back(T);
+  }
+  const auto tracks = observe(truth, drive, tunnelPoints(2000, rng), 0.1, rng);
+  ASSERT_GT(tracks.size(), 100u);
+  auto res = calibrateSurveyRigs(perturbed(truth, 1), tracks);
+  ASSERT_FALSE(res.isOk());
+  EXPECT_EQ(res.status().code(), StatusCode::kFailedPrecondition);
+  EXPECT_EQ(res.status().field(), "frames");
+  EXPECT_NE(res.status().message().find("travelled"), std::string::npos) << res.status().message();
+}
+
+TEST(SurveyCalibration, BadInputNamesTheField) {
+  const sim::VehicleRig truth = trueVehicle();
+  std::vector<SurveyTrack> tracks(1);
+  tracks[0].rig = 5;
+  tracks[0].observations.push_back({0, Eigen::Vector2d(1, 1), Eigen::Vector2d(1, 1)});
+  auto res = calibrateSurveyRigs(bodyRigs(truth), tracks);
+  ASSERT_FALSE(res.isOk());
+  EXPECT_EQ(res.status().field(), "tracks[0]");
+  SurveyCalibrationOptions o;
+  o.pixel_sigma_px = 0;
+  res = calibrateSurveyRigs(bodyRigs(truth), {}, o);
+  ASSERT_FALSE(res.isOk());
+  EXPECT_EQ(res.status().field(), "options.pixel_sigma_px");
+}
+
+}  // namespace
+}  // namespace adit::tracking

@@ -1,0 +1,258 @@
+// Field self-calibration of a survey vehicle's stereo rigs by bundle adjustment over the first
+// metres of a run (issue 5; beyond 002_520b8a1c6b683a35.txt, which takes the calibration as
+// given: its point covariance C_y (Eq. 5) has independent errors, so an error shared by all of a
+// rig's depths is neither estimated nor in its pose covariance).
+//
+// Why: a chessboard-grade calibration error (per camera focal 5e-4 relative, principal point
+// 0.3 px, k1 2e-3, k2 1e-3; rig rotation 0.01 deg, translation 0.2 mm) shifts a rig's
+// disparities by a few tenths of a pixel and bends them across the image; on the simulated Edgar
+// runs it scales rig 0's depth by -1.3 % (4 cm at 3 m) and roughly doubles the drift at the turn.
+// A single disparity offset per rig is the wrong model (bench/README.md, tunnel_drift). What a
+// survey team does instead: drive a few metres, then bundle-adjust the rigs' intrinsics and
+// relative poses from the features seen in many frames. The scene is rigid, so a feature seen
+// from several distances tells the depth-dependent errors (the disparity offset, the focal
+// scales) from the vehicle's motion; features crossing the image tell the distortion; the
+// baselines' length (trusted, as measured) fixes the scale, which images alone cannot.
+//
+// Two stages:
+//  1. SurveyTrackBuilder (front end): per rig, the raw pair is rectified with the calibrated rig
+//     (only a resampling: a rectified pixel maps back to exactly one raw pixel,
+//     unrectifyPoint), band-passed (the vehicle's lamp moves with the cameras, so its smooth
+//     fall-off is not on the rock; the auto exposure changes the gain) and normalised, then
+//     Shi-Tomasi corners on the rectified left image are tracked frame to frame by pyramidal
+//     Lucas-Kanade (forward-backward checked) for at most max_track_frames frames, and matched
+//     into the rectified right image by zero-mean NCC along the row over the horopter
+//     (uniqueness-tested, sub-pixel by Lucas-Kanade, right-to-left checked). Every observation
+//     is stored in RAW pixel coordinates of both cameras, since the parameters being estimated
+//     change the rectification.
+//     The left-right matches limit the calibration: on walls seen at grazing angles the two
+//     cameras see differently foreshortened patches, and a translation-only match there carries
+//     a depth-dependent disparity error that the adjustment would take for calibration. On the
+//     simulator's Edgar images, adjusted from the TRUE rigs (bench/README.md, tunnel_drift,
+//     2026-12-13 late evening), the right-to-left check at 0.3 px let rig 0's depth scale move
+//     to -1.45 % and rig 1's to -0.86 %; at 0.08 px (the default) -0.59 % and -0.05 %, with
+//     fewer observations. The residual bias is the front end's, not the model's.
+//  2. calibrateSurveyRigs (back end): a sparse bundle adjustment. Unknowns: per frame the
+//     vehicle pose T_W_B (frame 0 fixed: W = B at frame 0), per track its point X_W (3-D,
+//     eliminated by the Schur complement per point: 3x3 blocks), and the shared parameters: per
+//     rig the 16 of tracker_calibration.hpp's RigParameter (per camera focal scale, cx, cy, k1,
+//     k2; the right camera's pose T_L_R, rotation left-multiplied in L, translation added) and,
+//     for rigs after the first, the rig's mount T_B_L on the vehicle (rotation left-multiplied
+//     in B, translation added in B). Rig 0's mount is the body's definition (gauge) and is never
+//     estimated. Residuals: the reprojection errors in every raw image, Huber-weighted
+//     (huber_k_sigma x pixel_sigma_px), then outlier rounds (gate x sigma0) and a re-solve.
+//     Levenberg-Marquardt (Marquardt's diagonal damping), the reduced system over poses and
+//     shared parameters solved densely (LDLT).
+//
+// Observability (as tracker_calibration.hpp): the reduced normal matrix of the shared parameters
+// with points AND poses eliminated, scaled by diag(H)^-1/2 on both sides (H before any
+// elimination), has eigenvalues in (0, 1]: how much of each parameter's information survives its
+// trade-off with the poses, the points and the other parameters. While the smallest is below
+// min_eigenvalue, the parameter without a prior (SurveyCalibrationPrior) with the largest share
+// (at least 0.3) of that eigenvector is fixed at its input value and the analysis repeated;
+// result.fixed_unobservable names them. Weak directions whose parameters all have a prior are
+// left to the prior (result.prior_dominated names the parameters the data barely moved).
+// Expected without a prior: rig 0's left principal point is, to first order, a rotation of the
+// whole body frame (the poses, the other cameras and rig 1's mount absorb it); a right camera's
+// cx trades against its rotation about the vertical axis (both shift the disparities); on a
+// straight drive rig 1's mount is barely observed (test_survey_calibration.cpp: rig 0's left
+// cx, rig 0's right cy, rig 1's mount rotation y and translation y, z are fixed). With the
+// prior the k2s come out prior-dominated. The calibrated body frame stays rotated by (rig 0
+// left principal point error) / f against the true one -- distances and depths do not see it.
+// The right camera's translation is parameterised in the baseline's basis (baselineBasis in
+// the .cpp: along the input baseline, never estimated: the scale reference; then two
+// perpendicular directions -- for a baseline along L's x, L's y and z), so `sigma` /
+// `covariance` of kTranslationY / Z are in that basis while `correction` is in L.
+//
+// Refused (kFailedPrecondition, field named): fewer than min_frames frames with observations
+// ("frames"; frames that cannot be chained to frame 0 by shared tracks are left out first and
+// counted in frames_left_out), fewer than min_points usable tracks ("tracks"), a vehicle that
+// travelled less than min_travel_m (pure rotation or standing still: every point keeps its
+// depth, so the depth scale errors are not observed; "frames"), and a solution that did not
+// converge in max_iterations ("options.max_iterations", the message names the last relative cost
+// decrease).
+//
+// Covariance of the estimated corrections: sigma0^2 S^-1 (S: the reduced normal matrix of the
+// estimated shared parameters at the solution, poses and points eliminated; sigma0^2 = the
+// a-posteriori variance of unit weight, weighted SSE / (m - n)), first order as 002 Eq. 5; with
+// the prior S includes its information (pixel_sigma_px / prior sigma)^2 per parameter (the
+// prior enters the cost in the residuals' units), so it is the MAP estimate's covariance.
+//
+// Frames: W = the body at frame 0; B the vehicle body (the VO's B); L, R a rig's raw left and
+// right cameras. Units: raw pixels (OpenCV convention), metres, radians; focal scale relative.
+// Thread safety: SurveyTrackBuilder is single-threaded per instance; calibrateSurveyRigs is
+// reentrant.
+#pragma once
+
+#include <Eigen/Core>
+#include <Eigen/Geometry>
+#include <cstddef>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "adit/mapping/status.hpp"
+#include "adit/tracking/tracker_calibration.hpp"
+#include "adit/tracking/visual_odometry.hpp"
+
+namespace adit::tracking {
+
+// One stereo observation of a tracked feature: raw (distorted) pixels of both cameras.
+struct SurveyObservation {
+  std::size_t frame = 0;  // index of the frame set (0-based, in add() order)
+  Eigen::Vector2d left_px = Eigen::Vector2d::Zero();
+  Eigen::Vector2d right_px = Eigen::Vector2d::Zero();
+};
+
+// One scene point seen by one rig over several frames.
+struct SurveyTrack {
+  std::size_t rig = 0;
+  std::vector<SurveyObservation> observations;  // increasing frame
+};
+
+struct SurveyTrackOptions {
+  int max_features_per_rig = 400;  // live tracks per rig; new corners top up to this
+  int min_distance_px = 12;        // between corners (rectified pixels)
+  double quality_level = 0.01;     // cv::goodFeaturesToTrack
+  int border_px = 16;              // corners and tracks stay this far inside the image
+  // Gaussian blur of both rectified images before everything (the images are first normalised
+  // to one mean and contrast per rig and frame: the rigs' auto exposure changes the gain, and
+  // Lucas-Kanade assumes constant brightness); it keeps the amplified read noise of dark walls
+  // from making corners.
+  double blur_sigma_px = 1.0;
+  double highpass_sigma_px = 6.0;  // minus this blur (the lamp's fall-off); 0 = off
+  int klt_window_px = 31;          // pyramidal Lucas-Kanade window edge (odd)
+  int klt_levels = 4;
+  double max_forward_backward_px = 1.0;  // frame-to-frame track check (rectified px)
+  // A track is cut after this many frames: frame-to-frame Lucas-Kanade drifts along long tracks
+  // (reprojection rms at the true rigs on Edgar 0.38 px at 60 frames, 0.27 px at 8).
+  int max_track_frames = 8;
+  // Left-right matching in the rectified pair: NCC template (2 r + 1)^2 along the row (+-
+  // row_search_px rows: the calibration error leaves a small vertical disparity), disparities
+  // from the depth range [min_depth_m, max_depth_m].
+  int template_radius_px = 5;
+  int row_search_px = 2;
+  double min_score = 0.85;
+  double uniqueness_margin = 0.03;  // best NCC minus the best beyond 2 px
+  // Lucas-Kanade right -> left must come back this close: the test that keeps foreshortened
+  // (biased) matches out, see the header (0.3 px: a -1.45 % depth scale from the true rigs).
+  double max_left_right_px = 0.08;
+  double min_depth_m = 0.8;
+  double max_depth_m = 10.0;
+  std::size_t min_track_frames = 3;  // tracks with fewer stereo observations are not returned
+  Status validate() const;           // names the bad field
+};
+
+// Feature tracks from the raw frame sets of a run, as the VO gets them (8-bit images).
+class SurveyTrackBuilder {
+ public:
+  // Errors: the rigs' validate() ("rigs[i].rig..."), no rigs ("rigs"), options ("options.*").
+  static StatusOr<SurveyTrackBuilder> create(const std::vector<BodyRig>& rigs,
+                                             const SurveyTrackOptions& options = {});
+  SurveyTrackBuilder(SurveyTrackBuilder&&) noexcept;
+  SurveyTrackBuilder& operator=(SurveyTrackBuilder&&) noexcept;
+  ~SurveyTrackBuilder();
+
+  // Errors (kInvalidArgument) name "frame.left" / "frame.right" (count, size or type).
+  Status add(const StereoFrameSet& frame);
+  std::size_t frames() const;
+  // Per rig, the last add()'s counts: tracks continued by Lucas-Kanade, new corners, NCC
+  // candidates in the right image, stereo observations recorded.
+  struct RigCounts {
+    std::size_t tracked = 0, started = 0, candidates = 0, stereo = 0;
+  };
+  const std::vector<RigCounts>& lastCounts() const;
+  // The tracks so far (finished and live) with at least min_track_frames observations.
+  std::vector<SurveyTrack> tracks() const;
+
+ private:
+  struct Impl;
+  explicit SurveyTrackBuilder(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+// The input calibration's stated 1-sigma accuracy, a Gaussian prior on the corrections (the
+// adjustment is then a maximum a posteriori estimate; 0 = no prior for that parameter). Without
+// it, directions the drive only weakly determines (a right camera's cx against its rotation
+// about the vertical axis, the distortion against the focal scale on a dark, one-sided view)
+// wander far beyond any chessboard calibration's error on real images. Defaults: the
+// simulator's calibration error (sim::CalibrationErrorConfig, a good chessboard calibration;
+// 002_520b8a1c6b683a35.txt reports 0.2 px on calibration targets); the mounts are measured
+// less well (a tape and a level: 0.1 deg, 5 mm).
+struct SurveyCalibrationPrior {
+  double focal_rel = 5e-4;
+  double principal_px = 0.3;
+  double k1 = 2e-3, k2 = 1e-3;
+  double rig_rotation_rad = 0.01 * 3.14159265358979323846 / 180;
+  double rig_translation_m = 2e-4;
+  double mount_rotation_rad = 0.1 * 3.14159265358979323846 / 180;
+  double mount_translation_m = 5e-3;
+};
+
+struct SurveyCalibrationOptions {
+  SurveyCalibrationPrior prior;
+  double prior_dominated_ratio = 0.8;  // see SurveyCalibrationResult::prior_dominated
+  bool estimate_k2 = true;
+  bool estimate_mounts = true;  // rig r > 0's T_B_L
+  std::size_t min_frames = 3;
+  std::size_t min_points = 30;
+  // The vehicle must have moved this far from frame 0 (the initial poses): see the header.
+  double min_travel_m = 0.3;
+  double pixel_sigma_px = 0.2;  // expected observation noise (Huber scale)
+  double huber_k_sigma = 3.0;   // Huber threshold = k sigma
+  int max_iterations = 40;
+  double initial_lambda = 1e-4;
+  double cost_tolerance = 1e-9;  // converged when the relative cost decrease is below this
+  // Scaled eigenvalue below which a direction is unobservable (see the header). Measured on the
+  // synthetic drive of test_survey_calibration.cpp (4 m, two rigs): rig 0's left principal
+  // point about 1e-7 (a gauge), the well-determined parameters 1e-3 or more.
+  double min_eigenvalue = 1e-5;
+  double outlier_gate_sigma = 4.0;  // per image coordinate pair, |r| > gate sigma0
+  int outlier_rounds = 2;
+  // Initial frame-to-frame poses: RANSAC absolute orientation of the tracks' points
+  // triangulated with the input rigs; inlier distance.
+  double initial_inlier_m = 0.05;
+  // A frame is chained to the latest of this many previous usable frames that shares enough
+  // tracks with it (6, with a RANSAC consensus); a frame that chains to none is left out.
+  std::size_t chain_back_frames = 10;
+  Status validate() const;  // names the bad field
+};
+
+// Shared parameter k of the result: rig k / kSurveyRigParameters; within a rig the
+// RigParameter order (16), then the mount rotation x, y, z (rad, in B) and translation x, y, z.
+inline constexpr int kSurveyMountParameters = 6;
+inline constexpr int kSurveyRigParameters = kRigParameterCount + kSurveyMountParameters;
+std::string surveyParameterName(int index);  // "rig1.right_cx", "rig1.mount_tx", ...
+
+struct SurveyCalibrationResult {
+  std::vector<BodyRig> rigs;  // refined (names and sizes of the input)
+  // Per shared parameter: estimated, the correction (refined - input, as rigParameterDifference
+  // for the rig part) and its 1-sigma (0 if fixed); covariance over the estimated ones in
+  // index order (estimated_index).
+  std::vector<bool> estimated;
+  Eigen::VectorXd correction;
+  Eigen::VectorXd sigma;
+  Eigen::MatrixXd covariance;
+  std::vector<int> estimated_index;
+  std::vector<std::string> fixed_unobservable;  // by the observability analysis
+  // Estimated parameters the data barely determine: a posteriori sigma above
+  // prior_dominated_ratio x the prior's sigma (the estimate is the prior's, i.e. the input).
+  std::vector<std::string> prior_dominated;
+  double smallest_eigenvalue = 0;        // scaled, after fixing
+  std::vector<Eigen::Isometry3d> T_W_B;  // per frame, W = the body at frame 0
+  std::size_t frames = 0, points = 0, observations = 0, outliers = 0;
+  std::size_t frames_left_out = 0;  // not chainable to frame 0 (their observations dropped)
+  double rms_before_px = 0;  // per image coordinate, input rigs (poses and points refined alone)
+  double rms_after_px = 0;
+  double sigma0_px = 0;
+  double travel_m = 0;  // largest distance of a frame from frame 0 (initial poses)
+  int iterations = 0;
+};
+
+// Errors: see the header comment; kInvalidArgument naming "rigs", "tracks[i]" (rig index out of
+// range, frames not increasing, non-finite pixels) or "options.*".
+StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>& rigs,
+                                                      const std::vector<SurveyTrack>& tracks,
+                                                      const SurveyCalibrationOptions& options = {});
+
+}  // namespace adit::tracking
