@@ -187,6 +187,9 @@ int main(int argc, char** argv) {
   // tracker 2's errors set at 14 m, and no calibration dataset exists in tracker 2's view.
   bench::note("  tracker calibration: the dataset's rigs as calibrated (no field calibration)");
   LedTrackingOptions led_options;
+  // The LEDs are 2-16 m away, faint beyond a few metres: the Gaussian-weighted centroid
+  // (led_tracking.hpp) is the better estimator there.
+  led_options.gaussian_centroid_iterations = 10;
   led_options.window_frames = window_frames;
   led_options.max_missed_frames = max_missed;
   bench::note("  LED tracking: descriptor window T0 %d frames, tracks end after %d missed frames",

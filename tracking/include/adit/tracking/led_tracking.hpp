@@ -9,9 +9,9 @@
 // several LEDs share a row at one instant. After matching, the LED is triangulated.
 //
 // Pipeline per stereo frame (LedStereoTracker::process):
-//  1. detectBlobs (markers.hpp) on the raw images; the centres refined by the Gaussian-weighted
-//     centroid (gaussian_centroid_iterations) and rectified point by point (rectifyPoints,
-//     laser_line.hpp) instead of remapping whole images.
+//  1. detectBlobs (markers.hpp) on the raw images; the centres optionally refined by the
+//     Gaussian-weighted centroid (gaussian_centroid_iterations) and rectified point by point
+//     (rectifyPoints, laser_line.hpp) instead of remapping whole images.
 //  2. Per camera, blobs are associated with tracks in rectified pixels. The paper uses KLT; the
 //     detected centroids are already sub-pixel and an LED is a blob, not a texture patch, so we
 //     associate the centroids directly: a track with a velocity claims the nearest blob within
@@ -73,7 +73,12 @@ struct LedTrackingOptions {
   // Blob centres refined by the Gaussian-weighted centroid iterated this many times (see
   // gaussianWeightedCentroid in led_tracking.cpp: near the Cramer-Rao bound where detectBlobs'
   // flat window centroid is dominated by the noise of its window); 0: detectBlobs' centre.
-  int gaussian_centroid_iterations = 10;
+  // Off by default: it pays for faint, far LEDs (bench longrange: E_t at 8 m 3.46 -> 0.58 mm)
+  // but costs bright, near ones (bench ballbar, trackers at 1.2-3.2 m: field calibration rms
+  // 0.012 -> 0.016 px, the chain's rotation error max 0.016 -> 0.035 deg, centre distance max
+  // 0.18 -> 0.23 mm); a per-blob switch on the blob's signal was tried (Cramer-Rao sigma >= 0.002
+  // px) and did not separate the two. Turn it on where the LEDs are several metres away.
+  int gaussian_centroid_iterations = 0;
   // --- Tracks (per camera, rectified pixels).
   // A track with a velocity claims the nearest blob within this of its prediction.
   double gate_px = 4.0;
