@@ -138,25 +138,13 @@ struct CalibrationEffect {
   double disparity_offset_axial_px = std::nan("");
 };
 
-Eigen::Vector3d triangulateMidpoint(const StereoRig& rig, const Eigen::Vector2d& uL,
-                                    const Eigen::Vector2d& uR) {
-  const Eigen::Vector3d dL = rig.left.backproject(uL);
-  const Eigen::Vector3d dR = rig.T_L_R.linear() * rig.right.backproject(uR);
-  const Eigen::Vector3d oR = rig.T_L_R.translation();
-  // min |s dL - (oR + t dR)|: 2x2 normal equations.
-  const double a = dL.dot(dL), b = dL.dot(dR), c = dR.dot(dR), d = dL.dot(oR), e = dR.dot(oR);
-  const double den = a * c - b * b;
-  const double sL = (d * c - b * e) / den, tR = (b * d - a * e) / den;
-  return 0.5 * (sL * dL + oR + tR * dR);
-}
-
 CalibrationEffect calibrationEffect(const StereoRig& truth, const StereoRig& calibrated,
                                     const Eigen::Isometry3d& T_B_L) {
   std::vector<Eigen::Vector3d> x, y;
   const auto pointAt = [&](const StereoRig& rig, const Eigen::Vector3d& p_L) {
     const Eigen::Vector2d uL = truth.left.project(p_L);
     const Eigen::Vector2d uR = truth.right.project(truth.T_L_R.inverse() * p_L);
-    return triangulateMidpoint(rig, uL, uR);
+    return triangulateRawMidpoint(rig, uL, uR).value_or(Eigen::Vector3d::Constant(std::nan("")));
   };
   std::vector<std::pair<double, double>> depth_errors;  // (Z, (Z' - Z) / Z) in L
   for (double depth : {1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0}) {

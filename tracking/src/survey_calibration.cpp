@@ -125,19 +125,11 @@ bool projectWithJacobians(const CameraModel& c, double fx0, double fy0, const Ei
   return true;
 }
 
-// Midpoint triangulation in the left camera frame from raw pixels (as the bench's).
+// triangulateRawMidpoint within the depths a tunnel's features can have.
 std::optional<Eigen::Vector3d> triangulate(const StereoRig& rig, const Eigen::Vector2d& uL,
                                            const Eigen::Vector2d& uR) {
-  const Eigen::Vector3d dL = rig.left.backproject(uL);
-  const Eigen::Vector3d dR = rig.T_L_R.linear() * rig.right.backproject(uR);
-  const Eigen::Vector3d oR = rig.T_L_R.translation();
-  const double a = dL.dot(dL), b = dL.dot(dR), c = dR.dot(dR), d = dL.dot(oR), e = dR.dot(oR);
-  const double den = a * c - b * b;
-  if (!(std::abs(den) > 1e-12)) return std::nullopt;
-  const double sL = (d * c - b * e) / den, tR = (b * d - a * e) / den;
-  if (!(sL > 0) || !(tR > 0)) return std::nullopt;
-  const Eigen::Vector3d p = 0.5 * (sL * dL + oR + tR * dR);
-  if (!p.allFinite() || p.z() < 0.05 || p.z() > 100) return std::nullopt;
+  const auto p = triangulateRawMidpoint(rig, uL, uR);
+  if (!p || !p->allFinite() || p->z() < 0.05 || p->z() > 100) return std::nullopt;
   return p;
 }
 
@@ -853,6 +845,21 @@ Status SurveyTrackBuilder::add(const StereoFrameSet& frame) {
 }
 
 // ---- back end -------------------------------------------------------------------------------
+
+std::optional<Eigen::Vector3d> triangulateRawMidpoint(const StereoRig& rig,
+                                                      const Eigen::Vector2d& uL,
+                                                      const Eigen::Vector2d& uR) {
+  const Eigen::Vector3d dL = rig.left.backproject(uL);
+  const Eigen::Vector3d dR = rig.T_L_R.linear() * rig.right.backproject(uR);
+  const Eigen::Vector3d oR = rig.T_L_R.translation();
+  // min |s dL - (oR + t dR)|: 2x2 normal equations.
+  const double a = dL.dot(dL), b = dL.dot(dR), c = dR.dot(dR), d = dL.dot(oR), e = dR.dot(oR);
+  const double den = a * c - b * b;
+  if (!(std::abs(den) > 1e-12)) return std::nullopt;
+  const double sL = (d * c - b * e) / den, tR = (b * d - a * e) / den;
+  if (!(sL > 0) || !(tR > 0)) return std::nullopt;
+  return 0.5 * (sL * dL + oR + tR * dR);
+}
 
 StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>& rigs,
                                                       const std::vector<SurveyTrack>& tracks,

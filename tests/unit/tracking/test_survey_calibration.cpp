@@ -9,6 +9,7 @@
 #include <Eigen/Geometry>
 #include <cmath>
 #include <cstdio>
+#include <limits>
 #include <random>
 #include <tuple>
 
@@ -41,16 +42,6 @@ std::vector<BodyRig> perturbed(const sim::VehicleRig& truth, std::uint64_t seed)
   return out;
 }
 
-Eigen::Vector3d midpoint(const StereoRig& rig, const Eigen::Vector2d& uL,
-                         const Eigen::Vector2d& uR) {
-  const Eigen::Vector3d dL = rig.left.backproject(uL);
-  const Eigen::Vector3d dR = rig.T_L_R.linear() * rig.right.backproject(uR);
-  const Eigen::Vector3d oR = rig.T_L_R.translation();
-  const double a = dL.dot(dL), b = dL.dot(dR), c = dR.dot(dR), d = dL.dot(oR), e = dR.dot(oR);
-  const double den = a * c - b * b;
-  return 0.5 * ((d * c - b * e) / den * dL + oR + (b * d - a * e) / den * dR);
-}
-
 // RMS relative depth error (Z' - Z) / Z of the true rig's pixels triangulated with `rig` over
 // a 7 x 7 grid of the view at 1-8 m (as the tunnel_drift bench's calibrationEffect).
 double relativeDepthErrorRms(const StereoRig& truth, const StereoRig& rig) {
@@ -64,8 +55,9 @@ double relativeDepthErrorRms(const StereoRig& truth, const StereoRig& rig) {
         const Eigen::Vector3d p_R = truth.T_L_R.inverse() * p_L;
         const Eigen::Vector2d uR = truth.right.project(p_R);
         if (uR.x() < 0 || uR.x() >= truth.right.width_px) continue;
-        const Eigen::Vector3d q = midpoint(rig, truth.left.project(p_L), uR);
-        const double e = (q.z() - p_L.z()) / p_L.z();
+        const auto q = triangulateRawMidpoint(rig, truth.left.project(p_L), uR);
+        if (!q) return std::numeric_limits<double>::infinity();  // fails every bound
+        const double e = (q->z() - p_L.z()) / p_L.z();
         ss += e * e;
         ++n;
       }

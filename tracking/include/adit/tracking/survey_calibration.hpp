@@ -88,6 +88,7 @@
 #include <Eigen/Geometry>
 #include <cstddef>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -254,5 +255,11 @@ struct SurveyCalibrationResult {
 StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>& rigs,
                                                       const std::vector<SurveyTrack>& tracks,
                                                       const SurveyCalibrationOptions& options = {});
+
+// Midpoint triangulation in the left camera frame from raw (distorted) pixels of a rig's two
+// cameras; nullopt when the rays are parallel or the point lies behind either camera.
+std::optional<Eigen::Vector3d> triangulateRawMidpoint(const StereoRig& rig,
+                                                      const Eigen::Vector2d& uL,
+                                                      const Eigen::Vector2d& uR);
 
 }  // namespace adit::tracking
