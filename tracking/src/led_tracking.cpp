@@ -66,6 +66,29 @@ Eigen::Vector2d gaussianWeightedCentroid(const cv::Mat& image, const Blob& b, do
   return c;
 }
 
+// The densest cluster of the sorted values v (the most of them within 2 kBootstrapHalfWidthPx
+// of each other) as (first index, count); count 0 when it holds fewer than min_n values or fewer
+// than kBootstrapDensity times what a uniform spread over +-range would put in its width.
+std::pair<std::size_t, std::size_t> densestCluster(const std::vector<double>& v, double range,
+                                                   int min_n) {
+  std::size_t best_lo = 0, best_n = 0;
+  for (std::size_t i = 0, j = 0; i < v.size(); ++i) {
+    // v[i .. j) lies within 2 * half width of v[i].
+    j = std::max(j, i);
+    while (j < v.size() && v[j] - v[i] <= 2 * kBootstrapHalfWidthPx) ++j;
+    if (j - i > best_n) {
+      best_n = j - i;
+      best_lo = i;
+    }
+  }
+  const double uniform = static_cast<double>(v.size()) * 2 * kBootstrapHalfWidthPx /
+                         std::max(2 * range, 2 * kBootstrapHalfWidthPx);
+  if (best_n < static_cast<std::size_t>(min_n) ||
+      static_cast<double>(best_n) < kBootstrapDensity * uniform)
+    return {0, 0};
+  return {best_lo, best_n};
+}
+
 }  // namespace
 
 Status LedTrackingOptions::validate() const {
@@ -416,20 +439,8 @@ void LedStereoTracker::updateLocalOffsets(std::uint64_t frame) {
       if ((s.left_px - p).squaredNorm() <= radius * radius) v.push_back(s.dy);
     if (v.size() < static_cast<std::size_t>(options_.row_offset_min_samples)) continue;
     std::sort(v.begin(), v.end());
-    std::size_t best_lo = 0, best_n = 0;
-    for (std::size_t i = 0, j = 0; i < v.size(); ++i) {
-      j = std::max(j, i);
-      while (j < v.size() && v[j] - v[i] <= 2 * kBootstrapHalfWidthPx) ++j;
-      if (j - i > best_n) {
-        best_n = j - i;
-        best_lo = i;
-      }
-    }
-    const double uniform = static_cast<double>(v.size()) * 2 * kBootstrapHalfWidthPx /
-                           std::max(2 * range, 2 * kBootstrapHalfWidthPx);
-    if (best_n < static_cast<std::size_t>(options_.row_offset_min_samples) ||
-        static_cast<double>(best_n) < kBootstrapDensity * uniform)
-      continue;
+    const auto [best_lo, best_n] = densestCluster(v, range, options_.row_offset_min_samples);
+    if (best_n == 0) continue;
     local_offset_.emplace_back(l.id, v[best_lo + best_n / 2]);
   }
 }
@@ -496,20 +507,8 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
     while (bootstrap_samples_.size() > cap) bootstrap_samples_.pop_front();
     std::vector<double> v(bootstrap_samples_.begin(), bootstrap_samples_.end());
     std::sort(v.begin(), v.end());
-    std::size_t best_lo = 0, best_n = 0;
-    for (std::size_t i = 0, j = 0; i < v.size(); ++i) {
-      // v[i .. j) lies within 2 * half width of v[i].
-      j = std::max(j, i);
-      while (j < v.size() && v[j] - v[i] <= 2 * kBootstrapHalfWidthPx) ++j;
-      if (j - i > best_n) {
-        best_n = j - i;
-        best_lo = i;
-      }
-    }
-    const double uniform = static_cast<double>(v.size()) * 2 * kBootstrapHalfWidthPx /
-                           std::max(2 * window, 2 * kBootstrapHalfWidthPx);
-    if (best_n >= static_cast<std::size_t>(options_.row_offset_min_samples) &&
-        static_cast<double>(best_n) >= kBootstrapDensity * uniform) {
+    const auto [best_lo, best_n] = densestCluster(v, window, options_.row_offset_min_samples);
+    if (best_n > 0) {
       const double median = v[best_lo + best_n / 2];
       row_offset_px_ = std::clamp(median, -options_.max_row_offset_px, options_.max_row_offset_px);
       row_offset_known_ = true;
