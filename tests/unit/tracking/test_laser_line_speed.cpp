@@ -22,6 +22,7 @@
 #include "adit/tracking/laser_line.hpp"
 #include "adit/tracking/sources/sim/scanner.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
+#include "curved_stripe.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -286,28 +287,10 @@ TEST(LineTriangulationNewtonStep, StripeGivesTheSamePointsInBothModes) {
     ASSERT_TRUE(rect.isOk()) << rect.status().toString();
     // A curved stripe over the image's height: x = 0.1 + 0.3 (z - 0.4) on a bumpy surface,
     // one centre per raw row.
-    LineExtractionResult left, right;
-    auto centres = [&](const CameraModel& cam, const Eigen::Isometry3d& T_C_L,
-                       LineExtractionResult& out) {
-      std::vector<Eigen::Vector2d> px;
-      for (int i = 0; i <= 40000; ++i) {
-        const double y = -0.2 + 0.4 * i / 40000.0;
-        const double z = 0.4 + 0.01 * std::sin(40 * y);
-        px.push_back(cam.project(T_C_L * Eigen::Vector3d(0.1 + 0.3 * (z - 0.4), y, z)));
-      }
-      for (std::size_t i = 1; i < px.size(); ++i) {
-        const double r = std::ceil(px[i - 1].y());
-        if (r > px[i].y() || r < 0 || r >= cam.height_px) continue;
-        const double t = (r - px[i - 1].y()) / (px[i].y() - px[i - 1].y());
-        LinePoint p;
-        p.row = static_cast<int>(r);
-        p.col_px = px[i - 1].x() + t * (px[i].x() - px[i - 1].x());
-        p.sigma_px = 0.04;
-        out.points.push_back(p);
-      }
-    };
-    centres(rig.left, Eigen::Isometry3d::Identity(), left);
-    centres(rig.right, rig.T_L_R.inverse(), right);
+    const LineExtractionResult left = test::curvedStripeCentres(
+        rig.left, Eigen::Isometry3d::Identity(), 0.2, 40000, [](double) { return 0.04; });
+    const LineExtractionResult right = test::curvedStripeCentres(
+        rig.right, rig.T_L_R.inverse(), 0.2, 40000, [](double) { return 0.04; });
     TriangulationOptions newton, confirmed;
     confirmed.undistortion = TriangulationOptions::Undistortion::kConfirmed;
     auto a = triangulateStripe(rig, *rect, left, right, newton);

@@ -19,6 +19,7 @@
 #include "adit/tracking/laser_line.hpp"
 #include "adit/tracking/sources/sim/scanner.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
+#include "curved_stripe.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -527,28 +528,12 @@ TEST(LaserStereoFast, StripeMatchesCorrespondencesBuiltFromRectifyPoints) {
   ASSERT_TRUE(rect.isOk()) << rect.status().toString();
   // A curved stripe: the points of x = 0.1 + 0.3 (z - 0.4) on a bumpy surface, one centre per
   // raw row where the curve crosses it (any column, with a sub-pixel sigma).
-  LineExtractionResult left, right;
-  auto centres = [&](const CameraModel& cam, const Eigen::Isometry3d& T_C_L,
-                     LineExtractionResult& out) {
-    std::vector<Eigen::Vector2d> px;
-    for (int i = 0; i <= 20000; ++i) {
-      const double y = -0.12 + 0.24 * i / 20000.0;
-      const double z = 0.4 + 0.01 * std::sin(40 * y);
-      px.push_back(cam.project(T_C_L * Eigen::Vector3d(0.1 + 0.3 * (z - 0.4), y, z)));
-    }
-    for (std::size_t i = 1; i < px.size(); ++i) {
-      const double r = std::ceil(px[i - 1].y());
-      if (r > px[i].y() || r < 0 || r >= cam.height_px) continue;
-      const double t = (r - px[i - 1].y()) / (px[i].y() - px[i - 1].y());
-      LinePoint p;
-      p.row = static_cast<int>(r);
-      p.col_px = px[i - 1].x() + t * (px[i].x() - px[i - 1].x());
-      p.sigma_px = 0.04 + 0.01 * std::abs(std::sin(r));
-      out.points.push_back(p);
-    }
-  };
-  centres(rig.left, Eigen::Isometry3d::Identity(), left);
-  centres(rig.right, rig.T_L_R.inverse(), right);
+  const LineExtractionResult left =
+      test::curvedStripeCentres(rig.left, Eigen::Isometry3d::Identity(), 0.12, 20000,
+                                [](double r) { return 0.04 + 0.01 * std::abs(std::sin(r)); });
+  const LineExtractionResult right =
+      test::curvedStripeCentres(rig.right, rig.T_L_R.inverse(), 0.12, 20000,
+                                [](double r) { return 0.04 + 0.01 * std::abs(std::sin(r)); });
   ASSERT_GT(left.points.size(), 500u);
   auto fast = triangulateStripe(rig, *rect, left, right);
   ASSERT_TRUE(fast.isOk()) << fast.status().toString();
