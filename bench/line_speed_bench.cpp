@@ -22,10 +22,11 @@
 // opencv_remap_ms_per_pair (cv::remap of both images with precomputed fixed-point maps: what a
 // rectify-first pipeline pays before it has even looked for the stripe), the cold first pass and a
 // per-stage breakdown. previous_kernels_ms_per_pair: the same warm pipeline, alternately with the
-// current one in every repeat, with the kernels this bench's last change replaced (the DoG in
-// double, LineExtractionOptions::DogArithmetic::kDouble, and the undistortion's confirming
-// evaluation, TriangulationOptions::Undistortion::kConfirmed; the other changes of that step
-// are not optional). --profile N runs only N warm pipeline passes (for perf).
+// current one in every repeat, with the kernel this bench's last change replaced: the TSDF band
+// per leaf and slice (PointIntegrationOptions::Kernel::kSlices) instead of the ray walk (kAuto
+// picks kRayWalk on one core); integrate_ms_per_pair and integrate_previous_kernel_ms_per_pair
+// time the integration alone, both kernels on every pair of the breakdown passes, in
+// alternating order. --profile N runs only N warm pipeline passes (for perf).
 #include <tbb/global_control.h>
 
 #if defined(__AVX2__)
@@ -234,14 +235,11 @@ int main(int argc, char** argv) {
   // --- The pipeline objects.
   auto line_scanner = LineScanner::create(scanner->rig, scanner->T_S_L);
   if (!line_scanner) return fail(line_scanner.status().toString());
-  // The previous kernels, run alternately with the current ones in the warm passes (same load):
-  // the DoG in double (LineExtractionOptions::dog_arithmetic) and the undistortion's
-  // confirming evaluation (TriangulationOptions::undistortion).
-  LineScannerOptions previous_opts;
-  previous_opts.extraction.dog_arithmetic = LineExtractionOptions::DogArithmetic::kDouble;
-  previous_opts.triangulation.undistortion = TriangulationOptions::Undistortion::kConfirmed;
-  auto previous_scanner = LineScanner::create(scanner->rig, scanner->T_S_L, previous_opts);
-  if (!previous_scanner) return fail(previous_scanner.status().toString());
+  // The previous kernel, run alternately with the current one in the warm passes (same load):
+  // the TSDF band walked per leaf and slice (PointIntegrationOptions::Kernel::kSlices) instead
+  // of once per ray across its leaves (kRayWalk, which the default kAuto picks on one core).
+  mapping::PointIntegrationOptions current_integration, previous_integration;
+  previous_integration.kernel = mapping::PointIntegrationOptions::Kernel::kSlices;
   mapping::VolumeConfig vc;
   vc.voxel_size_m = voxel_mm * 1e-3;
   vc.truncation_m = 4 * vc.voxel_size_m;
@@ -253,7 +251,8 @@ int main(int argc, char** argv) {
   std::size_t points_total = 0, centres_total = 0, rows_total = 0;
   // One line pair, the timed unit: Eq. 8, process (extraction, rectification of the centres,
   // triangulation), integrateLine (Eq. 9 + TSDF).
-  auto onePairWith = [&](const LineScanner& ls, const Pair& p, mapping::ViewId view) -> Status {
+  auto onePairWith = [&](const LineScanner& ls, const Pair& p, mapping::ViewId view,
+                         const mapping::PointIntegrationOptions& integration) -> Status {
     auto ao = absoluteOrientation(p.leds_T1, scanner->leds_S);
     if (!ao) return ao.status();
     PoseEstimate pose;
@@ -266,12 +265,12 @@ int main(int argc, char** argv) {
     points_total += m->points_S.size();
     centres_total += m->left_centres + m->right_centres;
     rows_total += 2 * static_cast<std::size_t>(p.left.rows);
-    auto changed = integrateLine(**volume, *m);
+    auto changed = integrateLine(**volume, *m, integration);
     if (!changed) return changed.status();
     return Status::ok();
   };
   auto onePair = [&](const Pair& p, mapping::ViewId view) {
-    return onePairWith(*line_scanner, p, view);
+    return onePairWith(*line_scanner, p, view, current_integration);
   };
 
   // Cold pass: first touch of the volume's leaves and of every buffer.
@@ -320,7 +319,8 @@ int main(int argc, char** argv) {
     wall_ms.push_back(1e3 * seconds(w0, Clock::now()) / np);
     t0 = threadSeconds();
     for (std::size_t k = 0; k < pairs.size(); ++k)
-      if (Status s = onePairWith(*previous_scanner, pairs[k], static_cast<mapping::ViewId>(k + 1));
+      if (Status s = onePairWith(*line_scanner, pairs[k], static_cast<mapping::ViewId>(k + 1),
+                                 previous_integration);
           !s)
         return fail(s.toString());
     previous_ms.push_back(1e3 * (threadSeconds() - t0) / np);
@@ -337,7 +337,7 @@ int main(int argc, char** argv) {
 
   // Breakdown (separate passes over the same pairs): extraction of both images, rectification +
   // triangulation, Eq. 8, integration.
-  double extract_s = 0, tri_s = 0, align_s = 0, integrate_s = 0;
+  double extract_s = 0, tri_s = 0, align_s = 0, integrate_s = 0, integrate_previous_s = 0;
   const LineScannerOptions opts;
   LineExtractionResult bd_left, bd_right;
   TriangulationResult bd_tri;
@@ -364,10 +364,15 @@ int main(int argc, char** argv) {
       pose.cov = *cov;
       auto m = line_scanner->process(p.stamp_ns, p.left, p.right, pose, 1);
       if (!m) return fail(m.status().toString());
-      const double t4 = threadSeconds();
-      auto changed = integrateLine(**volume, *m);
-      integrate_s += threadSeconds() - t4;
-      if (!changed) return fail(changed.status().toString());
+      // Both integration kernels on every pair, in alternating order (same load).
+      for (int pass = 0; pass < 2; ++pass) {
+        const bool previous = ((k + static_cast<std::size_t>(pass)) % 2) == 1;
+        const double t4 = threadSeconds();
+        auto changed =
+            integrateLine(**volume, *m, previous ? previous_integration : current_integration);
+        (previous ? integrate_previous_s : integrate_s) += threadSeconds() - t4;
+        if (!changed) return fail(changed.status().toString());
+      }
     }
   }
   const double bd_n = double(std::max(1, repeats / 3)) * double(pairs.size());
@@ -381,13 +386,17 @@ int main(int argc, char** argv) {
       bench::loadAverage(), static_cast<unsigned long long>(checksum % 1000));
   bench::note(
       "line_speed: breakdown ms per pair: extraction (both images) %.3f, rectify + "
-      "triangulate %.3f, Eq. 8 pose %.4f, integrate (Eq. 9 + TSDF) %.3f",
-      1e3 * extract_s / bd_n, 1e3 * tri_s / bd_n, 1e3 * align_s / bd_n, 1e3 * integrate_s / bd_n);
+      "triangulate %.3f, Eq. 8 pose %.4f, integrate (Eq. 9 + TSDF) %.3f (previous kernel, "
+      "kSlices, alternately: %.3f)",
+      1e3 * extract_s / bd_n, 1e3 * tri_s / bd_n, 1e3 * align_s / bd_n, 1e3 * integrate_s / bd_n,
+      1e3 * integrate_previous_s / bd_n);
   bench::Report report;
   report.atMost("ms_per_line_pair", ms, 1.5);
   report.atMost("ratio_to_memory_read", ms / read, 3.0, 2);
   report.info("memory_read_ms_per_pair", read);
   report.info("previous_kernels_ms_per_pair", median(previous_ms));
+  report.info("integrate_ms_per_pair", 1e3 * integrate_s / bd_n);
+  report.info("integrate_previous_kernel_ms_per_pair", 1e3 * integrate_previous_s / bd_n);
   report.info("opencv_remap_ms_per_pair", remap);
   report.info("remap_over_line_pair", remap / ms, 2);
   report.info("cold_ms_per_line_pair", cold_ms);

@@ -54,6 +54,11 @@ adit_add_test(mapping_tests
     unit/mapping/test_compare.cpp
   LIBS adit_mapping assimp::assimp)
 
+# integratePoints' two band kernels (ray walk vs per-leaf slices) give the same volume.
+adit_add_test(mapping_point_kernel_tests
+  SOURCES unit/mapping/test_integrate_points_kernel.cpp
+  LIBS adit_mapping)
+
 adit_add_test(tracking_tests
   SOURCES unit/tracking/test_rgbd_sequence.cpp
           unit/tracking/test_dataset.cpp

@@ -4,10 +4,18 @@
 #include <algorithm>
 #include <bit>
 #include <cmath>
+#include <deque>
 #include <limits>
+#include <memory>
+#include <optional>
 
 #if defined(__AVX2__) || defined(__SSE4_1__)
 #include <immintrin.h>
+#endif
+
+#if !defined(ADIT_TSAN)
+#include <tbb/global_control.h>
+#include <tbb/task_arena.h>
 #endif
 
 #include "block_table.hpp"
@@ -133,11 +141,13 @@ inline void forEachActive(const VoxelLeaf::NodeMaskType& mask, F&& f) {
 
 class LeafWriter {
  public:
+  // `dense` is the working copy this writer owns until commit (the thread's single scratch
+  // by default; the ray walk keeps one per live leaf).
   LeafWriter(VoxelLeaf& leaf, LeafSide& side, ViewId view, bool deintegrate, float max_weight,
-             float background)
+             float background, DenseLeaf& dense = denseScratch())
       : leaf_(leaf),
         side_(side),
-        dense_(denseScratch()),
+        dense_(dense),
         view_(view),
         deint_(deintegrate),
         max_weight_(max_weight),
@@ -510,6 +520,397 @@ ChangedBlocks finishLeaves(TsdfVolume::Impl& impl, const LeafSlots& slots) {
   return changed;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Ray walk (PointIntegrationOptions::Kernel::kRayWalk): rays in input order, each ray's band
+// once across the leaves it crosses, written straight into those leaves' dense copies.
+//
+// Per (ray, leaf) it updates exactly the voxels sliceBand updates, with the same values: the
+// same leaf frame (ol = o - lo), the same slices of the band inside the leaf along the
+// dominant axis, the same 2 x 2 window around the ray's crossing of each slice's centre plane,
+// the same per-voxel operations lane for lane, the same leaves (the per-leaf kernel's binning,
+// done here per ray). Only the window corners, floor(ol_b + u_b ts - 0.5 - R) + 1, are
+// computed eight slices at a time and may round differently (fused or not); when one of them
+// is within kWindowMargin of an integer the (ray, leaf) goes to sliceBand itself. Each voxel
+// sees the rays in input order, as in the per-leaf kernel, so the volumes agree bit for bit.
+//
+// Why it is faster: sliceBand spends ~60 cycles per slice, most of it waiting on the branches
+// per slice and per lane (the lanes' tests, then the update of the 0-4 passing lanes), which
+// serialise the slices. Here the slices' tests, weights and drop-off run branch-free, two
+// slices per eight-lane step, the passing lanes are left-packed into a buffer, and the
+// updates follow in a tight loop.
+
+constexpr float kWindowMargin = 1.0f / 4096;  // voxels
+
+// Voxel candidates of one (ray, leaf): sdf (m), weight, leaf offset.
+struct WalkBuffer {
+  std::vector<float> sdf, w;
+  std::vector<std::int32_t> offset;
+  void reserve(std::size_t n) {
+    if (sdf.size() >= n + 8) return;
+    sdf.resize(n + 8);
+    w.resize(n + 8);
+    offset.resize(n + 8);
+  }
+};
+WalkBuffer& walkBuffer() {
+  thread_local WalkBuffer buffer;
+  return buffer;
+}
+
+#if defined(__AVX2__)
+// Left-packing permutations of eight lanes by their mask.
+struct PackTable8 {
+  alignas(32) std::int32_t perm[256][8];
+  constexpr PackTable8() : perm{} {
+    for (int m = 0; m < 256; ++m) {
+      int n = 0;
+      for (int q = 0; q < 8; ++q)
+        if (m & (1 << q)) perm[m][n++] = q;
+    }
+  }
+};
+constexpr PackTable8 kPackTable8;
+
+inline __m256 pairOf(const float* v, int s) {
+  return _mm256_setr_m128(_mm_set1_ps(v[s]), _mm_set1_ps(v[s + 1]));
+}
+inline __m256i pairOf(const std::int32_t* v, int s) {
+  return _mm256_setr_m128i(_mm_set1_epi32(v[s]), _mm_set1_epi32(v[s + 1]));
+}
+
+// The voxels sliceBandAxis<a> would update in the leaf with frame ol = o - lo, with the sdf and
+// the weight it would pass to LeafWriter::update (those below kMinUpdateWeight dropped), into
+// `out`. Returns their number, or -1 when a window corner is ambiguous.
+template <int a>
+int collectBandAxis(const PointRay& ray, const Eigen::Vector3f& ol, const BandParams& p,
+                    WalkBuffer& out) {
+  constexpr int b = a == 0 ? 1 : 0, c = a == 2 ? 1 : 2;
+  constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
+  const Eigen::Vector3f& u = ray.u;
+  const float ua = std::abs(u[a]);
+  const float r = ray.r;
+  // As sliceBandAxis: the slices of the band (widened by 0.75) inside the leaf.
+  const float t_lo = std::max(0.0f, r - p.trunc_v) - 0.75f, t_hi = r + p.trunc_v + 0.75f;
+  const float xa0 = ol[a] + u[a] * t_lo, xa1 = ol[a] + u[a] * t_hi;
+  const int i0 = std::max(0, floorToInt(std::min(xa0, xa1) - 0.5f) + 1);
+  const int i1 = std::min(kLeafDim - 1, floorToInt(std::max(xa0, xa1) - 0.5f));
+  if (i1 < i0) return 0;
+  out.reserve(8 * kLeafDim);
+  float* sdf_out = out.sdf.data();
+  float* w_out = out.w.data();
+  std::int32_t* offset_out = out.offset.data();
+  const float R = p.rho / ua;
+  // Per slice, the eight of the leaf at once.
+  const __m256 ol_a = _mm256_set1_ps(ol[a]), ol_b = _mm256_set1_ps(ol[b]),
+               ol_c = _mm256_set1_ps(ol[c]);
+  const __m256 u_a = _mm256_set1_ps(u[a]), u_b = _mm256_set1_ps(u[b]), u_c = _mm256_set1_ps(u[c]);
+  const __m256 half = _mm256_set1_ps(0.5f), R_v = _mm256_set1_ps(R);
+  const __m256 margin = _mm256_set1_ps(kWindowMargin),
+               one_minus_margin = _mm256_set1_ps(1.0f - kWindowMargin);
+  const __m256i one_i = _mm256_set1_epi32(1);
+  const __m256i i_v = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  const __m256 valid =
+      _mm256_castsi256_ps(_mm256_and_si256(_mm256_cmpgt_epi32(i_v, _mm256_set1_epi32(i0 - 1)),
+                                           _mm256_cmpgt_epi32(_mm256_set1_epi32(i1 + 1), i_v)));
+  const __m256 rel_a = _mm256_sub_ps(_mm256_add_ps(_mm256_cvtepi32_ps(i_v), half), ol_a);
+  const __m256 ts = _mm256_mul_ps(rel_a, _mm256_set1_ps(ray.inv_u[a]));
+  const __m256 xb = _mm256_sub_ps(_mm256_sub_ps(_mm256_fmadd_ps(u_b, ts, ol_b), half), R_v);
+  const __m256 xc = _mm256_sub_ps(_mm256_sub_ps(_mm256_fmadd_ps(u_c, ts, ol_c), half), R_v);
+  const __m256 fb = _mm256_floor_ps(xb), fc = _mm256_floor_ps(xc);
+  const __m256 frac_b = _mm256_sub_ps(xb, fb), frac_c = _mm256_sub_ps(xc, fc);
+  __m256 amb = _mm256_or_ps(_mm256_cmp_ps(frac_b, margin, _CMP_LT_OQ),
+                            _mm256_cmp_ps(frac_b, one_minus_margin, _CMP_GT_OQ));
+  amb = _mm256_or_ps(amb, _mm256_cmp_ps(frac_c, margin, _CMP_LT_OQ));
+  amb = _mm256_or_ps(amb, _mm256_cmp_ps(frac_c, one_minus_margin, _CMP_GT_OQ));
+  if (_mm256_movemask_ps(_mm256_and_ps(amb, valid))) return -1;
+  const __m256i j0 = _mm256_add_epi32(_mm256_cvttps_epi32(fb), one_i);
+  const __m256i k0 = _mm256_add_epi32(_mm256_cvttps_epi32(fc), one_i);
+  // Nine entries: the last pair of an odd count reads one past slice 7 (its lanes are off).
+  alignas(32) float rb0[9], rc0[9], rel_u[9], rel_sq[9];
+  alignas(32) std::int32_t j0s[9], k0s[9], base[9];
+  _mm256_store_ps(rb0, _mm256_sub_ps(_mm256_cvtepi32_ps(j0), ol_b));
+  _mm256_store_ps(rc0, _mm256_sub_ps(_mm256_cvtepi32_ps(k0), ol_c));
+  _mm256_store_ps(rel_u, _mm256_mul_ps(rel_a, u_a));
+  _mm256_store_ps(rel_sq, _mm256_mul_ps(rel_a, rel_a));
+  _mm256_store_si256(reinterpret_cast<__m256i*>(j0s), j0);
+  _mm256_store_si256(reinterpret_cast<__m256i*>(k0s), k0);
+  _mm256_store_si256(
+      reinterpret_cast<__m256i*>(base),
+      _mm256_add_epi32(_mm256_mullo_epi32(i_v, _mm256_set1_epi32(kStride[a])),
+                       _mm256_add_epi32(_mm256_mullo_epi32(j0, _mm256_set1_epi32(kStride[b])),
+                                        _mm256_mullo_epi32(k0, _mm256_set1_epi32(kStride[c])))));
+  rb0[8] = rb0[7], rc0[8] = rc0[7], rel_u[8] = rel_u[7], rel_sq[8] = rel_sq[7];
+  j0s[8] = j0s[7], k0s[8] = k0s[7], base[8] = base[7];
+  // Per lane: the window of slice s in lanes 0-3, of slice s + 1 in lanes 4-7.
+  const __m256 lane_b = _mm256_setr_ps(0.5f, 1.5f, 0.5f, 1.5f, 0.5f, 1.5f, 0.5f, 1.5f);
+  const __m256 lane_c = _mm256_setr_ps(0.5f, 0.5f, 1.5f, 1.5f, 0.5f, 0.5f, 1.5f, 1.5f);
+  const __m256i lane_j = _mm256_setr_epi32(0, 1, 0, 1, 0, 1, 0, 1);
+  const __m256i lane_k = _mm256_setr_epi32(0, 0, 1, 1, 0, 0, 1, 1);
+  const __m256i lane_offset =
+      _mm256_add_epi32(_mm256_mullo_epi32(lane_j, _mm256_set1_epi32(kStride[b])),
+                       _mm256_mullo_epi32(lane_k, _mm256_set1_epi32(kStride[c])));
+  const __m256i lane_slice = _mm256_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1);
+  const __m256i minus_one = _mm256_set1_epi32(-1), dim = _mm256_set1_epi32(kLeafDim);
+  const __m256 r_v = _mm256_set1_ps(r), vs_v = _mm256_set1_ps(p.vs);
+  const __m256 trunc = _mm256_set1_ps(p.trunc_m), neg_trunc = _mm256_set1_ps(-p.trunc_m);
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+  const __m256 inv_k = _mm256_set1_ps(p.inv_kernel_sq);
+  const __m256 base_w = _mm256_set1_ps(ray.w);
+  const __m256 neg_start = _mm256_set1_ps(-p.drop_start_m);
+  const __m256 denominator = _mm256_set1_ps(p.trunc_m - p.drop_start_m);  // as dropOff
+  const __m256 min_w = _mm256_set1_ps(LeafWriter::kMinUpdateWeight);
+  const __m256 drop = p.drop_off ? _mm256_castsi256_ps(_mm256_set1_epi32(-1)) : zero;
+  int n = 0;
+  for (int s = i0; s <= i1; s += 2) {
+    // The lanes inside the leaf (sliceBandAxis' `inside`), of slices up to i1.
+    const __m256i jl = _mm256_add_epi32(pairOf(j0s, s), lane_j);
+    const __m256i kl = _mm256_add_epi32(pairOf(k0s, s), lane_k);
+    __m256i in = _mm256_and_si256(_mm256_cmpgt_epi32(jl, minus_one), _mm256_cmpgt_epi32(dim, jl));
+    in = _mm256_and_si256(in, _mm256_cmpgt_epi32(kl, minus_one));
+    in = _mm256_and_si256(in, _mm256_cmpgt_epi32(dim, kl));
+    in = _mm256_and_si256(in, _mm256_cmpgt_epi32(_mm256_set1_epi32(i1 - s + 1), lane_slice));
+    const __m256 rb = _mm256_add_ps(pairOf(rb0, s), lane_b);
+    const __m256 rc = _mm256_add_ps(pairOf(rc0, s), lane_c);
+    const __m256 t_c = _mm256_fmadd_ps(rc, u_c, _mm256_fmadd_ps(rb, u_b, pairOf(rel_u, s)));
+    const __m256 n2 = _mm256_fmadd_ps(rc, rc, _mm256_fmadd_ps(rb, rb, pairOf(rel_sq, s)));
+    const __m256 lateral_sq = _mm256_max_ps(zero, _mm256_fnmadd_ps(t_c, t_c, n2));
+    const __m256 kernel = _mm256_fnmadd_ps(lateral_sq, inv_k, one);
+    const __m256 sv = _mm256_mul_ps(_mm256_sub_ps(r_v, t_c), vs_v);
+    __m256 ok = _mm256_and_ps(_mm256_castsi256_ps(in), _mm256_cmp_ps(kernel, zero, _CMP_GT_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(sv, neg_trunc, _CMP_GE_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(sv, trunc, _CMP_LE_OQ));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(t_c, zero, _CMP_GE_OQ));
+    // sliceBandAxis' per-lane tail: sdf_m = min(s, trunc), w = kernel * dropOff.
+    const __m256 sdf_m = _mm256_min_ps(sv, trunc);
+    const __m256 fall =
+        _mm256_max_ps(_mm256_div_ps(_mm256_add_ps(trunc, sdf_m), denominator), zero);
+    const __m256 behind = _mm256_and_ps(drop, _mm256_cmp_ps(sdf_m, neg_start, _CMP_LT_OQ));
+    const __m256 w =
+        _mm256_mul_ps(kernel, _mm256_blendv_ps(base_w, _mm256_mul_ps(base_w, fall), behind));
+    ok = _mm256_and_ps(ok, _mm256_cmp_ps(w, min_w, _CMP_GE_OQ));
+    const auto mask = static_cast<unsigned>(_mm256_movemask_ps(ok));
+    const __m256i perm =
+        _mm256_load_si256(reinterpret_cast<const __m256i*>(kPackTable8.perm[mask]));
+    const __m256i offset = _mm256_add_epi32(pairOf(base, s), lane_offset);
+    _mm256_storeu_ps(sdf_out + n, _mm256_permutevar8x32_ps(sdf_m, perm));
+    _mm256_storeu_ps(w_out + n, _mm256_permutevar8x32_ps(w, perm));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(offset_out + n),
+                        _mm256_permutevar8x32_epi32(offset, perm));
+    n += std::popcount(mask);
+  }
+  return n;
+}
+#endif
+
+// One ray in one leaf: collectBandAxis and the updates, or sliceBand itself (ambiguous
+// window corners, or no AVX2).
+inline void walkLeaf(const PointRay& ray, const Eigen::Vector3f& lo, const BandParams& p,
+                     LeafWriter& writer, WalkBuffer& buffer) {
+#if defined(__AVX2__)
+  const Eigen::Vector3f ol = p.o - lo;  // as sliceBand
+  const Eigen::Vector3f au = ray.u.cwiseAbs();
+  const int count = au.x() >= au.y() && au.x() >= au.z() ? collectBandAxis<0>(ray, ol, p, buffer)
+                    : au.y() >= au.z()                   ? collectBandAxis<1>(ray, ol, p, buffer)
+                                                         : collectBandAxis<2>(ray, ol, p, buffer);
+  if (count >= 0) {
+    for (int q = 0; q < count; ++q) {
+      const auto k = static_cast<std::size_t>(q);
+      writer.update(static_cast<std::uint32_t>(buffer.offset[k]), buffer.sdf[k], buffer.w[k]);
+    }
+    return;
+  }
+#else
+  (void)buffer;
+#endif
+  sliceBand(ray, lo, p, writer);
+}
+
+// The leaves one ray-walk call writes: a slot per leaf touched (its tree leaf, created on
+// first touch unless de-integrating, the LeafSlots entries finishLeaves needs, and the leaf's
+// moment samples in ray order), and at most kLive live LeafWriters, each with its own dense
+// copy. When a ray needs another leaf and all are live, the next one in round-robin order
+// (the oldest, skipping those the current ray opened) is committed (its voxels written back)
+// and its dense copy reused: a laser line sweeps across its leaves, so the few under the
+// current rays stay live, and the dense copies stay few and warm whatever the number of
+// points. A committed leaf that a later ray touches is loaded again; commit and load
+// are exact and every voxel still sees the rays in input order, so the order in which leaves
+// are committed changes nothing. The moment samples are applied per leaf at the end (as the
+// per-leaf kernel applies them after its voxel updates). A direct-mapped cache of leaf
+// coordinates -> live writer sits in front of the slot table. Serial (the only writer of the
+// tree); finish() applies the moments in parallel, each task owning its leaves.
+class RayWalkLeaves {
+ public:
+  struct Live {
+    std::optional<LeafWriter> writer;
+    std::uint32_t slot = 0;
+    int lx = 0, ly = 0, lz = 0;
+    std::size_t ray = 0;  // the last ray that opened it
+  };
+  static constexpr std::size_t kLive = 32;  // 160 KiB of dense copies
+
+  RayWalkLeaves(TsdfVolume::Impl& impl, const PointIntegrationOptions& options, float max_weight,
+                bool track_moments)
+      : impl_(impl),
+        acc_(impl.tree()),
+        options_(options),
+        max_weight_(max_weight),
+        background_(impl.background()),
+        track_moments_(track_moments),
+        pool_(pool()) {
+    for (Entry& e : cache_) e = {std::numeric_limits<int>::min(), 0, 0, nullptr, 0, -1};
+    for (std::vector<MomentSample>& m : pool_.moments) m.clear();
+  }
+
+  struct Opened {
+    LeafWriter* writer;  // nullptr when the leaf does not exist and is not to be created
+    std::uint32_t slot;
+  };
+  // Starts the next ray: the leaves it opens stay live until the next beginRay (as long as it
+  // opens fewer than kLive).
+  void beginRay() { ++ray_; }
+
+  // The live writer and the slot of leaf (lx, ly, lz) (leaf coordinates = voxel index >> 3).
+  [[gnu::always_inline]] Opened open(int lx, int ly, int lz) {
+    Entry& e = cache_[cacheIndex(lx, ly, lz)];
+    if (e.lx == lx && e.ly == ly && e.lz == lz) {
+      if (e.live >= 0) live_[static_cast<std::size_t>(e.live)].ray = ray_;
+      return {e.writer, e.slot};
+    }
+    return miss(e, lx, ly, lz);
+  }
+
+  // Records the moment sample of a ray's surface point in the leaf of slot s.
+  void addMoment(std::uint32_t s, const MomentSample& sample) {
+    if (!slots_.leaf[s]) return;
+    if (moments_of_slot_[s] < 0) {
+      moments_of_slot_[s] = static_cast<std::int32_t>(used_moments_++);
+      if (pool_.moments.size() < used_moments_) pool_.moments.emplace_back();
+    }
+    pool_.moments[static_cast<std::size_t>(moments_of_slot_[s])].push_back(sample);
+  }
+
+  // Commits the live leaves, applies the moments, removes the leaves left without observed
+  // voxels; the changed blocks.
+  ChangedBlocks finish() {
+    for (std::size_t q = 0; q < kLive; ++q) close(q);
+    if (track_moments_) {
+      parallelFor(slots_.leaf.size(), 16, [&](std::size_t range_begin, std::size_t range_end) {
+        for (std::size_t s = range_begin; s != range_end; ++s) {
+          const std::int32_t m = moments_of_slot_[s];
+          if (m < 0) continue;
+          LeafWriter writer(*slots_.leaf[s], *slots_.side[s], options_.view_id,
+                            options_.deintegrate, max_weight_, background_);
+          writer.addMoments(pool_.moments[static_cast<std::size_t>(m)]);
+          if (writer.changed()) slots_.changed[s] = 1;
+        }
+      });
+    }
+    return finishLeaves(impl_, slots_);
+  }
+
+ private:
+  struct Entry {
+    int lx, ly, lz;
+    LeafWriter* writer;
+    std::uint32_t slot;
+    std::int32_t live;  // index into live_, or -1
+  };
+  struct Pool {
+    std::array<DenseLeaf, kLive> dense;
+    std::deque<std::vector<MomentSample>> moments;
+  };
+  // Dense copies and moment batches, kept per thread across calls (no first-touch faults).
+  static Pool& pool() {
+    thread_local std::unique_ptr<Pool> p = std::make_unique<Pool>();
+    return *p;
+  }
+  static std::size_t cacheIndex(int lx, int ly, int lz) {
+    return static_cast<std::size_t>((lx & 3) | (ly & 3) << 2 | (lz & 3) << 4);
+  }
+
+  std::uint32_t slotOf(int lx, int ly, int lz) {
+    const std::uint32_t s = table_.insert(blockKey(lx, ly, lz));
+    if (s < slots_.leaf.size()) return s;
+    const openvdb::Coord origin(lx * kLeafDim, ly * kLeafDim, lz * kLeafDim);
+    VoxelLeaf* leaf = acc_.probeLeaf(origin);
+    LeafSide* side = leaf ? &impl_.side(*leaf) : nullptr;
+    std::uint8_t is_new = 0;
+    if (!leaf && !options_.deintegrate) {
+      leaf = acc_.touchLeaf(origin);
+      side = &impl_.attachSide(*leaf);  // deque: earlier addresses stay valid
+      is_new = 1;
+    }
+    slots_.leaf.push_back(leaf);
+    slots_.side.push_back(side);
+    slots_.is_new.push_back(is_new);
+    slots_.changed.push_back(0);
+    live_of_slot_.push_back(-1);
+    moments_of_slot_.push_back(-1);
+    return s;
+  }
+
+  // Commits live writer q and forgets it.
+  void close(std::size_t q) {
+    Live& l = live_[q];
+    if (!l.writer) return;
+    l.writer->commit();
+    if (l.writer->changed()) slots_.changed[l.slot] = 1;
+    l.writer.reset();
+    live_of_slot_[l.slot] = -1;
+    Entry& e = cache_[cacheIndex(l.lx, l.ly, l.lz)];
+    if (e.lx == l.lx && e.ly == l.ly && e.lz == l.lz) e.lx = std::numeric_limits<int>::min();
+  }
+
+  [[gnu::noinline]] Opened miss(Entry& e, int lx, int ly, int lz) {
+    const std::uint32_t s = slotOf(lx, ly, lz);
+    LeafWriter* writer = nullptr;
+    std::int32_t live = live_of_slot_[s];
+    if (live >= 0) {
+      Live& l = live_[static_cast<std::size_t>(live)];
+      l.ray = ray_;
+      writer = &*l.writer;
+    } else if (slots_.leaf[s]) {
+      // Round robin over the live writers, skipping those the current ray opened (their
+      // writers are in use); a ray opening more than kLive leaves uses each at once.
+      std::size_t q = next_live_;
+      for (std::size_t tries = 0; tries < kLive && live_[q].writer && live_[q].ray == ray_; ++tries)
+        q = (q + 1) % kLive;
+      next_live_ = (q + 1) % kLive;
+      close(q);
+      Live& l = live_[q];
+      l.writer.emplace(*slots_.leaf[s], *slots_.side[s], options_.view_id, options_.deintegrate,
+                       max_weight_, background_, pool_.dense[q]);
+      l.slot = s;
+      l.lx = lx;
+      l.ly = ly;
+      l.lz = lz;
+      l.ray = ray_;
+      live = static_cast<std::int32_t>(q);
+      live_of_slot_[s] = live;
+      writer = &*l.writer;
+    }
+    e = {lx, ly, lz, writer, s, live};
+    return {writer, s};
+  }
+
+  TsdfVolume::Impl& impl_;
+  openvdb::tree::ValueAccessor<VoxelTree> acc_;
+  const PointIntegrationOptions& options_;
+  float max_weight_;
+  float background_;
+  bool track_moments_;
+  Pool& pool_;
+  BlockTable table_;
+  LeafSlots slots_;
+  std::vector<std::int32_t> live_of_slot_;     // index into live_, or -1
+  std::vector<std::int32_t> moments_of_slot_;  // index into pool_.moments, or -1
+  std::size_t used_moments_ = 0;
+  std::array<Live, kLive> live_;
+  std::size_t next_live_ = 0;
+  std::size_t ray_ = 0;
+  std::array<Entry, 64> cache_;
+};
+
 // Deterministic chunking: work is cut into fixed-size chunks whatever the thread count, and
 // chunk outputs are merged in chunk order.
 constexpr std::size_t kChunk = 2048;
@@ -619,6 +1020,20 @@ Status WeightModel::validate() const {
 
 namespace {
 
+// PointIntegrationOptions::Kernel::kAuto's choice (and the explicit ones).
+bool useRayWalk(PointIntegrationOptions::Kernel kernel, std::size_t n_points) {
+  using Kernel = PointIntegrationOptions::Kernel;
+  if (kernel != Kernel::kAuto) return kernel == Kernel::kRayWalk;
+  if (n_points > PointIntegrationOptions::kRayWalkMaxAutoPoints) return false;
+#if defined(ADIT_TSAN)
+  return false;  // parallelFor runs on plain threads
+#else
+  return std::min<std::size_t>(
+             tbb::global_control::active_value(tbb::global_control::max_allowed_parallelism),
+             static_cast<std::size_t>(std::max(1, tbb::this_task_arena::max_concurrency()))) <= 1;
+#endif
+}
+
 // Weight of a measurement at depth z (m) before drop-off.
 inline float modelWeight(const WeightModel& m, float z_m) {
   if (m.kind == WeightModel::Kind::kConstant) return m.constant_weight;
@@ -667,9 +1082,91 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
       ((T_W_S * origin_S) / vs).cast<float>() + Eigen::Vector3f::Constant(0.5f);
   const std::size_t n = points_S.size();
   const double sigma_ref = options.weights.sigma_ref_m;
+  const bool moments = cfg.track_moments;
+  const float vs_f = static_cast<float>(vs);
+  const float inv_kernel_sq =
+      static_cast<float>(1.0 / (options.lateral_kernel_voxels * options.lateral_kernel_voxels));
+  BandParams band;
+  band.o = o_g;
+  band.trunc_v = trunc_v;
+  band.trunc_m = trunc_m;
+  band.vs = vs_f;
+  band.rho = static_cast<float>(options.lateral_kernel_voxels);
+  band.inv_kernel_sq = inv_kernel_sq;
+  band.drop_start_m = drop_start_m;
+  band.drop_off = options.weights.drop_off;
 
-  // Phase 1: every ray once -- its direction, range and weight (r = 0 marks an unusable
-  // point) -- and binned into the leaves its band (and carving span) crosses.
+  // Ray k in grid space: its direction, range and weight; false (and r = 0) for an unusable
+  // point.
+  auto setupRay = [&](std::size_t k, PointRay& ray) {
+    ray.r = 0;
+    if (!points_S[k].allFinite()) return false;
+    const Eigen::Vector3f v = A * points_S[k] + b - o_g;
+    const float r = v.norm();
+    if (!(r >= 1.0f)) return false;
+    float w = modelWeight(options.weights, static_cast<float>(r * vs));
+    if (!options.sigma_m.empty()) {
+      const double sigma = options.sigma_m[k];
+      if (!(sigma > 0) || !std::isfinite(sigma)) return false;
+      w *= static_cast<float>((sigma_ref / sigma) * (sigma_ref / sigma));
+    }
+    ray.u = v / r;
+    ray.inv_u = ray.u.cwiseInverse();  // +-inf for axis-parallel rays, handled below
+    ray.r = r;
+    ray.w = w;
+    return true;
+  };
+
+  // The slice kernels (sliceBand, collectBandAxis) cover the default point path; carving and
+  // wider kernels walk the voxels per leaf.
+  const bool slices = !carve && options.lateral_kernel_voxels <= 0.5;
+  if (slices && useRayWalk(options.kernel, n)) {
+    RayWalkLeaves leaves(impl, options, cfg.max_weight, moments);
+    WalkBuffer& buffer = walkBuffer();
+    for (std::size_t k = 0; k < n; ++k) {
+      PointRay ray;
+      if (!setupRay(k, ray)) continue;
+      leaves.beginRay();
+      // The surface point's voxel, as addMomentSample finds it.
+      const Eigen::Vector3f p_g = o_g + ray.u * ray.r;
+      const Eigen::Vector3i vox = p_g.array().floor().cast<int>();
+      const Eigen::Vector3i vox_leaf(vox.x() >> 3, vox.y() >> 3, vox.z() >> 3);
+      std::int64_t moment_slot = -1;  // set when the ray is binned to the point's leaf
+      // The leaves the per-leaf kernel bins the ray into (phase 1 below, same arithmetic).
+      auto leaf = [&](int x, int y, int z) {
+        const RayWalkLeaves::Opened opened = leaves.open(x, y, z);
+        if (x == vox_leaf.x() && y == vox_leaf.y() && z == vox_leaf.z()) moment_slot = opened.slot;
+        if (!opened.writer) return;
+        walkLeaf(ray,
+                 Eigen::Vector3f(static_cast<float>(x * kLeafDim), static_cast<float>(y * kLeafDim),
+                                 static_cast<float>(z * kLeafDim)),
+                 band, *opened.writer, buffer);
+      };
+      const float t_band = std::max(0.0f, ray.r - trunc_v);
+      const Eigen::Vector3f start = o_g + ray.u * t_band;
+      const Eigen::Vector3f end = o_g + ray.u * (ray.r + trunc_v);
+      const int x0 = floorToInt8(start.x()), y0 = floorToInt8(start.y()),
+                z0 = floorToInt8(start.z());
+      if (x0 == floorToInt8(end.x()) && y0 == floorToInt8(end.y()) && z0 == floorToInt8(end.z()))
+        leaf(x0, y0, z0);
+      else
+        traverseCells(
+            start, ray.u, ray.r + trunc_v - t_band, leaf_size,
+            [&](const Eigen::Vector3i& cell, float, float) { leaf(cell.x(), cell.y(), cell.z()); });
+      if (moments && moment_slot >= 0) {
+        const Eigen::Vector3f d_m =
+            (p_g - vox.cast<float>() - Eigen::Vector3f::Constant(0.5f)) * vs_f;
+        const Eigen::Vector3i lv = vox - vox_leaf * kLeafDim;
+        leaves.addMoment(
+            static_cast<std::uint32_t>(moment_slot),
+            {static_cast<std::uint16_t>(leafOffset(lv.x(), lv.y(), lv.z())), d_m, ray.w});
+      }
+    }
+    return leaves.finish();
+  }
+
+  // Phase 1: every ray once (r = 0 marks an unusable point), binned into the leaves its band
+  // (and carving span) crosses.
   std::vector<PointRay>& rays = impl.ray_scratch;
   rays.resize(n);
   const std::size_t n_chunks = (n + kChunk - 1) / kChunk;
@@ -681,21 +1178,8 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
     const std::size_t end = std::min(n, (c + 1) * kChunk);
     for (std::size_t k = c * kChunk; k < end; ++k) {
       PointRay& ray = rays[k];
-      ray.r = 0;
-      if (!points_S[k].allFinite()) continue;
-      const Eigen::Vector3f v = A * points_S[k] + b - o_g;
-      const float r = v.norm();
-      if (!(r >= 1.0f)) continue;
-      float w = modelWeight(options.weights, static_cast<float>(r * vs));
-      if (!options.sigma_m.empty()) {
-        const double sigma = options.sigma_m[k];
-        if (!(sigma > 0) || !std::isfinite(sigma)) continue;
-        w *= static_cast<float>((sigma_ref / sigma) * (sigma_ref / sigma));
-      }
-      ray.u = v / r;
-      ray.inv_u = ray.u.cwiseInverse();  // +-inf for axis-parallel rays, handled below
-      ray.r = r;
-      ray.w = w;
+      if (!setupRay(k, ray)) continue;
+      const float r = ray.r;
       const float t_band = std::max(0.0f, r - trunc_v);
       const float t_start = carve ? 0.0f : t_band;
       const Eigen::Vector3f start = o_g + ray.u * t_start;
@@ -735,22 +1219,6 @@ StatusOr<ChangedBlocks> integratePoints(TsdfVolume& volume, const Eigen::Isometr
 
   // Phase 3: each task owns one leaf and walks the voxels of its rays inside it.
   const float background = impl.background();
-  const bool moments = cfg.track_moments;
-  const float vs_f = static_cast<float>(vs);
-  const float inv_kernel_sq =
-      static_cast<float>(1.0 / (options.lateral_kernel_voxels * options.lateral_kernel_voxels));
-  // The slice kernel (sliceBand) covers the default point path; carving and wider kernels
-  // walk the voxels.
-  const bool slices = !carve && options.lateral_kernel_voxels <= 0.5;
-  BandParams band;
-  band.o = o_g;
-  band.trunc_v = trunc_v;
-  band.trunc_m = trunc_m;
-  band.vs = vs_f;
-  band.rho = static_cast<float>(options.lateral_kernel_voxels);
-  band.inv_kernel_sq = inv_kernel_sq;
-  band.drop_start_m = drop_start_m;
-  band.drop_off = options.weights.drop_off;
   // Chunks of 16 leaves: enough for the prefetch (which stays inside a task's range) to run
   // ahead, and still hundreds of chunks per scan for load balance.
   parallelFor(table.size(), 16, [&](std::size_t range_begin, std::size_t range_end) {

@@ -14,6 +14,9 @@
 // missing ones (the only tree topology change), (3) parallel update where each task owns one
 // leaf, its side block and its moments exclusively. No voxel is written by two tasks, no locks
 // are taken, and results are deterministic (rays are applied to a leaf in input order).
+// integratePoints' ray walk (PointIntegrationOptions::Kernel::kRayWalk) is the exception: one
+// serial pass over the rays in input order, allocating leaves as it reaches them; it gives
+// the same volume as the per-leaf kernel.
 #pragma once
 
 #include <span>
@@ -63,6 +66,25 @@ struct PointIntegrationOptions {
   // scanners that need every voxel a ray crosses observed can raise it to 0.87 (the half
   // diagonal) at some cost in accuracy.
   double lateral_kernel_voxels = 0.5;
+  // How the default point path (no carving, lateral_kernel_voxels <= 0.5) finds the voxels of
+  // each ray's truncation band. Both kernels update the same voxels, each by the rays in input
+  // order, with the same arithmetic: the volumes they give are identical (bit for bit; tested).
+  // Carving and wider kernels always walk the voxels per leaf (the option does not apply).
+  enum class Kernel {
+    // kRayWalk when the call may use one thread only (TBB's max_allowed_parallelism or the
+    // arena is 1) and there are at most kRayWalkMaxAutoPoints points (a laser line), else
+    // kSlices.
+    kAuto,
+    // Each ray's band once, rays in input order, written straight into the dense copies of
+    // the few leaves under the current rays (allocated on first touch). Serial. Best for a
+    // laser line on one core; points in no spatial order make it reload leaves.
+    kRayWalk,
+    // Rays binned into the leaves their bands cross, then per leaf (leaves in parallel) the
+    // slices of each ray's band inside it. For large point sets and several cores.
+    kSlices,
+  };
+  static constexpr std::size_t kRayWalkMaxAutoPoints = 4096;
+  Kernel kernel = Kernel::kAuto;
 };
 
 // Ray-casts each point from the sensor origin over [range - truncation, range + truncation].
