@@ -12,8 +12,8 @@
 //                   [--scene hall] [--motion longrange] [--frames N] [--tracker-px WxH]
 //                   [--et-min-leds N (E_t reference with N LEDs, 0 = all; default 6)]
 //                   [--start-m S] [--length-m L] [--window T0] [--max-missed N]
-//                   [--verbose (a line per step)] [--diagnose (per step and tracker, with
-//                   counts against the truth)]
+//                   [--no-deblend] [--no-candidates] [--psf-centroid] [--verbose (a line per step)]
+//                   [--diagnose (per step and tracker, with counts against the truth)]
 #include <unistd.h>
 
 #include <algorithm>
@@ -103,7 +103,7 @@ int main(int argc, char** argv) {
   // first step with at least the hand-over's 6, its graph the H edges among them.
   int et_min_leds = 6;
   double start_m = -1, length_m = -1;  // < 0: the simulator's defaults (2 m, 14 m)
-  bool diagnose = false;
+  bool diagnose = false, deblend = true, candidates = true, psf_centroid = false;
   int window_frames = LedTrackingOptions{}.window_frames;
   int max_missed = LedTrackingOptions{}.max_missed_frames;
   // The paper's trackers: 5-megapixel cameras behind 16 mm lenses, 50 deg FOV (000, Sect. 3).
@@ -114,6 +114,12 @@ int main(int argc, char** argv) {
       keep = true;
     else if (a == "--verbose")
       verbose = true;
+    else if (a == "--no-deblend")
+      deblend = false;
+    else if (a == "--no-candidates")
+      candidates = false;
+    else if (a == "--psf-centroid")
+      psf_centroid = true;
     else if (a == "--diagnose")
       diagnose = verbose = true;
     else if (i + 1 < argc && a == "--start-m")
@@ -190,6 +196,14 @@ int main(int argc, char** argv) {
   // The LEDs are 2-16 m away, faint beyond a few metres: the Gaussian-weighted centroid
   // (led_tracking.hpp) is the better estimator there.
   led_options.gaussian_centroid_iterations = 10;
+  // Far away the scanner's LEDs come within a few pixels of each other and merge at the
+  // detection threshold: split such blobs by a k-PSF fit (led_tracking.hpp, DeblendOptions).
+  led_options.deblend.enabled = deblend;
+  led_options.deblend.psf_centroid = psf_centroid;
+  if (psf_centroid) bench::note("  LED centres of unsplit blobs: one-PSF fit");
+  // Ambiguous same-row pairs are reported, and the chain resolves them by the predicted pose.
+  led_options.report_candidates = candidates;
+  bench::note("  LED deblending: %s", deblend ? "on (k <= 3 PSFs per merged blob)" : "off");
   led_options.window_frames = window_frames;
   led_options.max_missed_frames = max_missed;
   bench::note("  LED tracking: descriptor window T0 %d frames, tracks end after %d missed frames",
@@ -203,6 +217,9 @@ int main(int argc, char** argv) {
   }
   TrackerChainOptions chain_options;
   chain_options.tracking_error_min_leds = et_min_leds;
+  chain_options.predict_candidates = candidates;
+  bench::note("  chain: ambiguous stereo pairs resolved by the predicted pose: %s",
+              candidates ? "on" : "off");
   bench::note("  chain: E_t reference at the first step with %s of the scanner's LEDs identified",
               et_min_leds > 0 ? std::to_string(et_min_leds).c_str() : "all");
   auto two = TrackerChain::create(scanner_leds->markers_B, {t2_leds->markers_B}, chain_options);
@@ -308,6 +325,7 @@ int main(int argc, char** argv) {
         // true LED) and the observations near no true LED (wrong pairs).
         int separable = 0, hit = 0, wrong = 0;
         std::string seps;  // per scanner LED: the nearest other LED in either image (px)
+        std::string errs;
         const auto it_true = true_leds_W.find(l1->stamp_ns);
         if (it_true != true_leds_W.end()) {
           const Eigen::Isometry3d T_T_W = (t == 0 ? gt_T1[k] : gt_T2[k]).T_W_S.inverse();
@@ -340,6 +358,25 @@ int main(int argc, char** argv) {
             for (const auto& p : all_T) best = std::min(best, (o.p_T - p).norm());
             wrong += best > 0.03 ? 1 : 0;
           }
+          // Per scanner LED triangulated: its error against the truth less the mean error of
+          // them all (what edge lengths see; the common offset is calibration), mm, '*' = from a
+          // split blob.
+          std::vector<std::pair<std::size_t, const LedObservation*>> found;
+          Eigen::Vector3d mean_err = Eigen::Vector3d::Zero();
+          for (std::size_t i = 0; i < scan_T.size(); ++i)
+            for (const auto& o : f.leds)
+              if ((o.p_T - scan_T[i]).norm() < 0.03) {
+                found.emplace_back(i, &o);
+                mean_err += o.p_T - scan_T[i];
+                break;
+              }
+          if (!found.empty()) mean_err /= static_cast<double>(found.size());
+          for (const auto& [i, o] : found) {
+            char b[32];
+            std::snprintf(b, sizeof(b), " %zu:%.2f%s", i,
+                          1e3 * (o->p_T - scan_T[i] - mean_err).norm(), o->from_split ? "*" : "");
+            errs += b;
+          }
         }
         std::string rej;  // blob rejections per image (too small, large, border, elongated)
         for (const cv::Mat* img : t == 0 ? std::array<const cv::Mat*, 2>{&l1->image, &r1f->image}
@@ -352,13 +389,14 @@ int main(int argc, char** argv) {
           rej += b;
         }
         bench::note(
-            "  diag t%d: rejected%s blobs %zu/%zu tracks %zu/%zu (left aged>=5: %zu) leds %zu "
+            "  diag t%d: rejected%s split %zu->%zu blobs %zu/%zu tracks %zu/%zu (left aged>=5: "
+            "%zu) leds %zu "
             "ambiguous %zu "
             "rejected_depth %zu row_offset %.3f px; truth: scanner separable %d triangulated %d, "
-            "wrong pairs %d; separation px:%s; dy:%s",
-            t + 1, rej.c_str(), f.left_blobs, f.right_blobs, f.left_tracks, f.right_tracks, aged,
-            f.leds.size(), f.ambiguous, f.rejected_depth, lt.rowOffsetPx(), separable, hit, wrong,
-            seps.c_str(), dys.c_str());
+            "wrong pairs %d; separation px:%s; led err mm:%s; dy:%s",
+            t + 1, rej.c_str(), f.split_blobs, f.split_components, f.left_blobs, f.right_blobs,
+            f.left_tracks, f.right_tracks, aged, f.leds.size(), f.ambiguous, f.rejected_depth,
+            lt.rowOffsetPx(), separable, hit, wrong, seps.c_str(), errs.c_str(), dys.c_str());
       }
     }
     if (k % 30 == 0 || p2->handed_over || verbose) {
@@ -392,10 +430,31 @@ int main(int argc, char** argv) {
   int n2 = 0, n1 = 0;
   const double e2 = 1e3 * errorAt(r2, 14.0, 0.25, &n2);
   const double e1 = 1e3 * errorAt(r1, 14.0, 0.25, &n1);
+  // A figure without a step to average prints nan (and "MISSED" where it has a target), with a
+  // line saying why, instead of a stand-in number that reads like a measurement.
+  const auto whyNot = [&](const char* name, const RunResult& r, int n) {
+    if (n > 0) return;
+    std::size_t valid_near = 0;
+    for (std::size_t i = 0; i < r.poses.size(); ++i)
+      if (r.poses[i].valid && std::abs(r.distance_m[i] - 14.0) <= 0.25) ++valid_near;
+    bench::note(
+        "%s: not measurable: no step with a pose and an E_t within 0.25 m of 14 m (%zu valid "
+        "poses there, %zu of %zu steps without a pose; the working tracker identifies fewer "
+        "than %d of the scanner's LEDs there)",
+        name, valid_near, r.invalid, r.poses.size(), chain_options.fit.min_leds);
+  };
+  whyNot("tracking_error_mm_at_14m_two_trackers", r2, n2);
+  whyNot("tracking_error_mm_at_14m_one_tracker", r1, n1);
+  if (n2 == 0 || n1 == 0)
+    bench::note("two_over_one: not measurable: %s", n1 == 0 && n2 == 0 ? "neither 14 m figure is"
+                                                    : n1 == 0
+                                                        ? "the one-tracker 14 m figure is not"
+                                                        : "the two-tracker 14 m figure is not");
+  const double kNan = std::numeric_limits<double>::quiet_NaN();
   bench::Report report;
-  report.atMost("tracking_error_mm_at_14m_two_trackers", std::isfinite(e2) ? e2 : 1e9, 0.5);
-  report.info("tracking_error_mm_at_14m_one_tracker", std::isfinite(e1) ? e1 : 1e9);
-  report.atMost("two_over_one", std::isfinite(e2 / e1) ? e2 / e1 : 1e9, 0.5);
+  report.atMost("tracking_error_mm_at_14m_two_trackers", n2 > 0 ? e2 : kNan, 0.5);
+  report.info("tracking_error_mm_at_14m_one_tracker", n1 > 0 ? e1 : kNan);
+  report.atMost("two_over_one", n2 > 0 && n1 > 0 ? e2 / e1 : kNan, 0.5);
   report.info("tracking_error_mm_at_16m_two_trackers", 1e3 * errorAt(r2, 16.0, 0.25, nullptr));
   report.info("tracking_error_mm_at_16m_one_tracker", 1e3 * errorAt(r1, 16.0, 0.25, nullptr));
   report.info("tracking_error_mm_mean_two_trackers", 1e3 * two->trackingError().mean_m);
@@ -403,11 +462,11 @@ int main(int argc, char** argv) {
   report.info("handover_distance_m", r2.handover_distance_m, 2);
   report.info("handover_jump_mm", 1e3 * r2.handover_jump_m);
   report.info("pose_error_mm_mean_two_trackers",
-              n_pose2 ? 1e3 * sum_pose_err2 / static_cast<double>(n_pose2) : 1e9);
-  report.info("pose_error_mm_max_two_trackers", 1e3 * max_pose_err2);
+              n_pose2 ? 1e3 * sum_pose_err2 / static_cast<double>(n_pose2) : kNan);
+  report.info("pose_error_mm_max_two_trackers", n_pose2 ? 1e3 * max_pose_err2 : kNan);
   report.info("pose_error_mm_mean_one_tracker",
-              n_pose1 ? 1e3 * sum_pose_err1 / static_cast<double>(n_pose1) : 1e9);
-  report.info("pose_error_mm_max_one_tracker", 1e3 * max_pose_err1);
+              n_pose1 ? 1e3 * sum_pose_err1 / static_cast<double>(n_pose1) : kNan);
+  report.info("pose_error_mm_max_one_tracker", n_pose1 ? 1e3 * max_pose_err1 : kNan);
   report.info("invalid_steps_two_trackers", static_cast<double>(r2.invalid), 0);
   report.info("invalid_steps_one_tracker", static_cast<double>(r1.invalid), 0);
   report.print();

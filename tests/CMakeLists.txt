@@ -88,6 +88,11 @@ adit_add_test(api_tests
   LIBS adit_api)
 target_include_directories(api_tests PRIVATE ${PROJECT_SOURCE_DIR}/api/src)
 
+# LED deblending (split merged LED blobs by a k-PSF fit).
+adit_add_test(led_deblend_tests
+  SOURCES unit/tracking/test_led_deblend.cpp
+  LIBS adit_tracking opencv_core)
+
 # The Embree simulator (sources/sim).
 adit_add_test(sim_tests
   SOURCES unit/tracking/test_simulator.cpp

@@ -2,11 +2,13 @@
 // (000_ffe26f2a8e264b69.txt, Sect. 2.1.1); see led_tracking.hpp.
 #include "adit/tracking/led_tracking.hpp"
 
+#include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
 #include <limits>
 #include <numbers>
 #include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
 #include <string>
 
 #include "adit/tracking/laser_line.hpp"
@@ -89,11 +91,362 @@ std::pair<std::size_t, std::size_t> densestCluster(const std::vector<double>& v,
   return {best_lo, best_n};
 }
 
+// ----- Deblending (DeblendOptions) -----
+
+double normalCdf(double x) { return 0.5 * std::erfc(-x * 0.5 * std::numbers::sqrt2); }
+double normalPdf(double x) {
+  return std::exp(-0.5 * x * x) * 0.5 * std::numbers::sqrt2 * std::numbers::inv_sqrtpi;
+}
+
+// The fraction of a Gaussian of centre c and width s that falls on pixel u (the pixel covers
+// [u - 0.5, u + 0.5]; what the simulator renders, and a camera's pixel integration), with its
+// derivatives by c and s.
+struct PixelGauss {
+  double g, dc, ds;
+};
+PixelGauss pixelGauss(double u, double c, double s) {
+  const double a = (u + 0.5 - c) / s, b = (u - 0.5 - c) / s;
+  const double pa = normalPdf(a), pb = normalPdf(b);
+  return {normalCdf(a) - normalCdf(b), (pb - pa) / s, (b * pb - a * pa) / s};
+}
+
+// The fit of k PSFs to the pixels (u, v, z = value - background): parameters [s, (E, x, y) x k].
+// The PSF is separable, so per component its column and row factors are tabulated once per
+// evaluation over the window's columns and rows (W + H erfc pairs, not one per pixel).
+class PsfFit {
+ public:
+  // Pixels as integer window coordinates (iu, iv) of a window at (u0, v0) of size w x h.
+  PsfFit(int u0, int v0, int w, int h, std::vector<int> iu, std::vector<int> iv,
+         std::vector<double> z)
+      : u0_(u0), v0_(v0), w_(w), h_(h), iu_(std::move(iu)), iv_(std::move(iv)), z_(std::move(z)) {}
+  std::size_t pixels() const { return z_.size(); }
+  Eigen::Vector2d pixel(std::size_t i) const { return {u0_ + iu_[i], v0_ + iv_[i]}; }
+  double value(std::size_t i) const { return z_[i]; }
+  // Sum of squared residuals at p; the model m and J (N x P) when asked.
+  double cost(const Eigen::VectorXd& p, Eigen::VectorXd* m_out, Eigen::MatrixXd* J) const {
+    const Eigen::Index k = (p.size() - 1) / 3;
+    tabulate(p);
+    const auto N = static_cast<Eigen::Index>(z_.size());
+    if (J) J->setZero(N, p.size());
+    if (m_out) m_out->resize(N);
+    double c = 0;
+    for (Eigen::Index i = 0; i < N; ++i) {
+      const auto ui = static_cast<std::size_t>(iu_[static_cast<std::size_t>(i)]);
+      const auto vi = static_cast<std::size_t>(iv_[static_cast<std::size_t>(i)]);
+      double m = 0;
+      for (Eigen::Index j = 0; j < k; ++j) {
+        const auto jj = static_cast<std::size_t>(j);
+        const PixelGauss& gx = tx_[jj * static_cast<std::size_t>(w_) + ui];
+        const PixelGauss& gy = ty_[jj * static_cast<std::size_t>(h_) + vi];
+        const double e = p(1 + 3 * j);
+        m += e * gx.g * gy.g;
+        if (J) {
+          (*J)(i, 0) += e * (gx.ds * gy.g + gx.g * gy.ds);
+          (*J)(i, 1 + 3 * j) = gx.g * gy.g;
+          (*J)(i, 2 + 3 * j) = e * gx.dc * gy.g;
+          (*J)(i, 3 + 3 * j) = e * gx.g * gy.dc;
+        }
+      }
+      if (m_out) (*m_out)(i) = m;
+      const double r = z_[static_cast<std::size_t>(i)] - m;
+      c += r * r;
+    }
+    return c;
+  }
+  // Levenberg-Marquardt from p; returns the final cost.
+  double solve(Eigen::VectorXd& p, int iterations) const {
+    const auto N = static_cast<Eigen::Index>(z_.size());
+    Eigen::MatrixXd J;
+    Eigen::VectorXd m;
+    double c = cost(p, &m, &J);
+    double lambda = 1e-3;
+    Eigen::VectorXd z(N);
+    for (Eigen::Index i = 0; i < N; ++i) z(i) = z_[static_cast<std::size_t>(i)];
+    for (int it = 0; it < iterations; ++it) {
+      const Eigen::MatrixXd H = J.transpose() * J;
+      const Eigen::VectorXd g = J.transpose() * (z - m);
+      bool improved = false;
+      for (int tries = 0; tries < 8 && !improved; ++tries) {
+        Eigen::MatrixXd A = H;
+        A.diagonal() += lambda * (H.diagonal().array() + 1e-9).matrix();
+        const Eigen::VectorXd step = A.ldlt().solve(g);
+        if (!step.allFinite()) return c;
+        Eigen::VectorXd q = p + step;
+        q(0) = std::clamp(q(0), 0.3, 6.0);
+        const double cq = cost(q, nullptr, nullptr);
+        if (cq < c) {
+          const double gain = c - cq;
+          p = q;
+          c = cost(p, &m, &J);
+          lambda = std::max(lambda / 3, 1e-9);
+          improved = true;
+          if (gain < 1e-10 * (c + 1e-12) || step.norm() < 1e-7) return c;
+        } else {
+          lambda *= 4;
+        }
+      }
+      if (!improved) break;
+    }
+    return c;
+  }
+
+ private:
+  void tabulate(const Eigen::VectorXd& p) const {
+    const Eigen::Index k = (p.size() - 1) / 3;
+    const auto ks = static_cast<std::size_t>(k);
+    tx_.resize(ks * static_cast<std::size_t>(w_));
+    ty_.resize(ks * static_cast<std::size_t>(h_));
+    for (std::size_t j = 0; j < ks; ++j) {
+      const auto b = static_cast<Eigen::Index>(1 + 3 * j);
+      for (int u = 0; u < w_; ++u)
+        tx_[j * static_cast<std::size_t>(w_) + static_cast<std::size_t>(u)] =
+            pixelGauss(u0_ + u, p(b + 1), p(0));
+      for (int v = 0; v < h_; ++v)
+        ty_[j * static_cast<std::size_t>(h_) + static_cast<std::size_t>(v)] =
+            pixelGauss(v0_ + v, p(b + 2), p(0));
+    }
+  }
+  int u0_, v0_, w_, h_;
+  std::vector<int> iu_, iv_;
+  std::vector<double> z_;
+  mutable std::vector<PixelGauss> tx_, ty_;
+};
+
 }  // namespace
+
+Status DeblendOptions::validate() const {
+  if (max_components < 1 || max_components > 6)
+    return Status::invalidArgument("max_components", "must be in [1, 6]");
+  if (!std::isfinite(min_elongation) || min_elongation < 1)
+    return Status::invalidArgument("min_elongation", "must be >= 1");
+  if (!std::isfinite(sigma_factor) || sigma_factor < 1)
+    return Status::invalidArgument("sigma_factor", "must be >= 1");
+  if (max_area_px < 1) return Status::invalidArgument("max_area_px", "must be >= 1");
+  if (!std::isfinite(min_delta_chi2) || min_delta_chi2 < 0)
+    return Status::invalidArgument("min_delta_chi2", "must be >= 0");
+  if (!std::isfinite(min_fraction) || min_fraction < 0 || min_fraction >= 0.5)
+    return Status::invalidArgument("min_fraction", "must be in [0, 0.5)");
+  if (!std::isfinite(min_separation_px) || min_separation_px < 0)
+    return Status::invalidArgument("min_separation_px", "must be >= 0");
+  if (iterations < 1 || iterations > 1000)
+    return Status::invalidArgument("iterations", "must be in [1, 1000]");
+  return Status::ok();
+}
+
+StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
+                                  const BlobDetection& detection, const DeblendOptions& options) {
+  if (image.empty() || (image.type() != CV_8UC1 && image.type() != CV_16UC1))
+    return Status::invalidArgument("image", "must be a non-empty CV_8UC1 or CV_16UC1 image");
+  if (Status s = options.validate(); !s) return s;
+  const double full_scale = image.depth() == CV_16U ? 65535.0 : 255.0;
+  // The blob's second moments: lambda_max, lambda_min from sigma_px and the elongation.
+  const double e2 = blob.elongation * blob.elongation;
+  const double var = blob.sigma_px * blob.sigma_px;
+  const double lmax = 2 * var * e2 / (1 + e2), lmin = 2 * var / (1 + e2);
+  const int half = std::min(30, static_cast<int>(std::ceil(3.0 * std::sqrt(lmax))) + 4);
+  const int cu = static_cast<int>(std::lround(blob.centre_px.x()));
+  const int cv_ = static_cast<int>(std::lround(blob.centre_px.y()));
+  const int u0 = std::max(0, cu - half), u1 = std::min(image.cols - 1, cu + half);
+  const int v0 = std::max(0, cv_ - half), v1 = std::min(image.rows - 1, cv_ + half);
+  if (u1 < u0 || v1 < v0) return Status(StatusCode::kNotFound, "blob outside the image", "blob");
+  const cv::Rect roi(u0, v0, u1 - u0 + 1, v1 - v0 + 1);
+  cv::Mat mask(roi.size(), CV_8UC1);
+  for (int v = 0; v < roi.height; ++v)
+    for (int u = 0; u < roi.width; ++u)
+      mask.at<std::uint8_t>(v, u) =
+          pixelAt(image, v0 + v, u0 + u) > detection.threshold_dn ? 255 : 0;
+  cv::Mat labels;
+  const int nl = cv::connectedComponents(mask, labels, 8, CV_32S);
+  // The blob's component: the label with the most pixels within sqrt(lambda_max) + 1 of its
+  // centre (the centroid of a merged pair can fall between its LEDs).
+  const double reach2 = std::pow(std::sqrt(lmax) + 1.0, 2);
+  std::vector<int> near_count(static_cast<std::size_t>(nl), 0);
+  for (int v = 0; v < roi.height; ++v)
+    for (int u = 0; u < roi.width; ++u) {
+      const int l = labels.at<int>(v, u);
+      const double du = u0 + u - blob.centre_px.x(), dv = v0 + v - blob.centre_px.y();
+      if (l > 0 && du * du + dv * dv <= reach2) ++near_count[static_cast<std::size_t>(l)];
+    }
+  int label = 0;
+  for (int l = 1; l < nl; ++l)
+    if (near_count[static_cast<std::size_t>(l)] > near_count[static_cast<std::size_t>(label)])
+      label = l;
+  if (label == 0) return Status(StatusCode::kNotFound, "no pixel above the threshold", "blob");
+  cv::Mat own = labels == label;
+  cv::Mat grown;
+  cv::dilate(own, grown, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(5, 5)));
+  std::vector<Eigen::Vector2d> px;
+  std::vector<int> iu, iv;
+  std::vector<double> z;
+  double sum = 0;
+  for (int v = 0; v < roi.height; ++v)
+    for (int u = 0; u < roi.width; ++u) {
+      if (!grown.at<std::uint8_t>(v, u)) continue;
+      const int l = labels.at<int>(v, u);
+      if (l != 0 && l != label) continue;  // another blob's pixels
+      const double raw = pixelAt(image, v0 + v, u0 + u);
+      if (raw >= full_scale) continue;  // saturated: the model does not hold there
+      px.emplace_back(u0 + u, v0 + v);
+      iu.push_back(u);
+      iv.push_back(v);
+      z.push_back(raw - detection.background_dn);
+      sum += raw - detection.background_dn;
+    }
+  if (px.size() < 8 || !(sum > 0))
+    return Status(StatusCode::kNotFound, "too few pixels to fit", "blob");
+  const PsfFit fit(u0, v0, roi.width, roi.height, iu, iv, z);
+  const double n2 = std::max(detection.noise_dn * detection.noise_dn, 1.0 / 12.0);
+  const double N = static_cast<double>(px.size());
+  const double energy = std::max(sum, blob.sum_dn);
+  const double s0 = std::clamp(std::sqrt(std::max(lmin - 1.0 / 12.0, 0.25)), 0.5, 4.0);
+  // The major axis of the second moments (for the initial guesses along it).
+  Eigen::Vector2d axis(1, 0);
+  {
+    double s0m = 0, suu = 0, svv = 0, suv = 0;
+    for (std::size_t i = 0; i < px.size(); ++i) {
+      const Eigen::Vector2d d = px[i] - blob.centre_px;
+      s0m += z[i];
+      suu += z[i] * d.x() * d.x();
+      svv += z[i] * d.y() * d.y();
+      suv += z[i] * d.x() * d.y();
+    }
+    if (s0m > 0) {
+      Eigen::Matrix2d C;
+      C << suu / s0m, suv / s0m, suv / s0m, svv / s0m;
+      Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d> es(C);
+      axis = es.eigenvectors().col(1);
+    }
+  }
+  const auto makeParams = [&](double s, const std::vector<Eigen::Vector2d>& c,
+                              const std::vector<double>& e) {
+    Eigen::VectorXd p(1 + 3 * static_cast<Eigen::Index>(c.size()));
+    p(0) = s;
+    for (std::size_t j = 0; j < c.size(); ++j) {
+      const auto b = static_cast<Eigen::Index>(1 + 3 * j);
+      p(b) = e[j];
+      p(b + 1) = c[j].x();
+      p(b + 2) = c[j].y();
+    }
+    return p;
+  };
+  // Is model k a valid split: components inside the window, energies, separations.
+  // too_close: valid but for two components nearer than min_separation_px.
+  const auto valid = [&](const Eigen::VectorXd& p, bool* too_close) {
+    const Eigen::Index k = (p.size() - 1) / 3;
+    double total = 0;
+    bool close = false;
+    for (Eigen::Index j = 0; j < k; ++j) total += p(1 + 3 * j);
+    if (!(total > 0)) return false;
+    for (Eigen::Index j = 0; j < k; ++j) {
+      if (p(1 + 3 * j) < options.min_fraction * total || !(p(1 + 3 * j) > 0)) return false;
+      const Eigen::Vector2d c(p(2 + 3 * j), p(3 + 3 * j));
+      if (c.x() < u0 || c.x() > u1 || c.y() < v0 || c.y() > v1) return false;
+      for (Eigen::Index i = 0; i < j; ++i)
+        if ((c - Eigen::Vector2d(p(2 + 3 * i), p(3 + 3 * i))).norm() < options.min_separation_px)
+          close = true;
+    }
+    if (too_close) *too_close = close;
+    return !close;
+  };
+  BlobDeblend out;
+  out.pixels = static_cast<int>(px.size());
+  std::vector<Eigen::VectorXd> best_p;
+  std::vector<double> best_c;
+  std::size_t chosen = 0;
+  const int kmax = blob.area_px > options.max_area_px ? 1 : options.max_components;
+  for (int k = 1; k <= kmax; ++k) {
+    std::vector<Eigen::VectorXd> starts;
+    if (k == 1) {
+      starts.push_back(makeParams(s0, {blob.centre_px}, {energy}));
+    } else {
+      // Along the major axis, spread as the second moments say (k equally spaced points of
+      // spacing d have variance d^2 (k^2 - 1) / 12 along it).
+      const double spread = std::max(lmax - lmin, 0.25);
+      const double d = std::sqrt(12.0 * spread / (k * k - 1.0));
+      std::vector<Eigen::Vector2d> c;
+      std::vector<double> e;
+      for (int j = 0; j < k; ++j) {
+        c.push_back(blob.centre_px + (j - 0.5 * (k - 1)) * d * axis);
+        e.push_back(energy / k);
+      }
+      starts.push_back(makeParams(s0, c, e));
+      // The k - 1 fit plus a component at its largest residual.
+      const Eigen::VectorXd& prev = best_p.back();
+      Eigen::VectorXd m;
+      fit.cost(prev, &m, nullptr);
+      std::size_t imax = 0;
+      for (std::size_t i = 0; i < z.size(); ++i)
+        if (z[i] - m(static_cast<Eigen::Index>(i)) > z[imax] - m(static_cast<Eigen::Index>(imax)))
+          imax = i;
+      const double s = prev(0);
+      const double add =
+          std::max((z[imax] - m(static_cast<Eigen::Index>(imax))) * 2 * std::numbers::pi * s * s,
+                   0.05 * energy);
+      Eigen::VectorXd q(prev.size() + 3);
+      q.head(prev.size()) = prev;
+      q(prev.size()) = add;
+      q(prev.size() + 1) = px[imax].x();
+      q(prev.size() + 2) = px[imax].y();
+      starts.push_back(q);
+    }
+    Eigen::VectorXd best;
+    double bc = kInf;
+    for (Eigen::VectorXd p : starts) {
+      const double c = fit.solve(p, options.iterations);
+      if (c < bc && p.allFinite()) {
+        bc = c;
+        best = p;
+      }
+    }
+    if (!std::isfinite(bc)) break;
+    best_p.push_back(best);
+    best_c.push_back(bc);
+    out.chi2.push_back(bc / n2);
+    if (k == 1) continue;
+    // k replaces k - 1 (and k + 1 is tried) only when it is a valid split that explains the blob
+    // better by the BIC-like margin.
+    const double dof = std::max(1.0, N - static_cast<double>(best.size()));
+    const double reduced = std::max(1.0, out.chi2.back() / dof);
+    const double drop = (out.chi2[chosen] - out.chi2.back()) / reduced;
+    bool too_close = false;
+    const bool ok = valid(best, &too_close);
+    if (drop <= options.min_delta_chi2 + 3 * std::log(N)) break;
+    // Two LEDs closer than min_separation_px: the blob is clearly not one LED, but their centres
+    // are not separable either; its one-PSF centre lies between them (longrange bench: 5-7 mm
+    // off at 6 m for two LEDs 0.7-1.2 px apart).
+    if (too_close && chosen == 0) out.unresolved = true;
+    if (!ok) break;
+    chosen = best_p.size() - 1;
+  }
+  if (best_p.empty()) return Status(StatusCode::kNotFound, "fit failed", "blob");
+  const Eigen::VectorXd& p = best_p[chosen];
+  const Eigen::Index k = (p.size() - 1) / 3;
+  out.psf_sigma_px = p(0);
+  // The centres' covariance: (J^T J)^-1 times the residual variance (at least the noise's).
+  Eigen::MatrixXd J;
+  const double c = fit.cost(p, nullptr, &J);
+  const double dof = std::max(1.0, N - static_cast<double>(p.size()));
+  const double res_var = std::max(n2, c / dof);
+  const Eigen::MatrixXd H = J.transpose() * J;
+  const Eigen::MatrixXd cov =
+      H.ldlt().solve(Eigen::MatrixXd::Identity(p.size(), p.size())) * res_var;
+  for (Eigen::Index j = 0; j < k; ++j) {
+    PsfComponent pc;
+    pc.energy_dn = p(1 + 3 * j);
+    pc.centre_px = {p(2 + 3 * j), p(3 + 3 * j)};
+    const double vx = cov(2 + 3 * j, 2 + 3 * j), vy = cov(3 + 3 * j, 3 + 3 * j);
+    pc.centre_sigma_px = std::sqrt(std::max(0.5 * (vx + vy), 0.0));
+    if (!std::isfinite(pc.centre_sigma_px)) pc.centre_sigma_px = 1.0;
+    out.components.push_back(pc);
+  }
+  return out;
+}
 
 Status LedTrackingOptions::validate() const {
   if (Status s = blobs.validate(); !s)
     return Status::invalidArgument("blobs." + s.field(), s.message());
+  if (Status s = deblend.validate(); !s)
+    return Status::invalidArgument("deblend." + s.field(), s.message());
   if (!positiveFinite(gate_px)) return Status::invalidArgument("gate_px", "must be positive");
   if (!positiveFinite(max_jump_px))
     return Status::invalidArgument("max_jump_px", "must be positive");
@@ -167,6 +520,72 @@ bool triangulateRectifiedLed(const StereoGeometry& g, const Eigen::Matrix3d& R1,
   return p_T.allFinite() && cov_T.allFinite();
 }
 
+StatusOr<LedCentres> detectLedCentres(const cv::Mat& image, const LedTrackingOptions& options) {
+  if (Status s = options.deblend.validate(); !s)
+    return Status::invalidArgument("deblend." + s.field(), s.message());
+  const DeblendOptions& db = options.deblend;
+  BlobOptions bo = options.blobs;
+  // Deblending needs the elongated blobs detectBlobs would reject.
+  if (db.enabled) bo.max_elongation = std::max(bo.max_elongation, 1e6);
+  StatusOr<BlobDetection> d = detectBlobs(image, bo);
+  if (!d) return d.status();
+  // The image's single-LED width: the median sigma_px of its round blobs.
+  double typical_sigma = 0;
+  if (db.enabled) {
+    std::vector<double> sig;
+    for (const Blob& b : d->blobs)
+      if (b.elongation <= db.min_elongation && !b.saturated) sig.push_back(b.sigma_px);
+    if (!sig.empty()) {
+      std::nth_element(sig.begin(), sig.begin() + static_cast<std::ptrdiff_t>(sig.size() / 2),
+                       sig.end());
+      typical_sigma = sig[sig.size() / 2];
+    }
+  }
+  LedCentres out;
+  for (const Blob& b : d->blobs) {
+    const bool elongated = b.elongation > options.blobs.max_elongation;
+    const bool suspect = db.enabled && (db.split_saturated || !b.saturated) &&
+                         (b.elongation > db.min_elongation ||
+                          (typical_sigma > 0 && b.sigma_px > db.sigma_factor * typical_sigma));
+    if (suspect) {
+      StatusOr<BlobDeblend> fit = deblendBlob(image, b, *d, db);
+      if (fit && fit->components.size() > 1) {
+        ++out.split_blobs;
+        for (const PsfComponent& c : fit->components) {
+          ++out.split_components;
+          out.centres.push_back(
+              {c.centre_px, std::max(c.centre_sigma_px, options.min_centroid_sigma_px), true});
+        }
+        continue;
+      }
+      if (fit && fit->unresolved) {
+        ++out.unresolved_blobs;
+        continue;  // two LEDs too close to split: no LED's centre
+      }
+    }
+    if (elongated) continue;  // two LEDs or a streak that did not split: no LED's centre
+    if (db.psf_centroid && !b.saturated) {
+      DeblendOptions one = db;
+      one.max_components = 1;
+      StatusOr<BlobDeblend> fit = deblendBlob(image, b, *d, one);
+      if (fit && fit->components.size() == 1 &&
+          (fit->components[0].centre_px - b.centre_px).norm() <= 1.5) {
+        out.centres.push_back({fit->components[0].centre_px,
+                               blobCentroidSigmaPx(b, d->noise_dn, options.min_centroid_sigma_px),
+                               false});
+        continue;
+      }
+    }
+    out.centres.push_back({options.gaussian_centroid_iterations > 0
+                               ? gaussianWeightedCentroid(image, b, d->background_dn,
+                                                          options.gaussian_centroid_iterations)
+                               : b.centre_px,
+                           blobCentroidSigmaPx(b, d->noise_dn, options.min_centroid_sigma_px),
+                           false});
+  }
+  return out;
+}
+
 StatusOr<LedStereoTracker> LedStereoTracker::create(const StereoRig& rig,
                                                     const LedTrackingOptions& options) {
   if (Status s = rig.validate(); !s) return s;
@@ -211,28 +630,30 @@ StatusOr<LedFrame> LedStereoTracker::process(std::int64_t stamp_ns, const cv::Ma
                           std::vector<RectifiedBlob>& out) -> Status {
     if (image.cols != camera.width_px || image.rows != camera.height_px)
       return Status::invalidArgument(field, "image size differs from the camera model");
-    StatusOr<BlobDetection> d = detectBlobs(image, options_.blobs);
-    if (!d) return Status(d.status().code(), d.status().message(), field);
+    StatusOr<LedCentres> c = detectLedCentres(image, options_);
+    if (!c) return Status(c.status().code(), c.status().message(), field);
+    split_blobs_ += c->split_blobs;
+    split_components_ += c->split_components;
     std::vector<Eigen::Vector2d> raw;
-    raw.reserve(d->blobs.size());
-    for (const Blob& b : d->blobs)
-      raw.push_back(options_.gaussian_centroid_iterations > 0
-                        ? gaussianWeightedCentroid(image, b, d->background_dn,
-                                                   options_.gaussian_centroid_iterations)
-                        : b.centre_px);
+    for (const LedCentre& lc : c->centres) raw.push_back(lc.px);
     const std::vector<Eigen::Vector2d> rect = rectifyPoints(camera, R, P, raw);
     out.clear();
     for (std::size_t i = 0; i < rect.size(); ++i) {
       if (!rect[i].allFinite()) continue;
-      out.push_back(
-          {rect[i], blobCentroidSigmaPx(d->blobs[i], d->noise_dn, options_.min_centroid_sigma_px)});
+      out.push_back({rect[i], c->centres[i].sigma_px, c->centres[i].split});
     }
     return Status::ok();
   };
   std::vector<RectifiedBlob> lb, rb;
+  split_blobs_ = split_components_ = 0;
   if (Status s = detect(left, rig_.left, "left", rect_.R1, rect_.P1, lb); !s) return s;
   if (Status s = detect(right, rig_.right, "right", rect_.R2, rect_.P2, rb); !s) return s;
-  return processBlobs(stamp_ns, lb, rb);
+  StatusOr<LedFrame> f = processBlobs(stamp_ns, lb, rb);
+  if (f) {
+    f->split_blobs = split_blobs_;
+    f->split_components = split_components_;
+  }
+  return f;
 }
 
 void LedStereoTracker::associate(std::vector<Track>& tracks,
@@ -351,7 +772,7 @@ void LedStereoTracker::associate(std::vector<Track>& tracks,
     tr.velocity_px = (b.px - last.px) / static_cast<double>(frame - last.frame);
     tr.has_velocity = true;
     tr.missed = 0;
-    tr.samples.push_back({frame, b.px, b.sigma_px});
+    tr.samples.push_back({frame, b.px, b.sigma_px, b.split});
     while (tr.samples.size() > window) tr.samples.pop_front();
   }
   tracks.erase(
@@ -362,7 +783,7 @@ void LedStereoTracker::associate(std::vector<Track>& tracks,
     if (owner_of_blob[b] >= 0) continue;
     Track tr;
     tr.id = next_id++;
-    tr.samples.push_back({frame, blobs[b].px, blobs[b].sigma_px});
+    tr.samples.push_back({frame, blobs[b].px, blobs[b].sigma_px, blobs[b].split});
     tracks.push_back(std::move(tr));
   }
 }
@@ -629,6 +1050,28 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
   }
   for (std::size_t i = 0; i < left_.size(); ++i)
     if (has_cand[i] && left_[i].partner == 0) ++out.ambiguous;
+  if (options_.report_candidates) {
+    for (const Cand& c : cands) {
+      const Track& l = left_[c.l];
+      const Track& r = right_[c.r];
+      if (l.partner != 0 || r.partner != 0 || c.cost > options_.max_descriptor_rms_px) continue;
+      const Sample& a = l.samples.back();
+      const Sample& b = r.samples.back();
+      LedObservation o;
+      if (!triangulateRectifiedLed(geometry_, rect_.R1, a.px, b.px, a.sigma_px, b.sigma_px, o.p_T,
+                                   o.cov_T))
+        continue;
+      o.left_track = l.id;
+      o.right_track = r.id;
+      o.left_rect_px = a.px;
+      o.right_rect_px = b.px;
+      o.descriptor_frames = c.frames;
+      o.descriptor_rms_px = c.cost;
+      o.matched_since = frame;
+      o.from_split = a.split || b.split;
+      out.candidates.push_back(o);
+    }
+  }
 
   // Triangulate the pairs seen now.
   for (const Track& l : left_) {
@@ -650,6 +1093,7 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
     o.right_rect_px = b.px;
     o.descriptor_rms_px = descriptorRms(l, *r, o.descriptor_frames);
     o.matched_since = l.matched_since;
+    o.from_split = a.split || b.split;
     out.leds.push_back(o);
   }
   out.left_tracks = left_.size();

@@ -302,6 +302,8 @@ Status TrackerChainOptions::validate() const {
     return Status::invalidArgument("predict_max_gap_s", "must be >= 0");
   if (!std::isfinite(predict_sigma_m) || predict_sigma_m <= 0)
     return Status::invalidArgument("predict_sigma_m", "must be positive");
+  if (predict_candidates_below < 0)
+    return Status::invalidArgument("predict_candidates_below", "must be >= 0");
   return Status::ok();
 }
 
@@ -408,22 +410,73 @@ StatusOr<PoseEstimate> TrackerChain::trackerPose(std::size_t k) {
   return P;
 }
 
-void TrackerChain::identifyByPrediction(std::size_t k, std::int64_t stamp_ns,
-                                        const std::vector<LedObservation>& leds,
-                                        std::vector<int>& known, std::vector<char>& seen) const {
+bool TrackerChain::predictPose(std::size_t k, std::int64_t stamp_ns, Eigen::Isometry3d& T) const {
   const LastPose& lp = last_pose_[k];
-  if (lp.count == 0 || options_.predict_max_gap_s <= 0) return;
+  if (lp.count == 0 || options_.predict_max_gap_s <= 0) return false;
   const double gap_s = 1e-9 * static_cast<double>(stamp_ns - lp.stamp_ns);
-  if (gap_s > options_.predict_max_gap_s) return;
-  const auto n_known = std::count_if(known.begin(), known.end(), [](int q) { return q >= 0; });
-  if (n_known >= options_.fit.min_leds) return;
+  if (gap_s > options_.predict_max_gap_s) return false;
   // Constant velocity of the translation from the two last poses; the rotation of the last.
-  Eigen::Isometry3d T = lp.T_T_S;
+  T = lp.T_T_S;
   if (lp.count == 2 && lp.stamp_ns > lp.prev_stamp_ns) {
     const double a = static_cast<double>(stamp_ns - lp.stamp_ns) /
                      static_cast<double>(lp.stamp_ns - lp.prev_stamp_ns);
     T.translation() += a * (lp.T_T_S.translation() - lp.prev_T_T_S.translation());
   }
+  return true;
+}
+
+void TrackerChain::resolveCandidates(std::size_t k, std::int64_t stamp_ns,
+                                     const std::vector<LedObservation>& candidates,
+                                     std::vector<LedObservation>& leds, std::vector<int>& known,
+                                     std::vector<char>& seen) const {
+  if (!options_.predict_candidates || candidates.empty()) return;
+  if (std::count_if(known.begin(), known.end(), [](int q) { return q >= 0; }) >=
+      options_.predict_candidates_below)
+    return;
+  Eigen::Isometry3d T;
+  if (!predictPose(k, stamp_ns, T)) return;
+  const double motion_var = options_.predict_sigma_m * options_.predict_sigma_m;
+  const std::size_t nb = scanner_leds_S_.size();
+  // Every (candidate, unidentified body LED) within the gate.
+  struct Hit {
+    std::size_t c, j;
+  };
+  std::vector<Hit> hits;
+  for (std::size_t c = 0; c < candidates.size(); ++c) {
+    const Eigen::LDLT<Eigen::Matrix3d> C(candidates[c].cov_T +
+                                         motion_var * Eigen::Matrix3d::Identity());
+    for (std::size_t j = 0; j < nb; ++j) {
+      if (seen[j]) continue;
+      const Eigen::Vector3d r = candidates[c].p_T - T * scanner_leds_S_[j];
+      if (r.dot(C.solve(r)) <= options_.fit.gate_chi2) hits.push_back({c, j});
+    }
+  }
+  // A hit is taken when it is the only one of its candidate's left track, of its right track and
+  // of its body LED.
+  std::map<std::uint64_t, int> per_left, per_right;
+  std::vector<int> per_body(nb, 0);
+  for (const Hit& h : hits) {
+    ++per_left[candidates[h.c].left_track];
+    ++per_right[candidates[h.c].right_track];
+    ++per_body[h.j];
+  }
+  for (const Hit& h : hits) {
+    const LedObservation& o = candidates[h.c];
+    if (per_left[o.left_track] != 1 || per_right[o.right_track] != 1 || per_body[h.j] != 1)
+      continue;
+    leds.push_back(o);
+    known.push_back(static_cast<int>(h.j));
+    seen[h.j] = 1;
+  }
+}
+
+void TrackerChain::identifyByPrediction(std::size_t k, std::int64_t stamp_ns,
+                                        const std::vector<LedObservation>& leds,
+                                        std::vector<int>& known, std::vector<char>& seen) const {
+  const auto n_known = std::count_if(known.begin(), known.end(), [](int q) { return q >= 0; });
+  if (n_known >= options_.fit.min_leds) return;
+  Eigen::Isometry3d T;
+  if (!predictPose(k, stamp_ns, T)) return;
   const double motion_var = options_.predict_sigma_m * options_.predict_sigma_m;
   const std::size_t nb = scanner_leds_S_.size();
   std::vector<int> claim(nb, -1);  // observation claiming each body LED (-2: more than one)
@@ -470,13 +523,17 @@ StatusOr<ScannerPoseEstimate> TrackerChain::update(std::int64_t stamp_ns,
 
   // The scanner in every tracker that has a frame.
   std::vector<std::optional<BodyFit>> fits(n);
+  // Per tracker: its frame's LEDs, then the candidate pairs resolved by prediction.
+  std::vector<std::vector<LedObservation>> observed(n);
   for (std::size_t k = 0; k < n; ++k) {
     auto& identity = scanner_identity_[k];
-    if (frames[k] == nullptr || frames[k]->leds.empty()) {
+    if (frames[k] == nullptr || (frames[k]->leds.empty() &&
+                                 (!options_.predict_candidates || frames[k]->candidates.empty()))) {
       identity.clear();
       continue;
     }
-    const std::vector<LedObservation>& leds = frames[k]->leds;
+    std::vector<LedObservation>& leds = observed[k];
+    leds = frames[k]->leds;
     std::vector<int> known(leds.size(), -1);
     std::vector<char> seen(scanner_leds_S_.size(), 0);
     for (std::size_t i = 0; i < leds.size(); ++i) {
@@ -486,6 +543,7 @@ StatusOr<ScannerPoseEstimate> TrackerChain::update(std::int64_t stamp_ns,
       seen[static_cast<std::size_t>(it->second)] = 1;
     }
     identifyByPrediction(k, stamp_ns, leds, known, seen);
+    resolveCandidates(k, stamp_ns, frames[k]->candidates, leds, known, seen);
     StatusOr<BodyFit> fit = fitBody(leds, scanner_leds_S_, known, options_.fit);
     if (!fit) {
       // Too few LEDs for a pose this step (merged or hidden for a moment): the identities the
@@ -559,7 +617,7 @@ StatusOr<ScannerPoseEstimate> TrackerChain::update(std::int64_t stamp_ns,
   // Tracking error E_t (000, Sect. 3.2) from the working tracker's triangulated LEDs.
   const std::size_t ns = scanner_leds_S_.size();
   std::vector<const Eigen::Vector3d*> pos(ns, nullptr);
-  const std::vector<LedObservation>& leds = frames[working_]->leds;
+  const std::vector<LedObservation>& leds = observed[working_];
   for (std::size_t i = 0; i < leds.size(); ++i)
     if (fw->body_index[i] >= 0) pos[static_cast<std::size_t>(fw->body_index[i])] = &leds[i].p_T;
   if (!error_.has_reference) {

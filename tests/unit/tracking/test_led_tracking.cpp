@@ -223,6 +223,48 @@ TEST(LedTracking, ParallelSameRowLedsStayUnmatched) {
   }
 }
 
+// The same ambiguous pair with report_candidates: both true pairings are among the candidates
+// (with the wrong ones, which triangulate elsewhere); the LEDs themselves stay unmatched.
+TEST(LedTracking, ParallelSameRowLedsAreReportedAsCandidates) {
+  LedTrackingOptions opt;
+  opt.row_offset_samples = 0;
+  opt.report_candidates = true;
+  LedStereoTracker t = makeTracker(opt);
+  for (int k = 0; k < 12; ++k) {
+    std::vector<Eigen::Vector3d> q = {{-0.1 + 0.01 * k, 0.05 + 0.005 * k, 3.0},
+                                      {0.1 + 0.01 * k, 0.05 + 0.005 * k, 3.0}};
+    const Eigen::Vector2d a = t.projectRectified(q[0], false);
+    Eigen::Vector2d b = t.projectRectified(q[1], false);
+    for (int it = 0; it < 5; ++it) {
+      const double dy = b.y() - a.y();
+      const double h = 1e-6;
+      Eigen::Vector3d qh = q[1];
+      qh.y() += h;
+      const double dydY = (t.projectRectified(qh, false).y() - b.y()) / h;
+      q[1].y() -= dy / dydY;
+      b = t.projectRectified(q[1], false);
+    }
+    const Synth s = project(t, q);
+    auto f = t.processBlobs(k, s.left, s.right);
+    ASSERT_TRUE(f.isOk());
+    EXPECT_TRUE(f->leds.empty());
+    ASSERT_GE(f->candidates.size(), 2u);
+    ASSERT_LE(f->candidates.size(), 4u);
+    for (const Eigen::Vector3d& p : q) {
+      int exact = 0;
+      for (const LedObservation& c : f->candidates) exact += (c.p_T - p).norm() < 1e-9 ? 1 : 0;
+      EXPECT_EQ(exact, 1) << "frame " << k;
+    }
+    for (const LedObservation& c : f->candidates) {
+      const bool right = (c.p_T - q[0]).norm() < 1e-9 || (c.p_T - q[1]).norm() < 1e-9;
+      if (!right) {
+        EXPECT_GT((c.p_T - q[0]).norm(), 0.1);
+        EXPECT_GT((c.p_T - q[1]).norm(), 0.1);
+      }
+    }
+  }
+}
+
 // Jumps larger than the LED spacing (a fast body entering the view): the shift vote keeps every
 // track on its LED where nearest-blob association would swap them.
 TEST(LedTracking, LargeCommonJumpsKeepTracksOnTheirLeds) {

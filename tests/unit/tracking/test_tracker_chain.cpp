@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <Eigen/Geometry>
+#include <algorithm>
 #include <cmath>
 #include <random>
 
@@ -335,6 +336,94 @@ TEST(TrackerChain, FarScannerIsReidentifiedByPrediction) {
       EXPECT_LT(p->tracking_error_m, 0.03);
     } else {
       EXPECT_FALSE(p->valid && p->leds_used == 6 && err < 0.03) << "graph matching found it";
+    }
+  }
+}
+
+// Far away half the scanner's LEDs sit in same-row pairs that LedStereoTracker cannot pair
+// (identical trajectory descriptors): it reports the four pairings of each as candidates, two of
+// them wrong (the left LED of one with the right LED of the other: the disparity is off by their
+// x difference, the point tens of centimetres away along the ray). With predict_candidates the
+// chain takes exactly the right pairings as the LEDs the predicted pose puts there (by default
+// only while fewer than predict_candidates_below LEDs are identified otherwise).
+TEST(TrackerChain, AmbiguousPairsAreResolvedByThePredictedPose) {
+  const std::vector<Eigen::Vector3d> scanner = layout(7);
+  Noise far;
+  far.lateral_per_m = 3.6e-5;
+  far.depth_per_m2 = 1e-4;
+  const auto T_at = [](int k) {
+    return pose({0.2, 0.3, 10.0 + 0.5 * k / 15.0}, {0.05 * std::sin(0.02 * k), 0.1, 1.5});
+  };
+  // A rectified stereo pair: f = 2780 px, b = 0.5 m, T = the left camera.
+  const double f_px = 2780, b_m = 0.5;
+  const auto wrongPairing = [&](const Eigen::Vector3d& pl, const Eigen::Vector3d& pr) {
+    const double xl = f_px * pl.x() / pl.z(), yl = f_px * pl.y() / pl.z();
+    const double xr = f_px * (pr.x() - b_m) / pr.z();
+    const double z = f_px * b_m / (xl - xr);
+    return Eigen::Vector3d(xl * z / f_px, yl * z / f_px, z);
+  };
+  // LEDs on one row differ in x (else they would be one blob): pair the hidden six so that the
+  // smallest image x difference within a pair is largest.
+  std::vector<std::pair<int, int>> pairs;
+  {
+    const auto x_px = [&](int i) {
+      const Eigen::Vector3d p = T_at(30) * scanner[static_cast<std::size_t>(i)];
+      return f_px * p.x() / p.z();
+    };
+    std::vector<int> h = {1, 3, 5, 7, 9, 11};
+    double best = -1;
+    std::sort(h.begin(), h.end());
+    do {
+      const double m =
+          std::min({std::abs(x_px(h[0]) - x_px(h[1])), std::abs(x_px(h[2]) - x_px(h[3])),
+                    std::abs(x_px(h[4]) - x_px(h[5]))});
+      if (m > best) {
+        best = m;
+        pairs = {{h[0], h[1]}, {h[2], h[3]}, {h[4], h[5]}};
+      }
+    } while (std::next_permutation(h.begin(), h.end()));
+    ASSERT_GT(best, 3.0);
+  }
+  // on: 0 off; 1 on (for any number of identified LEDs); 2 on as the fallback it is by default
+  // (predict_candidates_below 6): not used, six LEDs are identified without it.
+  for (int on = 0; on < 3; ++on) {
+    TrackerChainOptions opt;
+    opt.predict_candidates = on != 0;
+    if (on == 1) opt.predict_candidates_below = 13;
+    auto chain = TrackerChain::create(scanner, {}, opt);
+    ASSERT_TRUE(chain.isOk());
+    std::mt19937_64 rng(9);
+    LedFrame f;
+    for (int k = 0; k < 30; ++k) {
+      f.leds = observe(T_at(k), scanner, 1, far, &rng);
+      auto p = chain->update(static_cast<std::int64_t>(k) * 66'666'667, {&f});
+      ASSERT_TRUE(p.isOk() && p->valid) << k;
+    }
+    for (int k = 30; k < 40; ++k) {
+      // The paired LEDs' tracks are new ones (ids from 1000), as after a merge.
+      const Eigen::Isometry3d T = T_at(k);
+      f.leds = observe(T, scanner, 1, far, &rng, {1, 3, 5, 7, 9, 11});
+      const std::vector<LedObservation> all = observe(T, scanner, 1000, far, &rng);
+      f.candidates.clear();
+      for (const auto& [a, b] : pairs) {
+        for (int la : {a, b})
+          for (int rb : {a, b}) {
+            LedObservation c = all[static_cast<std::size_t>(la)];
+            c.left_track = 1000 + static_cast<std::uint64_t>(la);
+            c.right_track = 1000 + static_cast<std::uint64_t>(rb);
+            if (la != rb) {
+              c.p_T = wrongPairing(T * scanner[static_cast<std::size_t>(la)],
+                                   T * scanner[static_cast<std::size_t>(rb)]);
+              ASSERT_GT((c.p_T - T * scanner[static_cast<std::size_t>(la)]).norm(), 0.05);
+            }
+            f.candidates.push_back(c);
+          }
+      }
+      auto p = chain->update(static_cast<std::int64_t>(k) * 66'666'667, {&f});
+      ASSERT_TRUE(p.isOk() && p->valid) << k;
+      EXPECT_EQ(p->leds_used, on == 1 ? 12 : 6) << k;
+      EXPECT_LT((p->T_Tw_S.T.translation() - T.translation()).norm(), 0.02);
+      EXPECT_LT(p->tracking_error_m, 0.01);
     }
   }
 }

@@ -10,7 +10,8 @@
 //
 // Pipeline per stereo frame (LedStereoTracker::process):
 //  1. detectBlobs (markers.hpp) on the raw images; the centres optionally refined by the
-//     Gaussian-weighted centroid (gaussian_centroid_iterations) and rectified point by point
+//     Gaussian-weighted centroid (gaussian_centroid_iterations), merged LEDs optionally split by
+//     a k-PSF fit (deblend, see DeblendOptions; detectLedCentres), and rectified point by point
 //     (rectifyPoints, laser_line.hpp) instead of remapping whole images.
 //  2. Per camera, blobs are associated with tracks in rectified pixels. The paper uses KLT; the
 //     detected centroids are already sub-pixel and an LED is a blob, not a texture patch, so we
@@ -62,6 +63,65 @@
 
 namespace adit::tracking {
 
+// LED deblending: a blob whose shape says "more than one LED" (elongated, or wider than the
+// image's single LEDs) is fitted with k = 1 .. max_components pixel-integrated Gaussian PSFs
+// (one shared width, per component energy and centre; Levenberg-Marquardt on the pixels of its
+// connected component plus a margin, the background at the image median, saturated pixels left
+// out) and split when k components explain it better than k - 1 by a BIC-like margin. Far away
+// the LEDs of one body come within a few pixels of each other and their blobs merge at the
+// detection threshold (two LEDs 4 px apart at 8 m from a 5 MP tracker are one elongated
+// component, which detectBlobs rejects); their centres are still measurable from the shape.
+struct DeblendOptions {
+  bool enabled = false;
+  int max_components = 3;
+  // Blobs tried: elongation (detectBlobs' second-moment ratio) above min_elongation, or sigma_px
+  // above sigma_factor times the median sigma_px of the image's round blobs. Others are left
+  // alone (their centre stays the centroid's), so single LEDs are never touched.
+  double min_elongation = 1.2;
+  double sigma_factor = 1.3;
+  int max_area_px = 400;  // larger components (reflections) are not fitted
+  // Saturated blobs are not fitted by default: their profile's top is cut off and, close to the
+  // tracker, the LED's disc image (several pixels wide) is not a Gaussian, so split centres of
+  // near LEDs come out biased (longrange bench: E_t at 3 m 0.11 -> 0.22 mm with them split).
+  bool split_saturated = false;
+  // Also the centre of every unsplit, unsaturated blob from the one-PSF fit (maximum likelihood
+  // for a Gaussian spot in white noise) instead of the centroid; needs enabled.
+  bool psf_centroid = false;
+  // k components replace k - 1 when the chi-square drops by more than min_delta_chi2 + 3 ln N
+  // (N fitted pixels; BIC for the 3 parameters a component adds), the drop divided by the larger
+  // model's reduced chi-square when that exceeds 1 (model and noise errors), every component
+  // holds at least min_fraction of the blob's energy and every two are min_separation_px apart.
+  double min_delta_chi2 = 25.0;
+  double min_fraction = 0.1;
+  double min_separation_px = 1.0;
+  int iterations = 40;
+  Status validate() const;  // names the bad field
+};
+
+// One fitted PSF of deblendBlob.
+struct PsfComponent {
+  Eigen::Vector2d centre_px = Eigen::Vector2d::Zero();  // raw image pixels
+  double energy_dn = 0;                                 // background-subtracted
+  double centre_sigma_px = 0;  // from the fit's covariance (sqrt of the mean of the x, y variances)
+};
+
+struct BlobDeblend {
+  std::vector<PsfComponent> components;  // the chosen model (size 1: not split)
+  double psf_sigma_px = 0;               // the fitted Gaussian width of the chosen model
+  std::vector<double> chi2;              // per k = 1, 2, ... tried (noise = detection.noise_dn)
+  int pixels = 0;                        // N
+  // Two components explain the blob better by the margin but lie closer than min_separation_px:
+  // more than one LED whose centres cannot be told apart (components then holds the one-PSF fit;
+  // detectLedCentres drops such blobs).
+  bool unresolved = false;
+};
+
+// Fits `blob` (from detectBlobs on `image` with `detection`'s background, noise and threshold) as
+// in DeblendOptions. Errors: "image" (empty or unsupported type), option fields; kNotFound
+// (field "blob") when its window holds fewer pixels than a one-component fit needs.
+StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
+                                  const BlobDetection& detection, const DeblendOptions& options);
+
 struct LedTrackingOptions {
   // Blob detection; elongation limited harder than detectBlobs' default, since two LEDs merged
   // into one blob (far away, or seen edge-on) give a point between them that fits no LED.
@@ -79,6 +139,10 @@ struct LedTrackingOptions {
   // 0.18 -> 0.23 mm); a per-blob switch on the blob's signal was tried (Cramer-Rao sigma >= 0.002
   // px) and did not separate the two. Turn it on where the LEDs are several metres away.
   int gaussian_centroid_iterations = 0;
+  // Merged LEDs split into their components (off by default; see DeblendOptions). When on,
+  // detectBlobs runs without its elongation limit and a blob more elongated than
+  // blobs.max_elongation is kept only if it splits.
+  DeblendOptions deblend;
   // --- Tracks (per camera, rectified pixels).
   // A track with a velocity claims the nearest blob within this of its prediction.
   double gate_px = 4.0;
@@ -95,6 +159,7 @@ struct LedTrackingOptions {
   double max_descriptor_rms_px = 0.25;
   double ambiguity_gap_px = 0.25;
   bool keep_matches = true;  // false: every pair is re-matched from its descriptor every frame
+  bool report_candidates = false;  // fill LedFrame::candidates
   // Residual row offset y_l - y_r of the rectified views (calibration error). Bootstrapped from
   // the densest cluster of y_l - y_r over all candidate pairs within +-(max_row_offset_px +
   // row_tolerance_px) (at least row_offset_min_samples in it; the offset may exceed
@@ -134,6 +199,7 @@ struct LedTrackingOptions {
 struct RectifiedBlob {
   Eigen::Vector2d px = Eigen::Vector2d::Zero();
   double sigma_px = 0.05;
+  bool split = false;  // a component of a deblended blob (its sigma from the fit)
 };
 
 struct LedObservation {
@@ -146,6 +212,7 @@ struct LedObservation {
   int descriptor_frames = 0;        // frames the accepted descriptor distance was computed over
   double descriptor_rms_px = 0;     // RMS of y_l - y_r over them
   std::uint64_t matched_since = 0;  // frame index at which the pair was accepted
+  bool from_split = false;          // either centre came from a deblended blob
 };
 
 struct LedFrame {
@@ -156,7 +223,30 @@ struct LedFrame {
   std::size_t left_tracks = 0, right_tracks = 0;  // live tracks after this frame
   std::size_t ambiguous = 0;       // left tracks with candidates none of which is unambiguous
   std::size_t rejected_depth = 0;  // accepted pairs whose depth was outside the range
+  // Ambiguous pairs (with LedTrackingOptions::report_candidates): every left/right pair of
+  // unmatched tracks seen now that is row-consistent and whose descriptor distance is within
+  // max_descriptor_rms_px, triangulated; a track may be in several. Not LEDs: a caller that knows
+  // where the LEDs should be (TrackerChain's predicted pose) can tell which pairing is right.
+  std::vector<LedObservation> candidates;
+  std::size_t split_blobs = 0;       // blobs (both images) split by deblending into ...
+  std::size_t split_components = 0;  // ... this many components
 };
+
+// Step 1 of the pipeline on one raw image: detectBlobs, then per blob its centre (detectBlobs',
+// or the Gaussian-weighted centroid) and centroid sigma, or, with options.deblend on, the
+// components of a blob that splits (and no centre for an unresolved one). Raw (distorted) pixels.
+// Errors: detectBlobs'.
+struct LedCentre {
+  Eigen::Vector2d px = Eigen::Vector2d::Zero();
+  double sigma_px = 0;
+  bool split = false;
+};
+struct LedCentres {
+  std::vector<LedCentre> centres;
+  std::size_t split_blobs = 0, split_components = 0;
+  std::size_t unresolved_blobs = 0;  // dropped: BlobDeblend::unresolved
+};
+StatusOr<LedCentres> detectLedCentres(const cv::Mat& image, const LedTrackingOptions& options);
 
 class LedStereoTracker {
  public:
@@ -194,6 +284,7 @@ class LedStereoTracker {
     std::uint64_t frame = 0;
     Eigen::Vector2d px = Eigen::Vector2d::Zero();
     double sigma_px = 0;
+    bool split = false;
   };
   struct Track {
     std::uint64_t id = 0;
@@ -242,6 +333,7 @@ class LedStereoTracker {
       bootstrap_samples_;  // y_l - y_r of every candidate pair until the offset is known
   bool have_stamp_ = false;
   std::int64_t last_stamp_ns_ = 0;
+  std::size_t split_blobs_ = 0, split_components_ = 0;  // of the current process() call
 };
 
 // The triangulation of step 4 alone: rectified left/right pixels (same row up to noise) and

@@ -136,6 +136,19 @@ struct TrackerChainOptions {
   // identities, while the prediction is as good as the last pose. 0 s: off.
   double predict_max_gap_s = 1.0;
   double predict_sigma_m = 0.005;
+  // Ambiguous stereo pairs resolved by the predicted pose (needs LedTrackingOptions::
+  // report_candidates; off by default). LEDs on one rectified row that move in parallel have the
+  // same trajectory descriptor, so LedStereoTracker cannot tell which left track pairs with which
+  // right one (far away most of the scanner's LEDs do). Each such pairing triangulates to a
+  // different point (a wrong pairing shifts the disparity by the pair's x difference); with the
+  // scanner's pose predicted as above, a candidate pair is taken as the body LED it lands on when
+  // it is within fit.gate_chi2 of exactly one unidentified predicted LED, and no other pairing of
+  // its left or of its right track and no other candidate for that LED is.
+  bool predict_candidates = false;
+  // ... only while the tracker's LEDs identify fewer than this many of the scanner's (a fallback:
+  // a candidate whose left blob is two LEDs on one ray in that view is a biased point, so a
+  // tracker that sees the scanner well does better without them).
+  int predict_candidates_below = 6;
   Status validate() const;  // names the bad field
 };
 
@@ -221,6 +234,13 @@ class TrackerChain {
   void identifyByPrediction(std::size_t k, std::int64_t stamp_ns,
                             const std::vector<LedObservation>& leds, std::vector<int>& known,
                             std::vector<char>& seen) const;
+  // The scanner's pose in tracker k predicted at stamp_ns (false: none recent enough).
+  bool predictPose(std::size_t k, std::int64_t stamp_ns, Eigen::Isometry3d& T_T_S) const;
+  // TrackerChainOptions::predict_candidates: appends the resolved candidates to leds / known.
+  void resolveCandidates(std::size_t k, std::int64_t stamp_ns,
+                         const std::vector<LedObservation>& candidates,
+                         std::vector<LedObservation>& leds, std::vector<int>& known,
+                         std::vector<char>& seen) const;
 
   std::vector<Eigen::Vector3d> scanner_leds_S_;
   std::vector<Link> links_;
