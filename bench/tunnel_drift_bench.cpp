@@ -27,6 +27,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
+#include <functional>
 #include <map>
 #include <optional>
 #include <sstream>
@@ -60,6 +61,7 @@ namespace fs = std::filesystem;
 using namespace adit;
 using namespace adit::tracking;
 using Clock = std::chrono::steady_clock;
+constexpr double kPi = 3.14159265358979323846;
 using bench::seconds;
 
 struct Options {
@@ -101,6 +103,17 @@ struct Options {
   // rigs (0 = off).
   std::int64_t self_calibrate = 0;
   int self_calibrate_track_frames = -1;  // --self-calibrate-track-frames N: max_track_frames
+  // --self-calibrate-lr translation|affine: SurveyTrackOptions::left_right.model;
+  // --self-calibrate-lr-check PX: max_left_right_px; --self-calibrate-lr-sigma PX:
+  // max_left_right_sigma_px; --self-calibrate-diagnose: every stereo observation scored against
+  // the truth (the true rigs and poses, the scene ray-cast from the left pixel).
+  std::optional<LeftRightModel> self_calibrate_lr;
+  double self_calibrate_lr_check_px = -1;
+  double self_calibrate_lr_sigma_px = -1;
+  bool self_calibrate_diagnose = false;
+  double self_calibrate_max_depth_m = -1;  // --self-calibrate-max-depth M: max_depth_m
+  // --self-calibrate-mounts on|off: SurveyCalibrationOptions::estimate_mounts (default on).
+  bool self_calibrate_mounts = true;
   double reanchor_m = -1;  // --reanchor-m M: VisualOdometryConfig::reanchor_distance_m (0 = off)
   // --diagnose-map: why seen ground truth is missing from the true-pose map and what its 5-30
   // cm samples are (map_evaluation.hpp, diagnoseMapCompletion / diagnoseMapAccuracy); keeps a
@@ -531,6 +544,198 @@ std::string metadataValue(const DatasetManifest& m, const std::string& key) {
   return "?";
 }
 
+// --self-calibrate-diagnose: each stereo observation's right pixel against the truth's (the
+// left raw pixel's ray from the TRUE left camera at the TRUE pose, ray-cast into the scene,
+// the hit projected into the TRUE right camera), by the surface's slant. The left pixel is
+// where the front end put the feature, so only the left-right match is scored. Disparity error
+// = -(right x error) (raw pixels, close to rectified ones for these rigs); a positive error
+// makes the depth short.
+int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const SurveyBody& body,
+                      const std::vector<std::int64_t>& stamps,
+                      const std::vector<SurveyTrack>& tracks, const std::string& tag,
+                      bench::Report& report) {
+  auto named = sim::makeNamedScene(o.scene, o.data);
+  if (!named) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", named.status().toString().c_str());
+    return 1;
+  }
+  auto scene = sim::Scene::create(named->description);
+  if (!scene) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", scene.status().toString().c_str());
+    return 1;
+  }
+  std::map<std::int64_t, Eigen::Isometry3d> truth;
+  for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
+  sim::VehicleRigConfig vc;
+  vc.width_px = o.width;
+  vc.height_px = o.height;
+  const sim::VehicleRig tr = sim::makeVehicleRig(vc);
+  struct Bin {
+    double sum = 0, sq = 0;
+    std::vector<double> e;
+  };
+  const std::vector<double> inc_edges = {0, 45, 60, 70, 80, 90.01};
+  const std::vector<double> z_edges = {0, 2, 3.5, 5, 7, 100};
+  const std::vector<double> g_edges = {0, 0.05, 0.1, 0.2, 0.3, 10};  // |(a, b)| px/px
+  std::vector<std::vector<Bin>> by_inc(tr.rigs.size(), std::vector<Bin>(inc_edges.size() - 1)),
+      by_z(tr.rigs.size(), std::vector<Bin>(z_edges.size() - 1)),
+      by_g(tr.rigs.size(), std::vector<Bin>(g_edges.size() - 1));
+  std::vector<Bin> all(tr.rigs.size());
+  // Least squares e = e0 + k_a a + k_b b + k_d d per rig (what the error follows).
+  std::vector<Eigen::Matrix4d> AtA(tr.rigs.size(), Eigen::Matrix4d::Zero());
+  std::vector<Eigen::Vector4d> Atb(tr.rigs.size(), Eigen::Vector4d::Zero());
+  struct Scored {
+    std::size_t rig;
+    double e;
+    float lr, sigma, slope, resid;
+  };
+  std::vector<Scored> scored;
+  int gross_printed = 0;
+  std::size_t occluded = 0, missed = 0;
+  const auto bin = [](const std::vector<double>& edges, double v) {
+    for (std::size_t b = 0; b + 1 < edges.size(); ++b)
+      if (v >= edges[b] && v < edges[b + 1]) return static_cast<int>(b);
+    return -1;
+  };
+  const auto add = [](Bin& b, double e) {
+    b.sum += e;
+    b.sq += e * e;
+    b.e.push_back(e);
+  };
+  for (const SurveyTrack& t : tracks) {
+    if (t.rig >= tr.rigs.size()) continue;
+    const StereoRig& rig = tr.rigs[t.rig];
+    const double baseline = rig.T_L_R.translation().norm();
+    for (const SurveyObservation& ob : t.observations) {
+      if (ob.frame >= stamps.size()) continue;
+      const auto it = truth.find(stamps[ob.frame]);
+      if (it == truth.end()) continue;
+      const Eigen::Isometry3d T_W_L = it->second * tr.T_V_L[t.rig];
+      const Eigen::Vector3d ray_L = rig.left.backproject(ob.left_px);
+      const Eigen::Vector3d dir_W = T_W_L.linear() * ray_L;
+      const sim::SceneHit hit = (*scene)->intersect(T_W_L.translation(), dir_W);
+      if (hit.geometry < 0) {
+        ++missed;
+        continue;
+      }
+      const Eigen::Vector3d X_W = T_W_L.translation() + hit.t * dir_W;
+      const Eigen::Vector3d p_L = T_W_L.inverse() * X_W;
+      const Eigen::Vector3d o_R_W = T_W_L * rig.T_L_R.translation();
+      const Eigen::Vector3d to_X = X_W - o_R_W;
+      const sim::SceneHit hr = (*scene)->intersect(o_R_W, to_X);
+      if (hr.geometry >= 0 && hr.t < 1 - 0.01 / to_X.norm()) {
+        ++occluded;
+        continue;
+      }
+      const Eigen::Vector2d uR = rig.right.project(rig.T_L_R.inverse() * p_L);
+      const double e = -(ob.right_px.x() - uR.x());
+      const Eigen::Vector3d n_L = T_W_L.linear().transpose() * hit.normal_W;
+      const double c = n_L.dot(p_L);
+      const double a = baseline * n_L.x() / c, b = baseline * n_L.y() / c;
+      const double incidence =
+          std::acos(std::min(1.0, std::abs(n_L.dot(p_L.normalized())))) * 180 / kPi;
+      const double d = rig.left.fx_px * baseline / p_L.z();
+      const std::size_t r = t.rig;
+      add(all[r], e);
+      if (int k = bin(inc_edges, incidence); k >= 0) add(by_inc[r][static_cast<std::size_t>(k)], e);
+      if (int k = bin(z_edges, p_L.z()); k >= 0) add(by_z[r][static_cast<std::size_t>(k)], e);
+      if (int k = bin(g_edges, std::hypot(a, b)); k >= 0)
+        add(by_g[r][static_cast<std::size_t>(k)], e);
+      const Eigen::Vector4d row(1, a, b, d);
+      AtA[r] += row * row.transpose();
+      Atb[r] += row * e;
+      if (std::abs(e) > 1 && gross_printed < 24) {
+        ++gross_printed;
+        std::size_t gross_in_track = 0;
+        for (const SurveyObservation& o2 : t.observations) (void)o2, ++gross_in_track;
+        bench::note(
+            "    gross: rig %zu frame %zu left (%.1f, %.1f) e %+.2f px, z %.2f m, incidence %.0f "
+            "deg, a %+.3f b %+.3f, lr %.3f sigma %.3f slope %.3f resid %.3f, track of %zu",
+            r, ob.frame, ob.left_px.x(), ob.left_px.y(), e, p_L.z(), incidence, a, b,
+            ob.left_right_px, ob.sigma_x_px, std::max(std::abs(ob.slope_x), std::abs(ob.slope_y)),
+            ob.residual_rel, gross_in_track);
+      }
+      scored.push_back({r, e, ob.left_right_px, ob.sigma_x_px,
+                        std::max(std::abs(ob.slope_x), std::abs(ob.slope_y)), ob.residual_rel});
+    }
+  }
+  const auto stats = [](const Bin& b) {
+    char buf[96];
+    if (b.e.empty()) return std::string(" -");
+    std::vector<double> v = b.e;
+    std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
+    const double n = static_cast<double>(b.e.size());
+    std::snprintf(buf, sizeof buf, " %zu: %+.3f/%+.3f/%.3f", b.e.size(), b.sum / n, v[v.size() / 2],
+                  std::sqrt(b.sq / n));
+    return std::string(buf);
+  };
+  bench::note(
+      "  left-right diagnosis (disparity error px, measured - true; n: mean/median/rms); %zu "
+      "occluded in the right camera, %zu rays without a hit",
+      occluded, missed);
+  for (std::size_t r = 0; r < tr.rigs.size(); ++r) {
+    std::string inc, z, g;
+    for (const Bin& b : by_inc[r]) inc += stats(b);
+    for (const Bin& b : by_z[r]) z += stats(b);
+    for (const Bin& b : by_g[r]) g += stats(b);
+    const Eigen::Vector4d k = AtA[r].ldlt().solve(Atb[r]);
+    bench::note("    rig %zu all%s", r, stats(all[r]).c_str());
+    bench::note("    rig %zu by incidence [0,45,60,70,80,90] deg:%s", r, inc.c_str());
+    bench::note("    rig %zu by depth [0,2,3.5,5,7,inf) m:%s", r, z.c_str());
+    bench::note("    rig %zu by disparity gradient |(a,b)| [0,.05,.1,.2,.3,inf):%s", r, g.c_str());
+    bench::note(
+        "    rig %zu fit e = e0 + ka a + kb b + kd d: e0 %+.4f px, ka %+.3f, kb %+.3f, kd "
+        "%+.5f (per px of disparity)",
+        r, k(0), k(1), k(2), k(3));
+    const std::string suffix = "_rig" + std::to_string(r) + "_" + tag;
+    const double n = static_cast<double>(std::max<std::size_t>(1, all[r].e.size()));
+    report.info("selfcal_lr_error_mean_px" + suffix, all[r].sum / n, 4);
+    report.info("selfcal_lr_error_rms_px" + suffix, std::sqrt(all[r].sq / n), 4);
+    report.info("selfcal_lr_observations" + suffix, static_cast<double>(all[r].e.size()), 0);
+  }
+  // What each of the match's own figures would keep (the others as run), per rig: kept n, mean,
+  // median, rms of the errors within 1 px, share beyond 1 px (gross).
+  const auto gate = [&](const char* name, const std::vector<double>& limits,
+                        const std::function<float(const Scored&)>& f) {
+    for (std::size_t r = 0; r < tr.rigs.size(); ++r) {
+      std::string row;
+      for (double lim : limits) {
+        std::vector<double> v;
+        std::size_t gross = 0;
+        double sum = 0, sq = 0;
+        for (const Scored& x : scored) {
+          if (x.rig != r || f(x) > lim) continue;
+          if (std::abs(x.e) > 1) {
+            ++gross;
+            continue;
+          }
+          v.push_back(x.e);
+          sum += x.e;
+          sq += x.e * x.e;
+        }
+        char buf[128];
+        if (v.empty()) {
+          std::snprintf(buf, sizeof buf, " <=%g: -", lim);
+        } else {
+          std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2),
+                           v.end());
+          const double n = static_cast<double>(v.size());
+          std::snprintf(buf, sizeof buf, " <=%g: %zu %+.3f/%+.3f/%.3f gross %.3f", lim, v.size(),
+                        sum / n, v[v.size() / 2], std::sqrt(sq / n),
+                        static_cast<double>(gross) / static_cast<double>(v.size() + gross));
+        }
+        row += buf;
+      }
+      bench::note("    rig %zu gate %s:%s", r, name, row.c_str());
+    }
+  };
+  gate("left_right_px", {0.03, 0.05, 0.08, 0.15, 0.3, 1e9}, [](const Scored& x) { return x.lr; });
+  gate("sigma_x_px", {0.01, 0.02, 0.04, 0.08, 1e9}, [](const Scored& x) { return x.sigma; });
+  gate("slope", {0.05, 0.1, 0.15, 0.2, 0.3, 1e9}, [](const Scored& x) { return x.slope; });
+  gate("residual_rel", {0.1, 0.2, 0.3, 0.5, 1e9}, [](const Scored& x) { return x.resid; });
+  return 0;
+}
+
 // --self-calibrate N: the rigs refined from the first N frame sets (images only; the truth only
 // scores the result), printed as the calibration error's effect before and after.
 int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag, SurveyBody* body,
@@ -549,6 +754,16 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
   SurveyTrackOptions track_options;
   if (o.self_calibrate_track_frames > 0)
     track_options.max_track_frames = o.self_calibrate_track_frames;
+  if (o.self_calibrate_lr) track_options.left_right.model = *o.self_calibrate_lr;
+  if (o.self_calibrate_lr_check_px > 0)
+    track_options.max_left_right_px = o.self_calibrate_lr_check_px;
+  if (o.self_calibrate_max_depth_m > 0) track_options.max_depth_m = o.self_calibrate_max_depth_m;
+  if (o.self_calibrate_lr_sigma_px >= 0)
+    track_options.max_left_right_sigma_px = o.self_calibrate_lr_sigma_px;
+  bench::note("  self-calibration front end: left-right %s, check %.3f px, sigma gate %.3f px",
+              track_options.left_right.model == LeftRightModel::kAffine ? "affine" : "translation",
+              track_options.max_left_right_px, track_options.max_left_right_sigma_px);
+  std::vector<std::int64_t> stamps;
   auto builder = SurveyTrackBuilder::create(body->rigs, track_options);
   if (!builder) {
     std::fprintf(stderr, "tunnel_drift: %s\n", builder.status().toString().c_str());
@@ -561,6 +776,7 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
       return 1;
     }
     if (!next->has_value()) break;
+    stamps.push_back((**next).stamp_ns);
     if (Status st = builder->add(**next); !st) {
       std::fprintf(stderr, "tunnel_drift: self-calibration: %s\n", st.toString().c_str());
       return 1;
@@ -569,27 +785,40 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
       std::string line;
       for (const auto& c : builder->lastCounts())
         line += " " + std::to_string(c.tracked) + "/" + std::to_string(c.started) + "/" +
-                std::to_string(c.candidates) + "/" + std::to_string(c.stereo);
-      std::fprintf(stderr, "self-calibration frame %lld: tracked/new/candidates/stereo per rig%s\n",
+                std::to_string(c.candidates) + "/" + std::to_string(c.stereo) + " (" +
+                std::to_string(c.refine_failed) + "/" + std::to_string(c.check_failed) + "/" +
+                std::to_string(c.other_failed) + ")";
+      std::fprintf(stderr,
+                   "self-calibration frame %lld: tracked/new/candidates/stereo (refused: "
+                   "refinement/check/other) per rig%s\n",
                    static_cast<long long>(k), line.c_str());
     }
   }
   const std::vector<SurveyTrack> tracks = builder->tracks();
   const double t_tracks = seconds(t0, Clock::now());
-  auto res = calibrateSurveyRigs(body->rigs, tracks);
+  if (o.self_calibrate_diagnose)
+    if (int rc = diagnoseLeftRight(o, *reader, *body, stamps, tracks, tag, report); rc != 0)
+      return rc;
+  SurveyCalibrationOptions calibration_options;
+  calibration_options.estimate_mounts = o.self_calibrate_mounts;
+  bench::note("  self-calibration back end: mounts %s",
+              calibration_options.estimate_mounts ? "estimated" : "held at the input");
+  auto res = calibrateSurveyRigs(body->rigs, tracks, calibration_options);
   if (!res) {
     std::fprintf(stderr, "tunnel_drift: self-calibration refused: %s\n",
                  res.status().toString().c_str());
     return 1;
   }
   bench::note(
-      "  self-calibration from %zu frame sets (%zu left out; %.2f m travelled): %zu tracks, %zu "
+      "  self-calibration from %zu frame sets (%zu left out, %zu segments; %.2f m travelled): "
+      "%zu tracks, %zu "
       "points, %zu "
       "observations, %zu outliers; reprojection rms %.3f -> %.3f px (sigma0 %.3f), %d "
       "iterations, smallest scaled eigenvalue %.2e; %.1f s tracks + %.1f s adjustment",
-      builder->frames(), res->frames_left_out, res->travel_m, tracks.size(), res->points,
-      res->observations, res->outliers, res->rms_before_px, res->rms_after_px, res->sigma0_px,
-      res->iterations, res->smallest_eigenvalue, t_tracks, seconds(t0, Clock::now()) - t_tracks);
+      builder->frames(), res->frames_left_out, res->segments, res->travel_m, tracks.size(),
+      res->points, res->observations, res->outliers, res->rms_before_px, res->rms_after_px,
+      res->sigma0_px, res->iterations, res->smallest_eigenvalue, t_tracks,
+      seconds(t0, Clock::now()) - t_tracks);
   std::string fixed;
   for (const std::string& f : res->fixed_unobservable) fixed += " " + f;
   bench::note("  fixed as unobservable:%s", fixed.empty() ? " none" : fixed.c_str());
@@ -634,6 +863,9 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
     report.info("selfcal_disparity_offset_after_px" + suffix, after.disparity_offset_px, 3);
   }
   report.info("selfcal_rms_after_px_" + tag, res->rms_after_px, 3);
+  report.info("selfcal_frames_used_" + tag,
+              static_cast<double>(builder->frames() - res->frames_left_out), 0);
+  report.info("selfcal_points_" + tag, static_cast<double>(res->points), 0);
   for (std::size_t r = 0; r < body->rigs.size(); ++r) body->rigs[r] = res->rigs[r];
   return 0;
 }
@@ -1247,6 +1479,20 @@ int main(int argc, char** argv) {
       o.self_calibrate_track_frames = std::atoi(argv[++i]);
     else if (arg("--self-calibrate"))
       o.self_calibrate = std::strtoll(argv[++i], nullptr, 10);
+    else if (arg("--self-calibrate-lr")) {
+      ++i;
+      o.self_calibrate_lr = std::strcmp(argv[i], "translation") == 0 ? LeftRightModel::kTranslation
+                                                                     : LeftRightModel::kAffine;
+    } else if (arg("--self-calibrate-lr-check"))
+      o.self_calibrate_lr_check_px = std::atof(argv[++i]);
+    else if (arg("--self-calibrate-lr-sigma"))
+      o.self_calibrate_lr_sigma_px = std::atof(argv[++i]);
+    else if (arg("--self-calibrate-mounts"))
+      o.self_calibrate_mounts = std::strcmp(argv[++i], "off") != 0;
+    else if (arg("--self-calibrate-max-depth"))
+      o.self_calibrate_max_depth_m = std::atof(argv[++i]);
+    else if (std::strcmp(argv[i], "--self-calibrate-diagnose") == 0)
+      o.self_calibrate_diagnose = true;
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
     else {
@@ -1260,7 +1506,10 @@ int main(int argc, char** argv) {
           "[--offset-calibration on|off] [--offset-apply-sigma S] "
           "[--reanchor-m M] [--diagnose-map] [--mesh-min-weight W] "
           "[--mesh-weight-sweep W1,W2,...] [--self-calibrate N] [--self-calibrate-track-frames "
-          "N]\n");
+          "N] [--self-calibrate-lr translation|affine] [--self-calibrate-lr-check PX] "
+          "[--self-calibrate-lr-sigma PX] [--self-calibrate-max-depth M] "
+          "[--self-calibrate-mounts on|off] "
+          "[--self-calibrate-diagnose]\n");
       return 2;
     }
   }

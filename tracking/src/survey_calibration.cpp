@@ -188,16 +188,23 @@ std::vector<RigCache> rigCaches(const Problem& pr, const Eigen::VectorXd& p) {
 
 // The column layout of the reduced system: poses of frames 1..F-1 (6 each), then the estimated
 // shared parameters.
+// A segment's first frame (the gauge of its poses, SurveyCalibrationOptions::allow_segments)
+// keeps its columns, unobserved (regularised in reduce()).
 struct Layout {
   std::size_t frames = 0;
   std::vector<int> param_col;  // per shared parameter: column or -1 (fixed)
+  std::vector<bool> gauge;     // per frame: its pose is fixed (frame 0, a segment's first)
   int n = 0;
-  int poseCol(std::size_t f) const { return f == 0 ? -1 : static_cast<int>(6 * (f - 1)); }
+  int poseCol(std::size_t f) const {
+    return f == 0 || (f < gauge.size() && gauge[f]) ? -1 : static_cast<int>(6 * (f - 1));
+  }
 };
 
-Layout makeLayout(std::size_t frames, const std::vector<bool>& estimated) {
+Layout makeLayout(std::size_t frames, const std::vector<bool>& estimated,
+                  const std::vector<bool>& gauge) {
   Layout l;
   l.frames = frames;
+  l.gauge = gauge;
   int c = static_cast<int>(6 * (frames - 1));
   l.param_col.assign(estimated.size(), -1);
   for (std::size_t k = 0; k < estimated.size(); ++k)
@@ -426,7 +433,8 @@ State applyStep(const Problem& pr, const State& s, const Layout& layout, const R
                 const Eigen::VectorXd& dy) {
   State out = s;
   for (std::size_t f = 1; f < s.T_W_B.size(); ++f)
-    out.T_W_B[f] = applyPose(s.T_W_B[f], dy.segment<6>(layout.poseCol(f)));
+    if (layout.poseCol(f) >= 0)
+      out.T_W_B[f] = applyPose(s.T_W_B[f], dy.segment<6>(layout.poseCol(f)));
   for (std::size_t k = 0; k < layout.param_col.size(); ++k)
     if (layout.param_col[k] >= 0) out.p(static_cast<Eigen::Index>(k)) += dy(layout.param_col[k]);
   for (std::size_t j = 0; j < pr.points.size(); ++j) {
@@ -526,6 +534,152 @@ std::string surveyParameterName(int index) {
   return name + kMountNames[k - kR];
 }
 
+// ---- left-right patch refinement ------------------------------------------------------------
+
+namespace {
+
+// Bilinear sample of a CV_32FC1 image; false outside [0, cols - 1] x [0, rows - 1].
+inline bool sampleBilinear(const cv::Mat& img, double x, double y, double* v) {
+  if (!(x >= 0 && y >= 0 && x <= img.cols - 1 && y <= img.rows - 1)) return false;
+  const int x0 = std::min(static_cast<int>(x), img.cols - 2);
+  const int y0 = std::min(static_cast<int>(y), img.rows - 2);
+  const double fx = x - x0, fy = y - y0;
+  const float* r0 = img.ptr<float>(y0);
+  const float* r1 = img.ptr<float>(y0 + 1);
+  *v =
+      (1 - fy) * ((1 - fx) * r0[x0] + fx * r0[x0 + 1]) + fy * ((1 - fx) * r1[x0] + fx * r1[x0 + 1]);
+  return true;
+}
+
+}  // namespace
+
+std::optional<LeftRightRefinement> refineStereoPatch(const cv::Mat& src, const cv::Mat& dst,
+                                                     const Eigen::Vector2d& src_px,
+                                                     const Eigen::Vector2d& dst_guess_px,
+                                                     const LeftRightRefineOptions& o,
+                                                     double slope_x0, double slope_y0) {
+  if (src.type() != CV_32FC1 || dst.type() != CV_32FC1 || src.cols < 4 || dst.cols < 4 ||
+      src.rows < 4 || dst.rows < 4 || o.radius_px < 1)
+    return std::nullopt;
+  const int r = o.radius_px;
+  const int side = 2 * r + 1;
+  const auto n = static_cast<std::size_t>(side * side);
+  // The template: bilinear samples of src at src_px + (u, v).
+  std::vector<double> T(n);
+  std::vector<int> U(n), V(n);
+  {
+    std::size_t i = 0;
+    for (int v = -r; v <= r; ++v)
+      for (int u = -r; u <= r; ++u, ++i) {
+        if (!sampleBilinear(src, src_px.x() + u, src_px.y() + v, &T[i])) return std::nullopt;
+        U[i] = u;
+        V[i] = v;
+      }
+  }
+  const bool affine = o.model == LeftRightModel::kAffine;
+  // Parameters: centre x, centre y, (s_x, s_y), gain, offset.
+  const int k = affine ? 6 : 4;
+  Eigen::VectorXd p(k);
+  if (affine)
+    p << dst_guess_px.x(), dst_guess_px.y(), slope_x0, slope_y0, 1.0, 0.0;
+  else
+    p << dst_guess_px.x(), dst_guess_px.y(), 1.0, 0.0;
+  const int ig = affine ? 4 : 2;  // gain index
+  Eigen::MatrixXd H(k, k);
+  Eigen::VectorXd g(k), J(k);
+  LeftRightRefinement out;
+  double ssq = 0;
+  for (int it = 0; it < o.max_iterations; ++it) {
+    H.setZero();
+    g.setZero();
+    ssq = 0;
+    const double sx = affine ? p(2) : 0.0, sy = affine ? p(3) : 0.0;
+    const double gain = p(ig), off = p(ig + 1);
+    for (std::size_t i = 0; i < n; ++i) {
+      const double x = p(0) + (1 + sx) * U[i] + sy * V[i];
+      const double y = p(1) + V[i];
+      double D, Dxp, Dxm, Dyp, Dym;
+      if (!sampleBilinear(dst, x, y, &D) || !sampleBilinear(dst, x + 0.5, y, &Dxp) ||
+          !sampleBilinear(dst, x - 0.5, y, &Dxm) || !sampleBilinear(dst, x, y + 0.5, &Dyp) ||
+          !sampleBilinear(dst, x, y - 0.5, &Dym))
+        return std::nullopt;
+      const double gx = gain * (Dxp - Dxm), gy = gain * (Dyp - Dym);
+      const double res = gain * D + off - T[i];
+      J(0) = gx;
+      J(1) = gy;
+      if (affine) {
+        J(2) = gx * U[i];
+        J(3) = gx * V[i];
+      }
+      J(ig) = D;
+      J(ig + 1) = 1;
+      H.selfadjointView<Eigen::Lower>().rankUpdate(J);
+      g += J * res;
+      ssq += res * res;
+    }
+    const Eigen::MatrixXd Hf = H.selfadjointView<Eigen::Lower>();
+    const Eigen::LDLT<Eigen::MatrixXd> ldlt(Hf);
+    if (ldlt.info() != Eigen::Success || !(ldlt.vectorD().minCoeff() > 1e-12)) return std::nullopt;
+    const Eigen::VectorXd step = -ldlt.solve(g);
+    if (!step.allFinite()) return std::nullopt;
+    p += step;
+    out.iterations = it + 1;
+    if ((p.head<2>() - dst_guess_px).norm() > o.max_shift_px) return std::nullopt;
+    if (affine && (std::abs(p(2)) > o.max_slope || std::abs(p(3)) > o.max_slope))
+      return std::nullopt;
+    double move = step.head<2>().norm();
+    if (affine) move = std::max(move, r * step.segment<2>(2).norm());
+    if (move < o.step_tolerance_px) break;
+  }
+  // Covariance at the solution: sigma^2 H^-1, sigma^2 = residual SSE / (n - k) (last
+  // linearisation; the final step is below the tolerance).
+  const Eigen::MatrixXd Hf = H.selfadjointView<Eigen::Lower>();
+  const Eigen::MatrixXd C = Hf.inverse();
+  const double s2 = ssq / static_cast<double>(static_cast<int>(n) - k);
+  out.dst_px = p.head<2>();
+  if (affine) {
+    out.slope_x = p(2);
+    out.slope_y = p(3);
+  }
+  out.gain = p(ig);
+  out.offset = p(ig + 1);
+  out.sigma_x_px = std::sqrt(std::max(0.0, s2 * C(0, 0)));
+  out.rms = std::sqrt(ssq / static_cast<double>(n));
+  {
+    double m1 = 0, m2 = 0;
+    for (double t : T) {
+      m1 += t;
+      m2 += t * t;
+    }
+    m1 /= static_cast<double>(n);
+    out.template_std = std::sqrt(std::max(0.0, m2 / static_cast<double>(n) - m1 * m1));
+  }
+  if (!out.dst_px.allFinite() || !(out.gain > 0)) return std::nullopt;
+  return out;
+}
+
+std::optional<LeftRightMatch> matchLeftRight(const cv::Mat& left, const cv::Mat& right,
+                                             const Eigen::Vector2d& left_px,
+                                             const Eigen::Vector2d& right_guess_px,
+                                             const LeftRightRefineOptions& options) {
+  const auto fwd = refineStereoPatch(left, right, left_px, right_guess_px, options);
+  if (!fwd) return std::nullopt;
+  // The inverse of x_R - c_R = (1 + s_x) u + s_y v, y_R - c_R.y = v: u = (U - s_y v) / (1 + s_x).
+  const double ix = 1.0 / (1.0 + fwd->slope_x) - 1.0;
+  const double iy = -fwd->slope_y / (1.0 + fwd->slope_x);
+  const auto bwd = refineStereoPatch(right, left, fwd->dst_px, left_px, options, ix, iy);
+  if (!bwd) return std::nullopt;
+  LeftRightMatch m;
+  m.right_px = fwd->dst_px;
+  m.disparity_px = left_px.x() - fwd->dst_px.x();
+  m.slope_x = fwd->slope_x;
+  m.slope_y = fwd->slope_y;
+  m.sigma_x_px = fwd->sigma_x_px;
+  m.left_right_px = (bwd->dst_px - left_px).norm();
+  m.residual_rel = fwd->rms / std::max(1e-12, fwd->template_std);
+  return m;
+}
+
 // ---- options --------------------------------------------------------------------------------
 
 Status SurveyTrackOptions::validate() const {
@@ -547,6 +701,16 @@ Status SurveyTrackOptions::validate() const {
   if (!(min_score > 0 && min_score < 1)) return bad("min_score", "must be in (0, 1)");
   if (!(uniqueness_margin >= 0)) return bad("uniqueness_margin", "must not be negative");
   if (!(max_left_right_px > 0)) return bad("max_left_right_px", "must be positive");
+  if (left_right.radius_px < 2 || left_right.radius_px > 15)
+    return bad("left_right.radius_px", "must be in [2, 15]");
+  if (left_right.max_iterations < 1) return bad("left_right.max_iterations", "must be at least 1");
+  if (!(left_right.step_tolerance_px > 0))
+    return bad("left_right.step_tolerance_px", "must be positive");
+  if (!(left_right.max_slope > 0 && left_right.max_slope < 1))
+    return bad("left_right.max_slope", "must be in (0, 1)");
+  if (!(left_right.max_shift_px > 0)) return bad("left_right.max_shift_px", "must be positive");
+  if (!(max_left_right_sigma_px >= 0))
+    return bad("max_left_right_sigma_px", "must not be negative");
   if (!(min_depth_m > 0)) return bad("min_depth_m", "must be positive");
   if (!(max_depth_m > min_depth_m)) return bad("max_depth_m", "must exceed min_depth_m");
   if (min_track_frames < 2) return bad("min_track_frames", "must be at least 2");
@@ -571,6 +735,7 @@ Status SurveyCalibrationOptions::validate() const {
   if (outlier_rounds < 0) return bad("outlier_rounds", "must not be negative");
   if (!(initial_inlier_m > 0)) return bad("initial_inlier_m", "must be positive");
   if (chain_back_frames < 1) return bad("chain_back_frames", "must be at least 1");
+  if (min_segment_points < 6) return bad("min_segment_points", "must be at least 6");
   for (double v : {prior.focal_rel, prior.principal_px, prior.k1, prior.k2, prior.rig_rotation_rad,
                    prior.rig_translation_m, prior.mount_rotation_rad, prior.mount_translation_m})
     if (!(v >= 0)) return bad("prior", "prior sigmas must not be negative");
@@ -599,7 +764,10 @@ struct SurveyTrackBuilder::Impl {
   std::size_t frames = 0;
   std::vector<RigCounts> counts;
 
-  void stereo(Rig& rig, const cv::Mat& L, const cv::Mat& R, std::size_t rig_index);
+  // L, R: the 8-bit band-passed pair (NCC, kTranslation); Lf, Rf: the same in float, before
+  // the 8-bit quantisation (kAffine).
+  void stereo(Rig& rig, const cv::Mat& L, const cv::Mat& R, const cv::Mat& Lf, const cv::Mat& Rf,
+              std::size_t rig_index);
 };
 
 SurveyTrackBuilder::SurveyTrackBuilder(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
@@ -642,7 +810,7 @@ std::vector<SurveyTrack> SurveyTrackBuilder::tracks() const {
 // Left-right matches of the live points of one rig: NCC along the row, Lucas-Kanade sub-pixel,
 // Lucas-Kanade back to the left image as the check. Records raw-pixel observations.
 void SurveyTrackBuilder::Impl::stereo(Rig& rig, const cv::Mat& L, const cv::Mat& R,
-                                      std::size_t rig_index) {
+                                      const cv::Mat& Lf, const cv::Mat& Rf, std::size_t rig_index) {
   const SurveyTrackOptions& o = options;
   const int tr = o.template_radius_px;
   const double d_lo_all = rig.fb / o.max_depth_m - rig.doffs;
@@ -705,32 +873,67 @@ void SurveyTrackBuilder::Impl::stereo(Rig& rig, const cv::Mat& L, const cv::Mat&
   }
   counts[rig_index].candidates = left_pts.size();
   if (left_pts.empty()) return;
-  const cv::Size win(2 * tr + 1 + 4, 2 * tr + 1 + 4);
-  const cv::TermCriteria term(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 30, 1e-3);
   std::vector<cv::Point2f> right_pts = right_guess, back = left_pts;
   std::vector<unsigned char> st1, st2;
-  std::vector<float> err;
-  cv::calcOpticalFlowPyrLK(L, R, left_pts, right_pts, st1, err, win, 0, term,
-                           cv::OPTFLOW_USE_INITIAL_FLOW);
-  cv::calcOpticalFlowPyrLK(R, L, right_pts, back, st2, err, win, 0, term,
-                           cv::OPTFLOW_USE_INITIAL_FLOW);
+  std::vector<std::array<float, 4>> quality(left_pts.size(), {0.f, 0.f, 0.f, 0.f});
+  if (o.left_right.model == LeftRightModel::kTranslation) {
+    const cv::Size win(2 * tr + 1 + 4, 2 * tr + 1 + 4);
+    const cv::TermCriteria term(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 30, 1e-3);
+    std::vector<float> err;
+    cv::calcOpticalFlowPyrLK(L, R, left_pts, right_pts, st1, err, win, 0, term,
+                             cv::OPTFLOW_USE_INITIAL_FLOW);
+    cv::calcOpticalFlowPyrLK(R, L, right_pts, back, st2, err, win, 0, term,
+                             cv::OPTFLOW_USE_INITIAL_FLOW);
+  } else {
+    st1.assign(left_pts.size(), 0);
+    st2.assign(left_pts.size(), 0);
+    for (std::size_t q = 0; q < left_pts.size(); ++q) {
+      const auto m =
+          matchLeftRight(Lf, Rf, Eigen::Vector2d(left_pts[q].x, left_pts[q].y),
+                         Eigen::Vector2d(right_guess[q].x, right_guess[q].y), o.left_right);
+      if (!m) continue;
+      if (o.max_left_right_sigma_px > 0 && m->sigma_x_px > o.max_left_right_sigma_px) continue;
+      st1[q] = st2[q] = 1;
+      right_pts[q] =
+          cv::Point2f(static_cast<float>(m->right_px.x()), static_cast<float>(m->right_px.y()));
+      // The check's distance, put where the translation path's back-projection would be.
+      back[q] = cv::Point2f(left_pts[q].x + static_cast<float>(m->left_right_px), left_pts[q].y);
+      quality[q] = {static_cast<float>(m->sigma_x_px), static_cast<float>(m->slope_x),
+                    static_cast<float>(m->slope_y), static_cast<float>(m->residual_rel)};
+    }
+  }
   const StereoRectification& rect = rig.rectifier.rectification();
   for (std::size_t q = 0; q < left_pts.size(); ++q) {
-    if (!st1[q] || !st2[q]) continue;
+    RigCounts& cnt = counts[rig_index];
+    if (!st1[q] || !st2[q]) {
+      ++cnt.refine_failed;
+      continue;
+    }
     const cv::Point2f& pl = left_pts[q];
     const cv::Point2f& pr = right_pts[q];
-    if (std::hypot(back[q].x - pl.x, back[q].y - pl.y) > o.max_left_right_px) continue;
-    if (std::hypot(pr.x - right_guess[q].x, pr.y - right_guess[q].y) > 1.5) continue;
-    if (std::abs(static_cast<double>(pr.y - pl.y)) > o.row_search_px) continue;
+    if (std::hypot(back[q].x - pl.x, back[q].y - pl.y) > o.max_left_right_px) {
+      ++cnt.check_failed;
+      continue;
+    }
     const double d = pl.x - pr.x;
-    if (d < d_lo_all || d > d_hi_all) continue;
-    if (pr.x < static_cast<float>(tr) || pr.x > static_cast<float>(R.cols - 1 - tr)) continue;
+    if (std::hypot(pr.x - right_guess[q].x, pr.y - right_guess[q].y) > 1.5 ||
+        std::abs(static_cast<double>(pr.y - pl.y)) > o.row_search_px || d < d_lo_all ||
+        d > d_hi_all || pr.x < static_cast<float>(tr) ||
+        pr.x > static_cast<float>(R.cols - 1 - tr)) {
+      ++cnt.other_failed;
+      continue;
+    }
     Live& lv = rig.live[which[q]];
     lv.disparity = static_cast<float>(d);
     SurveyObservation ob;
     ob.frame = frames;
     ob.left_px = unrectifyPoint(rig.body.rig.left, rect.R1, rect.P1, Eigen::Vector2d(pl.x, pl.y));
     ob.right_px = unrectifyPoint(rig.body.rig.right, rect.R2, rect.P2, Eigen::Vector2d(pr.x, pr.y));
+    ob.left_right_px = static_cast<float>(std::hypot(back[q].x - pl.x, back[q].y - pl.y));
+    ob.sigma_x_px = quality[q][0];
+    ob.slope_x = quality[q][1];
+    ob.slope_y = quality[q][2];
+    ob.residual_rel = quality[q][3];
     tracks[lv.track].observations.push_back(ob);
     ++counts[rig_index].stereo;
   }
@@ -752,14 +955,14 @@ Status SurveyTrackBuilder::add(const StereoFrameSet& frame) {
     if (rr.type() != CV_8UC1 || rr.cols != rig.body.rig.right.width_px ||
         rr.rows != rig.body.rig.right.height_px)
       return Status::invalidArgument("frame.right", "8-bit images of the rig's size needed");
-    cv::Mat L, R;
+    cv::Mat L, R, Lf, Rf;
     if (Status st = rig.rectifier.rectify(l, rr, &L, &R); !st) return st;
     // Band-pass: the lamp rides on the vehicle, so the smooth fall-off of its light moves with
     // the cameras, not with the rock, and Lucas-Kanade (which assumes constant brightness)
     // follows it on weakly textured walls; the rigs' auto exposure also changes the gain from
     // frame to frame. Both images of a rig get the same mapping (one exposure per rig).
     {
-      cv::Mat Lf, Rf, Ll, Rl;
+      cv::Mat Ll, Rl;
       L.convertTo(Lf, CV_32F);
       R.convertTo(Rf, CV_32F);
       if (o.blur_sigma_px > 0) {
@@ -837,7 +1040,7 @@ Status SurveyTrackBuilder::add(const StereoFrameSet& frame) {
         rig.live.push_back(lv);
       }
     }
-    m.stereo(rig, L, R, r);
+    m.stereo(rig, L, R, Lf, Rf, r);
     rig.prev = L;
   }
   ++m.frames;
@@ -945,7 +1148,9 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   s.p = Eigen::VectorXd::Zero(static_cast<Eigen::Index>(pr.parameters));
   // A frame that shares too few tracks with the previous usable ones (a view of a blank wall,
   // a lost track) is left out: its observations are dropped.
-  std::vector<bool> usable(frames, false);
+  std::vector<bool> usable(frames, false), gauge(frames, false);
+  std::vector<std::size_t> segment(frames, 0);
+  std::size_t segments = 1;
   usable[0] = !pts_by_frame[0].empty();
   if (!usable[0])
     return Status(StatusCode::kFailedPrecondition, "frame 0 has no triangulated observation",
@@ -973,10 +1178,16 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
       auto res = ransacAbsoluteOrientation(a, b, ro);
       if (!res || res->num_inliers < 6) continue;
       s.T_W_B[f] = s.T_W_B[g] * res->T_A_B;
+      segment[f] = segment[g];
       ok = true;
     }
     usable[f] = ok;
-    if (!ok) {
+    if (!ok && options.allow_segments && pts_by_frame[f].size() >= options.min_segment_points) {
+      // A new segment: its own world (the body at this frame), no track shared with the others.
+      usable[f] = gauge[f] = true;
+      segment[f] = segments++;
+      s.T_W_B[f] = Eigen::Isometry3d::Identity();
+    } else if (!ok) {
       s.T_W_B[f] = s.T_W_B[f - 1];
       if (dropped_frames++ == 0) {
         std::ostringstream m;
@@ -1008,30 +1219,37 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   }
 
   // Observations and initial points (mean of the track's triangulations in W).
+  // A track crossing segments becomes one point per segment (their worlds differ).
   for (std::size_t i = 0; i < tracks.size(); ++i) {
     const SurveyTrack& t = tracks[i];
     if (t.observations.size() < 2) continue;
-    Eigen::Vector3d sum = Eigen::Vector3d::Zero();
-    int n = 0;
-    for (const SurveyObservation& ob : t.observations) {
-      if (!usable[ob.frame]) continue;
-      const auto p_L = triangulate(rigs[t.rig].rig, ob.left_px, ob.right_px);
-      if (!p_L) continue;
-      sum += s.T_W_B[ob.frame] * (rigs[t.rig].T_B_L * *p_L);
-      ++n;
+    std::vector<std::size_t> segs;
+    for (const SurveyObservation& ob : t.observations)
+      if (usable[ob.frame] && std::find(segs.begin(), segs.end(), segment[ob.frame]) == segs.end())
+        segs.push_back(segment[ob.frame]);
+    for (std::size_t sg : segs) {
+      Eigen::Vector3d sum = Eigen::Vector3d::Zero();
+      int n = 0;
+      for (const SurveyObservation& ob : t.observations) {
+        if (!usable[ob.frame] || segment[ob.frame] != sg) continue;
+        const auto p_L = triangulate(rigs[t.rig].rig, ob.left_px, ob.right_px);
+        if (!p_L) continue;
+        sum += s.T_W_B[ob.frame] * (rigs[t.rig].T_B_L * *p_L);
+        ++n;
+      }
+      if (n < 2) continue;
+      Point pt;
+      pt.X_W = sum / n;
+      pt.first = pr.obs.size();
+      for (const SurveyObservation& ob : t.observations) {
+        if (!usable[ob.frame] || segment[ob.frame] != sg) continue;
+        pr.obs.push_back({ob.frame, t.rig, 0, ob.left_px, true});
+        pr.obs.push_back({ob.frame, t.rig, 1, ob.right_px, true});
+      }
+      pt.count = pr.obs.size() - pt.first;
+      pr.points.push_back(pt);
+      s.X_W.push_back(pt.X_W);
     }
-    if (n < 2) continue;
-    Point pt;
-    pt.X_W = sum / n;
-    pt.first = pr.obs.size();
-    for (const SurveyObservation& ob : t.observations) {
-      if (!usable[ob.frame]) continue;
-      pr.obs.push_back({ob.frame, t.rig, 0, ob.left_px, true});
-      pr.obs.push_back({ob.frame, t.rig, 1, ob.right_px, true});
-    }
-    pt.count = pr.obs.size() - pt.first;
-    pr.points.push_back(pt);
-    s.X_W.push_back(pt.X_W);
   }
   if (pr.points.size() < options.min_points) {
     std::ostringstream m;
@@ -1056,7 +1274,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   // Stage A: poses and points with the input rigs.
   std::vector<bool> estimated(pr.parameters, false);
   {
-    const Layout la = makeLayout(frames, estimated);
+    const Layout la = makeLayout(frames, estimated, gauge);
     const SolveReport rep = levenbergMarquardt(pr, &s, la, options, huber);
     const CostSummary cs = cost(pr, s, huber);
     out.rms_before_px =
@@ -1084,7 +1302,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   // are left to it (they are reported in prior_dominated after the solution).
   const auto analyse = [&](const State& st) {
     for (;;) {
-      const Layout l = makeLayout(frames, estimated);
+      const Layout l = makeLayout(frames, estimated, gauge);
       const auto [Sm, dH] = sharedInformation(pr, st, l, huber, false);
       const auto ns = Sm.rows();
       if (ns == 0) return 0.0;
@@ -1123,7 +1341,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   double sigma0 = options.pixel_sigma_px;
   std::size_t outliers = 0;
   for (int round = 0; round <= options.outlier_rounds; ++round) {
-    const Layout l = makeLayout(frames, estimated);
+    const Layout l = makeLayout(frames, estimated, gauge);
     rep = levenbergMarquardt(pr, &s, l, options, huber);
     out.iterations += rep.iterations;
     if (!rep.converged) {
@@ -1157,7 +1375,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   }
 
   // Covariance of the estimated parameters and the final figures.
-  const Layout l = makeLayout(frames, estimated);
+  const Layout l = makeLayout(frames, estimated, gauge);
   const auto [Sm, dH] = sharedInformation(pr, s, l, huber, true);
   (void)dH;
   const auto ns = Sm.rows();
@@ -1196,6 +1414,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   out.T_W_B = s.T_W_B;
   out.frames = usable_frames;
   out.frames_left_out = dropped_frames;
+  out.segments = segments;
   out.points = pr.points.size();
   out.observations = cs.residuals / 2;
   out.outliers = outliers;

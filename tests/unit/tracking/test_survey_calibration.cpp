@@ -7,9 +7,11 @@
 #include <gtest/gtest.h>
 
 #include <Eigen/Geometry>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <random>
 #include <tuple>
 
@@ -131,7 +133,11 @@ std::vector<SurveyTrack> observe(const sim::VehicleRig& truth, const Drive& driv
         if (!inside(rig.left, uL) || !inside(rig.right, uR)) continue;
         uL += noise_px * Eigen::Vector2d(n01(rng), n01(rng));
         uR += noise_px * Eigen::Vector2d(n01(rng), n01(rng));
-        t.observations.push_back({f, uL, uR});
+        SurveyObservation ob;
+        ob.frame = f;
+        ob.left_px = uL;
+        ob.right_px = uR;
+        t.observations.push_back(ob);
       }
       if (t.observations.size() >= 3) tracks.push_back(std::move(t));
     }
@@ -216,6 +222,56 @@ INSTANTIATE_TEST_SUITE_P(SimulatorDefaultErrors, SurveyCalibrationSeeds,
                          ::testing::Values(std::make_tuple(1, true), std::make_tuple(2, true),
                                            std::make_tuple(3, true), std::make_tuple(1, false)));
 
+// A stretch without left-right matches cuts every track (frames 20 on are seen only by new
+// tracks): the frames after it cannot be chained to frame 0. With allow_segments they form a
+// second segment (its own gauge) and still calibrate the rigs; without, they are left out.
+TEST(SurveyCalibration, FramesAfterABreakFormASecondSegment) {
+  const sim::VehicleRig truth = trueVehicle();
+  const std::vector<BodyRig> input = perturbed(truth, 1);
+  std::mt19937_64 rng(101);
+  const Drive drive = forwardDrive(40, 4.0);
+  const std::vector<Eigen::Vector3d> pts = tunnelPoints(2500, rng);
+  std::vector<SurveyTrack> tracks;
+  for (const SurveyTrack& t : observe(truth, drive, pts, 0.1, rng)) {
+    SurveyTrack a, b;
+    a.rig = b.rig = t.rig;
+    for (const SurveyObservation& ob : t.observations)
+      (ob.frame < 20 ? a : b).observations.push_back(ob);
+    for (SurveyTrack* x : {&a, &b})
+      if (x->observations.size() >= 3) tracks.push_back(*x);
+  }
+  SurveyCalibrationOptions options;
+  options.pixel_sigma_px = 0.1;
+  auto seg = calibrateSurveyRigs(input, tracks, options);
+  ASSERT_TRUE(seg.isOk()) << seg.status().toString();
+  options.allow_segments = false;
+  auto one = calibrateSurveyRigs(input, tracks, options);
+  ASSERT_TRUE(one.isOk()) << one.status().toString();
+  std::printf("segments: %zu, %zu left out, %zu points; one chain: %zu left out, %zu points\n",
+              seg->segments, seg->frames_left_out, seg->points, one->frames_left_out, one->points);
+  EXPECT_EQ(seg->segments, 2u);
+  EXPECT_EQ(seg->frames_left_out, 0u);
+  EXPECT_EQ(one->segments, 1u);
+  EXPECT_EQ(one->frames_left_out, 20u);
+  EXPECT_GT(seg->points, one->points + one->points / 2);
+  double before_ss = 0, seg_ss = 0, one_ss = 0;
+  for (std::size_t r = 0; r < truth.rigs.size(); ++r) {
+    const double before = relativeDepthErrorRms(truth.rigs[r], input[r].rig);
+    const double e_seg = relativeDepthErrorRms(truth.rigs[r], seg->rigs[r].rig);
+    const double e_one = relativeDepthErrorRms(truth.rigs[r], one->rigs[r].rig);
+    std::printf("  rig %zu: relative depth error rms %.5f -> %.5f (one chain %.5f)\n", r, before,
+                e_seg, e_one);
+    before_ss += before * before;
+    seg_ss += e_seg * e_seg;
+    one_ss += e_one * e_one;
+  }
+  EXPECT_LT(3 * std::sqrt(seg_ss), std::sqrt(before_ss));
+  EXPECT_LT(std::sqrt(seg_ss), std::sqrt(one_ss) * 1.05);  // more data, not worse
+  // The second segment's poses are relative to its first frame (frame 20).
+  const Eigen::Isometry3d T_true = drive.T_W_V[20].inverse() * drive.T_W_V.back();
+  EXPECT_LT((seg->T_W_B.back().translation() - T_true.translation()).norm(), 0.01);
+}
+
 TEST(SurveyCalibration, OneFrameIsRefused) {
   const sim::VehicleRig truth = trueVehicle();
   std::mt19937_64 rng(7);
@@ -261,7 +317,9 @@ TEST(SurveyCalibration, BadInputNamesTheField) {
   const sim::VehicleRig truth = trueVehicle();
   std::vector<SurveyTrack> tracks(1);
   tracks[0].rig = 5;
-  tracks[0].observations.push_back({0, Eigen::Vector2d(1, 1), Eigen::Vector2d(1, 1)});
+  SurveyObservation ob;
+  ob.left_px = ob.right_px = Eigen::Vector2d(1, 1);
+  tracks[0].observations.push_back(ob);
   auto res = calibrateSurveyRigs(bodyRigs(truth), tracks);
   ASSERT_FALSE(res.isOk());
   EXPECT_EQ(res.status().field(), "tracks[0]");
@@ -270,6 +328,206 @@ TEST(SurveyCalibration, BadInputNamesTheField) {
   res = calibrateSurveyRigs(bodyRigs(truth), {}, o);
   ASSERT_FALSE(res.isOk());
   EXPECT_EQ(res.status().field(), "options.pixel_sigma_px");
+}
+
+// ---- Left-right patch refinement on a rendered plane (exact answer) --------------------------
+
+// A rectified pair (f, cx, cy, baseline b along x) looking at the plane n . X_L = c, its
+// texture a sum of sinusoids of the plane's own coordinates (wavelengths 4-12 cm: 10-30 px at
+// 2 m fronto-parallel, 5-15 px across a wall at 60 degrees), each pixel the mean of 4 x 4 sub-pixel
+// rays (the sensor's area), then blurred as the front end blurs (sigma 1 px).
+struct PlanePair {
+  cv::Mat left, right;  // CV_32FC1
+  double f = 500, cx = 160, cy = 120, b = 0.3;
+  Eigen::Vector3d n;
+  double c = 0;
+  // The plane point on the ray of rectified pixel (x, y) of the camera at `origin`.
+  Eigen::Vector3d hit(double x, double y, const Eigen::Vector3d& origin) const {
+    const Eigen::Vector3d r((x - cx) / f, (y - cy) / f, 1.0);
+    return origin + (c - n.dot(origin)) / n.dot(r) * r;
+  }
+  double trueDisparity(double x, double y) const {
+    const Eigen::Vector3d X = hit(x, y, Eigen::Vector3d::Zero());
+    return x - (f * (X.x() - b) / X.z() + cx);
+  }
+};
+
+PlanePair renderPlane(const Eigen::Vector3d& normal, double c) {
+  PlanePair p;
+  p.n = normal.normalized();
+  p.c = c;
+  // A basis of the plane.
+  const Eigen::Vector3d e1 = p.n.unitOrthogonal(), e2 = p.n.cross(e1);
+  std::mt19937_64 rng(7);
+  std::uniform_real_distribution<double> ang(0, 2 * kPi), wl(0.04, 0.12), ph(0, 2 * kPi);
+  std::vector<std::array<double, 3>> waves;  // kx, ky, phase
+  for (int i = 0; i < 24; ++i) {
+    const double a = ang(rng), k = 2 * kPi / wl(rng);
+    waves.push_back({k * std::cos(a), k * std::sin(a), ph(rng)});
+  }
+  const auto texture = [&](const Eigen::Vector3d& X) {
+    const double u = X.dot(e1), v = X.dot(e2);
+    double t = 0;
+    for (const auto& w : waves) t += std::sin(w[0] * u + w[1] * v + w[2]);
+    return 128 + 12 * t;
+  };
+  const auto render = [&](const Eigen::Vector3d& origin) {
+    cv::Mat img(240, 320, CV_32FC1);
+    for (int y = 0; y < img.rows; ++y)
+      for (int x = 0; x < img.cols; ++x) {
+        double sum = 0;
+        for (int sy = 0; sy < 4; ++sy)
+          for (int sx = 0; sx < 4; ++sx)
+            sum += texture(p.hit(x - 0.375 + 0.25 * sx, y - 0.375 + 0.25 * sy, origin));
+        img.at<float>(y, x) = static_cast<float>(sum / 16);
+      }
+    cv::GaussianBlur(img, img, cv::Size(0, 0), 1.0);
+    return img;
+  };
+  p.left = render(Eigen::Vector3d::Zero());
+  p.right = render(Eigen::Vector3d(p.b, 0, 0));
+  return p;
+}
+
+struct MatchErrors {
+  double mean = 0, rms = 0, max_abs = 0;
+  double mean_slope_x = 0, mean_slope_y = 0;
+  int n = 0;
+  std::vector<double> disparity;
+};
+
+// Every 8th pixel of the image's inner part, started 0.4 / 0.3 px off the true right point.
+MatchErrors matchPlane(const PlanePair& p, LeftRightModel model) {
+  LeftRightRefineOptions o;
+  o.model = model;
+  MatchErrors e;
+  for (int y = 40; y <= 200; y += 8)
+    for (int x = 100; x <= 280; x += 8) {
+      const double d = p.trueDisparity(x, y);
+      const auto m = matchLeftRight(p.left, p.right, Eigen::Vector2d(x, y),
+                                    Eigen::Vector2d(x - d + 0.4, y + 0.3), o);
+      if (!m) {
+        e.disparity.push_back(std::numeric_limits<double>::quiet_NaN());
+        continue;
+      }
+      const double err = m->disparity_px - d;
+      e.mean += err;
+      e.rms += err * err;
+      e.max_abs = std::max(e.max_abs, std::abs(err));
+      e.mean_slope_x += m->slope_x;
+      e.mean_slope_y += m->slope_y;
+      e.disparity.push_back(m->disparity_px);
+      ++e.n;
+    }
+  if (e.n > 0) {
+    e.mean /= e.n;
+    e.rms = std::sqrt(e.rms / e.n);
+    e.mean_slope_x /= e.n;
+    e.mean_slope_y /= e.n;
+  }
+  return e;
+}
+
+// A wall seen at a grazing angle: normal 60 degrees from the optical axis, which meets it at
+// 2 m; its disparity gradient b_m n_x / c is -0.26 px per px (the right image 26 % wider).
+// The translation-only error is per feature (the patch's gradient-energy centroid off its
+// centre, either sign: measured mean +0.003 px, rms 0.41 px), the affine one 0.016 px rms.
+TEST(SurveyLeftRight, AffineRemovesTheForeshorteningErrorOfASlantedWall) {
+  const double t = 60 * kPi / 180;
+  const PlanePair p = renderPlane(Eigen::Vector3d(std::sin(t), 0, -std::cos(t)), -2 * std::cos(t));
+  const double a = p.b * p.n.x() / p.c;  // dd/dx
+  const MatchErrors tr = matchPlane(p, LeftRightModel::kTranslation);
+  const MatchErrors af = matchPlane(p, LeftRightModel::kAffine);
+  std::printf(
+      "slanted wall dd/dx %.3f: translation n %d mean %+.4f rms %.4f max %.4f; affine n %d "
+      "mean %+.4f rms %.4f max %.4f, slope %.4f\n",
+      a, tr.n, tr.mean, tr.rms, tr.max_abs, af.n, af.mean, af.rms, af.max_abs, af.mean_slope_x);
+  ASSERT_GT(af.n, 400);
+  ASSERT_GT(tr.n, 300);
+  EXPECT_LT(std::abs(af.mean), 0.02);
+  EXPECT_LT(af.rms, 0.02);
+  EXPECT_GT(tr.rms, 3 * af.rms);
+  // The warp's slope is the disparity gradient: x_R = x - d, so 1 + s_x = 1 - dd/dx.
+  EXPECT_NEAR(af.mean_slope_x, -a, 0.01);
+}
+
+// A floor ahead, its normal 60 degrees from the optical axis, which meets it at 2.5 m: the
+// disparity grows down the image (dd/dy = 0.21).
+TEST(SurveyLeftRight, AffineRemovesTheShearErrorOfAFloor) {
+  const double t = 60 * kPi / 180;
+  const PlanePair p = renderPlane(Eigen::Vector3d(0, std::sin(t), std::cos(t)), 2.5 * std::cos(t));
+  const MatchErrors tr = matchPlane(p, LeftRightModel::kTranslation);
+  const MatchErrors af = matchPlane(p, LeftRightModel::kAffine);
+  const double b = p.b * p.n.y() / p.c;
+  std::printf(
+      "floor dd/dy %.3f: translation n %d mean %+.4f rms %.4f max %.4f; affine n %d "
+      "mean %+.4f rms %.4f max %.4f, slope %.4f\n",
+      b, tr.n, tr.mean, tr.rms, tr.max_abs, af.n, af.mean, af.rms, af.max_abs, af.mean_slope_y);
+  ASSERT_GT(af.n, 300);
+  EXPECT_LT(std::abs(af.mean), 0.02);
+  EXPECT_LT(af.rms, 0.02);
+  EXPECT_GT(tr.rms, 3 * af.rms);
+  EXPECT_NEAR(af.mean_slope_y, -b, 0.01);
+}
+
+// Fronto-parallel: nothing to model; both give the same disparity, both exact.
+TEST(SurveyLeftRight, FrontoParallelPlaneGivesTheSameAsTranslation) {
+  const PlanePair p = renderPlane(Eigen::Vector3d(0, 0, 1), 2.0);
+  const MatchErrors tr = matchPlane(p, LeftRightModel::kTranslation);
+  const MatchErrors af = matchPlane(p, LeftRightModel::kAffine);
+  std::printf(
+      "fronto-parallel: translation n %d mean %+.4f rms %.4f; affine n %d mean %+.4f "
+      "rms %.4f\n",
+      tr.n, tr.mean, tr.rms, af.n, af.mean, af.rms);
+  ASSERT_EQ(tr.disparity.size(), af.disparity.size());
+  ASSERT_GT(af.n, 400);
+  EXPECT_EQ(tr.n, af.n);
+  double max_diff = 0;
+  for (std::size_t i = 0; i < tr.disparity.size(); ++i)
+    if (std::isfinite(tr.disparity[i]) && std::isfinite(af.disparity[i]))
+      max_diff = std::max(max_diff, std::abs(tr.disparity[i] - af.disparity[i]));
+  EXPECT_LT(max_diff, 0.01);
+  EXPECT_LT(tr.rms, 0.01);
+  EXPECT_LT(af.rms, 0.01);
+}
+
+// The right-to-left check on the affine model passes the slanted wall's matches that the
+// translation model's check refuses at the front end's 0.08 px.
+TEST(SurveyLeftRight, AffineCheckKeepsTheSlantedWall) {
+  const double t = 60 * kPi / 180;
+  const PlanePair p = renderPlane(Eigen::Vector3d(std::sin(t), 0, -std::cos(t)), -2 * std::cos(t));
+  int pass_tr = 0, pass_af = 0, n = 0;
+  for (int y = 40; y <= 200; y += 8)
+    for (int x = 100; x <= 280; x += 8) {
+      const double d = p.trueDisparity(x, y);
+      for (LeftRightModel model : {LeftRightModel::kTranslation, LeftRightModel::kAffine}) {
+        LeftRightRefineOptions o;
+        o.model = model;
+        const auto m =
+            matchLeftRight(p.left, p.right, Eigen::Vector2d(x, y), Eigen::Vector2d(x - d, y), o);
+        if (m && m->left_right_px <= 0.08) ++(model == LeftRightModel::kAffine ? pass_af : pass_tr);
+      }
+      ++n;
+    }
+  std::printf("slanted wall, right-to-left check 0.08 px: translation %d, affine %d of %d\n",
+              pass_tr, pass_af, n);
+  EXPECT_GT(pass_af, 0.95 * n);
+  EXPECT_GT(pass_af, pass_tr);
+}
+
+TEST(SurveyLeftRight, BadOptionsNameTheField) {
+  SurveyTrackOptions o;
+  o.left_right.radius_px = 1;
+  EXPECT_EQ(o.validate().field(), "options.left_right.radius_px");
+  o = SurveyTrackOptions{};
+  o.left_right.max_slope = 1.5;
+  EXPECT_EQ(o.validate().field(), "options.left_right.max_slope");
+  o = SurveyTrackOptions{};
+  o.max_left_right_sigma_px = -1;
+  EXPECT_EQ(o.validate().field(), "options.max_left_right_sigma_px");
+  // Wrong image type: refused, not a crash.
+  const cv::Mat u8(64, 64, CV_8UC1, cv::Scalar(0));
+  EXPECT_FALSE(matchLeftRight(u8, u8, Eigen::Vector2d(32, 32), Eigen::Vector2d(30, 32)));
 }
 
 }  // namespace

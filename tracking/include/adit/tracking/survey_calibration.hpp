@@ -22,7 +22,9 @@
 //     Shi-Tomasi corners on the rectified left image are tracked frame to frame by pyramidal
 //     Lucas-Kanade (forward-backward checked) for at most max_track_frames frames, and matched
 //     into the rectified right image by zero-mean NCC along the row over the horopter
-//     (uniqueness-tested, sub-pixel by Lucas-Kanade, right-to-left checked). Every observation
+//     (uniqueness-tested), refined to sub-pixel by an affine Gauss-Newton patch match
+//     (matchLeftRight, LeftRightModel::kAffine; kTranslation: OpenCV's Lucas-Kanade) and
+//     right-to-left checked on the same model. Every observation
 //     is stored in RAW pixel coordinates of both cameras, since the parameters being estimated
 //     change the rectification.
 //     The left-right matches limit the calibration: on walls seen at grazing angles the two
@@ -31,9 +33,17 @@
 //     simulator's Edgar images, adjusted from the TRUE rigs (bench/README.md, tunnel_drift,
 //     2026-12-13 late evening), the right-to-left check at 0.3 px let rig 0's depth scale move
 //     to -1.45 % and rig 1's to -0.86 %; at 0.08 px (the default) -0.59 % and -0.05 %, with
-//     fewer observations. The residual bias is the front end's, not the model's.
+//     fewer observations. Scored against the truth (the bench's --self-calibrate-diagnose,
+//     2026-12-14, 0.4 m/s, rig 1): the translation-only matches' error rms grows with the
+//     incidence (0.17 / 0.35 / 0.43 / 0.48 px at 0-45 / 45-60 / 60-70 / 70-80 degrees), the
+//     affine ones' is 0.10 / 0.14 / 0.20 / 0.31 px; neither has a mean bias above 0.03 px
+//     below 70 degrees (the foreshortening error is per feature, of either sign: the
+//     gradient-energy centroid's offset from the patch centre); the right-to-left check
+//     then mostly keeps gross mismatches out (beyond 1 px: 0.8 % of rig 1's matches, 5.7 % of
+//     rig 0's, without the check).
 //  2. calibrateSurveyRigs (back end): a sparse bundle adjustment. Unknowns: per frame the
-//     vehicle pose T_W_B (frame 0 fixed: W = B at frame 0), per track its point X_W (3-D,
+//     vehicle pose T_W_B (frame 0 fixed: W = B at frame 0; with allow_segments each further
+//     chained segment has its own W and fixed first frame), per track its point X_W (3-D,
 //     eliminated by the Schur complement per point: 3x3 blocks), and the shared parameters: per
 //     rig the 16 of tracker_calibration.hpp's RigParameter (per camera focal scale, cx, cy, k1,
 //     k2; the right camera's pose T_L_R, rotation left-multiplied in L, translation added) and,
@@ -65,12 +75,12 @@
 // `covariance` of kTranslationY / Z are in that basis while `correction` is in L.
 //
 // Refused (kFailedPrecondition, field named): fewer than min_frames frames with observations
-// ("frames"; frames that cannot be chained to frame 0 by shared tracks are left out first and
-// counted in frames_left_out), fewer than min_points usable tracks ("tracks"), a vehicle that
-// travelled less than min_travel_m (pure rotation or standing still: every point keeps its
-// depth, so the depth scale errors are not observed; "frames"), and a solution that did not
-// converge in max_iterations ("options.max_iterations", the message names the last relative cost
-// decrease).
+// ("frames"; frames that cannot be chained to a previous usable frame by shared tracks, and
+// have too few points to start a segment, are left out first and counted in frames_left_out), fewer
+// than min_points usable tracks ("tracks"), a vehicle that travelled less than min_travel_m (pure
+// rotation or standing still: every point keeps its depth, so the depth scale errors are not
+// observed; "frames"), and a solution that did not converge in max_iterations
+// ("options.max_iterations", the message names the last relative cost decrease).
 //
 // Covariance of the estimated corrections: sigma0^2 S^-1 (S: the reduced normal matrix of the
 // estimated shared parameters at the solution, poses and points eliminated; sigma0^2 = the
@@ -88,6 +98,7 @@
 #include <Eigen/Geometry>
 #include <cstddef>
 #include <memory>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <vector>
@@ -98,11 +109,73 @@
 
 namespace adit::tracking {
 
+// ---- Left-right patch refinement (the front end's sub-pixel disparity) ----------------------
+// In a rectified pair a plane's disparity is exactly affine in the left image: 1 / Z = n . x~ / c
+// (x~ = ((x - cx) / f, (y - cy) / f, 1), the plane n . X = c), so d = f b / Z = d0 + a (x - x0) +
+// b (y - y0) with a = b_m n_x / c, b = b_m n_y / c. A wall seen at a grazing angle gives |a| of
+// 0.1-0.3 (its right image is foreshortened by 1 - a), a floor b of 0.1-0.2. A translation-only
+// patch match (Lucas-Kanade, NCC) then measures the disparity at the patch's gradient-energy
+// centroid, not at its centre: an error a dx + b dy per feature that the right-to-left check
+// sees only in part. kAffine estimates the warp x_R = x_c + (1 + s_x) u + s_y v, y_R = y_c + v
+// (u, v: the template's offsets from its centre; the rectified rows stay rows) with a gain and
+// an offset of the brightness, so the measured centre is the patch centre's for any plane.
+enum class LeftRightModel { kTranslation, kAffine };
+
+struct LeftRightRefineOptions {
+  LeftRightModel model = LeftRightModel::kAffine;
+  int radius_px = 7;  // template (2 r + 1)^2
+  int max_iterations = 30;
+  double step_tolerance_px = 1e-4;  // converged when the centre (and r x the slopes) move less
+  double max_slope = 0.6;           // |s_x|, |s_y| beyond this: refused (not a surface)
+  double max_shift_px = 3.0;        // the centre may move this far from the guess
+};
+
+struct LeftRightRefinement {
+  Eigen::Vector2d dst_px = Eigen::Vector2d::Zero();  // where the source patch's centre lands
+  double slope_x = 0, slope_y = 0;                   // s_x, s_y (0 for kTranslation)
+  double gain = 1, offset = 0;
+  // 1-sigma of dst_px.x(): the Gauss-Newton covariance scaled by the residuals' variance.
+  double sigma_x_px = 0;
+  double rms = 0;           // residual rms (image units)
+  double template_std = 0;  // the source patch's standard deviation (image units)
+  int iterations = 0;
+};
+
+// Gauss-Newton refinement of the source patch around src_px (bilinear template) into dst,
+// started at dst_guess_px with slopes (slope_x0, slope_y0). Images CV_32FC1. nullopt when it
+// leaves the image, diverges beyond the options' bounds or the system is singular.
+std::optional<LeftRightRefinement> refineStereoPatch(const cv::Mat& src, const cv::Mat& dst,
+                                                     const Eigen::Vector2d& src_px,
+                                                     const Eigen::Vector2d& dst_guess_px,
+                                                     const LeftRightRefineOptions& options = {},
+                                                     double slope_x0 = 0, double slope_y0 = 0);
+
+struct LeftRightMatch {
+  Eigen::Vector2d right_px = Eigen::Vector2d::Zero();  // rectified right, of the left centre
+  double disparity_px = 0;                             // left x - right x
+  double slope_x = 0, slope_y = 0;                     // the forward warp's
+  double sigma_x_px = 0;                               // forward refinement's 1-sigma
+  // |the backward refinement's landing point - left_px|: the right-to-left check, on the same
+  // model (backward from the forward's centre with the inverse warp's slopes).
+  double left_right_px = 0;
+  double residual_rel = 0;  // forward residual rms / the left patch's standard deviation
+};
+
+// Forward (left -> right) and backward (right -> left) refinement of one feature in a rectified
+// pair (CV_32FC1 images).
+std::optional<LeftRightMatch> matchLeftRight(const cv::Mat& left, const cv::Mat& right,
+                                             const Eigen::Vector2d& left_px,
+                                             const Eigen::Vector2d& right_guess_px,
+                                             const LeftRightRefineOptions& options = {});
+
 // One stereo observation of a tracked feature: raw (distorted) pixels of both cameras.
 struct SurveyObservation {
   std::size_t frame = 0;  // index of the frame set (0-based, in add() order)
   Eigen::Vector2d left_px = Eigen::Vector2d::Zero();
   Eigen::Vector2d right_px = Eigen::Vector2d::Zero();
+  // The left-right match's own figures (LeftRightMatch; kTranslation: the check only), for
+  // diagnosis.
+  float left_right_px = 0, sigma_x_px = 0, slope_x = 0, slope_y = 0, residual_rel = 0;
 };
 
 // One scene point seen by one rig over several frames.
@@ -138,6 +211,11 @@ struct SurveyTrackOptions {
   // Lucas-Kanade right -> left must come back this close: the test that keeps foreshortened
   // (biased) matches out, see the header (0.3 px: a -1.45 % depth scale from the true rigs).
   double max_left_right_px = 0.08;
+  // kTranslation: OpenCV's pyramidal Lucas-Kanade on the 8-bit band-passed pair (window 2 r + 5)
+  // as before; kAffine: matchLeftRight on the float band-passed pair (left_right.radius_px).
+  LeftRightRefineOptions left_right{};
+  // With kAffine: a match whose forward 1-sigma (sigma_x_px) exceeds this is dropped; 0 = off.
+  double max_left_right_sigma_px = 0;
   double min_depth_m = 0.8;
   double max_depth_m = 10.0;
   std::size_t min_track_frames = 3;  // tracks with fewer stereo observations are not returned
@@ -161,6 +239,9 @@ class SurveyTrackBuilder {
   // candidates in the right image, stereo observations recorded.
   struct RigCounts {
     std::size_t tracked = 0, started = 0, candidates = 0, stereo = 0;
+    // Candidates refused: the sub-pixel refinement failed (or its sigma gate), the
+    // right-to-left check, the other tests (shift from the NCC guess, row, disparity range).
+    std::size_t refine_failed = 0, check_failed = 0, other_failed = 0;
   };
   const std::vector<RigCounts>& lastCounts() const;
   // The tracks so far (finished and live) with at least min_track_frames observations.
@@ -216,6 +297,13 @@ struct SurveyCalibrationOptions {
   // A frame is chained to the latest of this many previous usable frames that shares enough
   // tracks with it (6, with a RANSAC consensus); a frame that chains to none is left out.
   std::size_t chain_back_frames = 10;
+  // A frame that chains to none of them but has at least min_segment_points triangulated
+  // observations starts a new segment (allow_segments): its own world and gauge (its pose
+  // fixed), the shared parameters common to all segments; a track crossing segments becomes one
+  // point per segment. Without it every frame after a gap (a stretch with few left-right
+  // matches: 188 of 250 frame sets at 0.5 m/s on Edgar) is left out.
+  bool allow_segments = true;
+  std::size_t min_segment_points = 30;
   Status validate() const;  // names the bad field
 };
 
@@ -239,10 +327,12 @@ struct SurveyCalibrationResult {
   // Estimated parameters the data barely determine: a posteriori sigma above
   // prior_dominated_ratio x the prior's sigma (the estimate is the prior's, i.e. the input).
   std::vector<std::string> prior_dominated;
-  double smallest_eigenvalue = 0;        // scaled, after fixing
-  std::vector<Eigen::Isometry3d> T_W_B;  // per frame, W = the body at frame 0
+  double smallest_eigenvalue = 0;  // scaled, after fixing
+  // Per frame, W = the body at the first frame of the frame's segment (frame 0 for the first).
+  std::vector<Eigen::Isometry3d> T_W_B;
   std::size_t frames = 0, points = 0, observations = 0, outliers = 0;
-  std::size_t frames_left_out = 0;  // not chainable to frame 0 (their observations dropped)
+  std::size_t frames_left_out = 0;  // not chainable (their observations dropped)
+  std::size_t segments = 1;         // chained segments (allow_segments)
   double rms_before_px = 0;  // per image coordinate, input rigs (poses and points refined alone)
   double rms_after_px = 0;
   double sigma0_px = 0;
