@@ -544,6 +544,25 @@ std::string metadataValue(const DatasetManifest& m, const std::string& key) {
   return "?";
 }
 
+// The scene the simulator rendered (ground truth, for scoring only), its error printed.
+struct TruthScene {
+  sim::SceneDescription description;
+  std::shared_ptr<const sim::Scene> scene;
+};
+std::optional<TruthScene> loadTruthScene(const Options& o) {
+  auto named = sim::makeNamedScene(o.scene, o.data);
+  if (!named) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", named.status().toString().c_str());
+    return std::nullopt;
+  }
+  auto scene = sim::Scene::create(named->description);
+  if (!scene) {
+    std::fprintf(stderr, "tunnel_drift: %s\n", scene.status().toString().c_str());
+    return std::nullopt;
+  }
+  return TruthScene{std::move(named->description), std::move(*scene)};
+}
+
 // --self-calibrate-diagnose: each stereo observation's right pixel against the truth's (the
 // left raw pixel's ray from the TRUE left camera at the TRUE pose, ray-cast into the scene,
 // the hit projected into the TRUE right camera), by the surface's slant. The left pixel is
@@ -554,16 +573,9 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
                       const std::vector<std::int64_t>& stamps,
                       const std::vector<SurveyTrack>& tracks, const std::string& tag,
                       bench::Report& report) {
-  auto named = sim::makeNamedScene(o.scene, o.data);
-  if (!named) {
-    std::fprintf(stderr, "tunnel_drift: %s\n", named.status().toString().c_str());
-    return 1;
-  }
-  auto scene = sim::Scene::create(named->description);
-  if (!scene) {
-    std::fprintf(stderr, "tunnel_drift: %s\n", scene.status().toString().c_str());
-    return 1;
-  }
+  const std::optional<TruthScene> truth_scene = loadTruthScene(o);
+  if (!truth_scene) return 1;
+  const sim::Scene* scene = truth_scene->scene.get();
   std::map<std::int64_t, Eigen::Isometry3d> truth;
   for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
   sim::VehicleRigConfig vc;
@@ -613,7 +625,7 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
       const Eigen::Isometry3d T_W_L = it->second * tr.T_V_L[t.rig];
       const Eigen::Vector3d ray_L = rig.left.backproject(ob.left_px);
       const Eigen::Vector3d dir_W = T_W_L.linear() * ray_L;
-      const sim::SceneHit hit = (*scene)->intersect(T_W_L.translation(), dir_W);
+      const sim::SceneHit hit = scene->intersect(T_W_L.translation(), dir_W);
       if (hit.geometry < 0) {
         ++missed;
         continue;
@@ -622,7 +634,7 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
       const Eigen::Vector3d p_L = T_W_L.inverse() * X_W;
       const Eigen::Vector3d o_R_W = T_W_L * rig.T_L_R.translation();
       const Eigen::Vector3d to_X = X_W - o_R_W;
-      const sim::SceneHit hr = (*scene)->intersect(o_R_W, to_X);
+      const sim::SceneHit hr = scene->intersect(o_R_W, to_X);
       if (hr.geometry >= 0 && hr.t < 1 - 0.01 / to_X.norm()) {
         ++occluded;
         continue;
@@ -1259,17 +1271,10 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     report.info("tracker_reported_error_pct_" + tag, *d.error_pct_of_distance, 3);
 
   // The ground truth: the scene's meshes (what the simulator rendered).
-  auto named = sim::makeNamedScene(o.scene, o.data);
-  if (!named) {
-    std::fprintf(stderr, "tunnel_drift: %s\n", named.status().toString().c_str());
-    return 1;
-  }
-  auto scene = sim::Scene::create(named->description);
-  if (!scene) {
-    std::fprintf(stderr, "tunnel_drift: %s\n", scene.status().toString().c_str());
-    return 1;
-  }
-  const mapping::TriangleMesh gt = sceneMesh(named->description);
+  const std::optional<TruthScene> truth_scene = loadTruthScene(o);
+  if (!truth_scene) return 1;
+  const sim::Scene* scene = truth_scene->scene.get();
+  const mapping::TriangleMesh gt = sceneMesh(truth_scene->description);
   // The map's mesh as the tracker's fusion defines it (fusedMapMesherConfig: surfaces whose
   // fused 1-sigma is at most map_max_sigma_m); --mesh-min-weight W overrides the weight.
   auto mesher_or = fusedMapMesherConfig(config.map_max_sigma_m);
@@ -1299,9 +1304,9 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   StatusOr<MapCompletion> completion_raw = completion;
   if (accuracy) {
     completion =
-        evaluateMapCompletion(fused, accuracy->registration.T_R_M, gt, **scene, views, eval);
+        evaluateMapCompletion(fused, accuracy->registration.T_R_M, gt, *scene, views, eval);
     completion_raw =
-        evaluateMapCompletion(fused, Eigen::Isometry3d::Identity(), gt, **scene, views, eval);
+        evaluateMapCompletion(fused, Eigen::Isometry3d::Identity(), gt, *scene, views, eval);
   }
   if (!accuracy || !completion || !completion_raw) {
     // A scene without a ground-truth mesh near the map (analytic primitives only), or no
@@ -1336,14 +1341,14 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   if (!truth_mesh.empty()) {
     auto a = evaluateMapAccuracy(truth_mesh, gt, eval);
     auto c =
-        evaluateMapCompletion(truth_mesh, Eigen::Isometry3d::Identity(), gt, **scene, views, eval);
+        evaluateMapCompletion(truth_mesh, Eigen::Isometry3d::Identity(), gt, *scene, views, eval);
     if (a && c) {
       report.info("map_rms_true_poses_unregistered_m_" + tag, a->rms_unregistered_m, 4);
       report.info("map_median_true_poses_unregistered_m_" + tag, a->median_unregistered_m, 4);
       report.info("map_completion_5cm_true_poses_" + tag, c->completion, 4);
     }
     if (o.diagnose_map)
-      printMapDiagnosis(truth_mesh, at_truth, gt, **scene, views, view_ids, coverage, config, eval,
+      printMapDiagnosis(truth_mesh, at_truth, gt, *scene, views, view_ids, coverage, config, eval,
                         tag, report);
   }
   // --mesh-weight-sweep: the same volumes meshed at other minimum weights (the trade-off
@@ -1357,8 +1362,8 @@ int runOne(const Options& o, double speed, bench::Report& report) {
     auto a = evaluateMapAccuracy(m, gt, eval);
     auto at = evaluateMapAccuracy(mt, gt, eval);
     if (!a || !at) continue;
-    auto c = evaluateMapCompletion(m, a->registration.T_R_M, gt, **scene, views, eval);
-    auto ct = evaluateMapCompletion(mt, Eigen::Isometry3d::Identity(), gt, **scene, views, eval);
+    auto c = evaluateMapCompletion(m, a->registration.T_R_M, gt, *scene, views, eval);
+    auto ct = evaluateMapCompletion(mt, Eigen::Isometry3d::Identity(), gt, *scene, views, eval);
     if (!c || !ct) continue;
     bench::note(
         "  mesh min weight %.3f: map rms %.4f (median %.4f, outliers %.4f), completion "

@@ -347,6 +347,19 @@ inline int floorToInt(float x) {
 
 // The dominant axis a is a template parameter so that every axis index and stride is a
 // constant (with a run-time axis they live on the stack and are reloaded per candidate).
+// The slices along axis a of the ray's band (widened by 0.75) inside the leaf whose origin is
+// ol: slice i (centre plane i + 0.5) when min(xa0, xa1) <= i + 0.5 <= max(xa0, xa1); empty
+// when the second is below the first. Shared by both band kernels so they visit the same
+// slices.
+template <int a>
+inline std::pair<int, int> bandSlices(const PointRay& ray, const Eigen::Vector3f& ol,
+                                      const BandParams& p) {
+  const float t_lo = std::max(0.0f, ray.r - p.trunc_v) - 0.75f, t_hi = ray.r + p.trunc_v + 0.75f;
+  const float xa0 = ol[a] + ray.u[a] * t_lo, xa1 = ol[a] + ray.u[a] * t_hi;
+  return {std::max(0, floorToInt(std::min(xa0, xa1) - 0.5f) + 1),
+          std::min(kLeafDim - 1, floorToInt(std::max(xa0, xa1) - 0.5f))};
+}
+
 template <int a, class Writer>
 inline void sliceBandAxis(const PointRay& ray, const Eigen::Vector3f& ol, const BandParams& p,
                           Writer& writer) {
@@ -354,11 +367,7 @@ inline void sliceBandAxis(const PointRay& ray, const Eigen::Vector3f& ol, const 
   const Eigen::Vector3f& u = ray.u;
   const float ua = std::abs(u[a]);
   const float r = ray.r;
-  const float t_lo = std::max(0.0f, r - p.trunc_v) - 0.75f, t_hi = r + p.trunc_v + 0.75f;
-  const float xa0 = ol[a] + u[a] * t_lo, xa1 = ol[a] + u[a] * t_hi;
-  // Slice i (centre plane i + 0.5) when min(xa0, xa1) <= i + 0.5 <= max(xa0, xa1).
-  const int i0 = std::max(0, floorToInt(std::min(xa0, xa1) - 0.5f) + 1);
-  const int i1 = std::min(kLeafDim - 1, floorToInt(std::max(xa0, xa1) - 0.5f));
+  const auto [i0, i1] = bandSlices<a>(ray, ol, p);
   const float R = p.rho / ua;
   const float inv_ua = ray.inv_u[a];
   constexpr int kStride[3] = {kLeafDim * kLeafDim, kLeafDim, 1};
@@ -589,11 +598,7 @@ int collectBandAxis(const PointRay& ray, const Eigen::Vector3f& ol, const BandPa
   const Eigen::Vector3f& u = ray.u;
   const float ua = std::abs(u[a]);
   const float r = ray.r;
-  // As sliceBandAxis: the slices of the band (widened by 0.75) inside the leaf.
-  const float t_lo = std::max(0.0f, r - p.trunc_v) - 0.75f, t_hi = r + p.trunc_v + 0.75f;
-  const float xa0 = ol[a] + u[a] * t_lo, xa1 = ol[a] + u[a] * t_hi;
-  const int i0 = std::max(0, floorToInt(std::min(xa0, xa1) - 0.5f) + 1);
-  const int i1 = std::min(kLeafDim - 1, floorToInt(std::max(xa0, xa1) - 0.5f));
+  const auto [i0, i1] = bandSlices<a>(ray, ol, p);
   if (i1 < i0) return 0;
   out.reserve(8 * kLeafDim);
   float* sdf_out = out.sdf.data();

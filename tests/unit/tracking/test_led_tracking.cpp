@@ -190,6 +190,21 @@ TEST(LedTracking, SameRowLedsAreResolvedByTheirTrajectories) {
   }
 }
 
+// Moves p along its y (small Newton steps) until its rectified left row is anchor's.
+void moveOntoRectifiedRowOf(const LedStereoTracker& t, const Eigen::Vector3d& anchor,
+                            Eigen::Vector3d& p) {
+  const Eigen::Vector2d a = t.projectRectified(anchor, false);
+  Eigen::Vector2d b = t.projectRectified(p, false);
+  for (int it = 0; it < 5; ++it) {
+    const double h = 1e-6;
+    Eigen::Vector3d ph = p;
+    ph.y() += h;
+    const double dydY = (t.projectRectified(ph, false).y() - b.y()) / h;
+    p.y() -= (b.y() - a.y()) / dydY;
+    b = t.projectRectified(p, false);
+  }
+}
+
 // LEDs that move in parallel on one row can never be told apart: no output, no wrong point.
 TEST(LedTracking, ParallelSameRowLedsStayUnmatched) {
   LedTrackingOptions opt;
@@ -202,18 +217,7 @@ TEST(LedTracking, ParallelSameRowLedsStayUnmatched) {
                                               {0.0, -0.3, 2.5}};  // a third, alone on its row
     // The rectification's R1 tilts rows slightly; place the pair exactly on one rectified row.
     std::vector<Eigen::Vector3d> q = pts;
-    const Eigen::Vector2d a = t.projectRectified(q[0], false);
-    Eigen::Vector2d b = t.projectRectified(q[1], false);
-    // Move q[1] along its ray's rectified row: solve by small Newton steps on its y.
-    for (int it = 0; it < 5; ++it) {
-      const double dy = b.y() - a.y();
-      const double h = 1e-6;
-      Eigen::Vector3d qh = q[1];
-      qh.y() += h;
-      const double dydY = (t.projectRectified(qh, false).y() - b.y()) / h;
-      q[1].y() -= dy / dydY;
-      b = t.projectRectified(q[1], false);
-    }
+    moveOntoRectifiedRowOf(t, q[0], q[1]);
     const Synth s = project(t, q);
     auto f = t.processBlobs(k, s.left, s.right);
     ASSERT_TRUE(f.isOk());
@@ -233,17 +237,7 @@ TEST(LedTracking, ParallelSameRowLedsAreReportedAsCandidates) {
   for (int k = 0; k < 12; ++k) {
     std::vector<Eigen::Vector3d> q = {{-0.1 + 0.01 * k, 0.05 + 0.005 * k, 3.0},
                                       {0.1 + 0.01 * k, 0.05 + 0.005 * k, 3.0}};
-    const Eigen::Vector2d a = t.projectRectified(q[0], false);
-    Eigen::Vector2d b = t.projectRectified(q[1], false);
-    for (int it = 0; it < 5; ++it) {
-      const double dy = b.y() - a.y();
-      const double h = 1e-6;
-      Eigen::Vector3d qh = q[1];
-      qh.y() += h;
-      const double dydY = (t.projectRectified(qh, false).y() - b.y()) / h;
-      q[1].y() -= dy / dydY;
-      b = t.projectRectified(q[1], false);
-    }
+    moveOntoRectifiedRowOf(t, q[0], q[1]);
     const Synth s = project(t, q);
     auto f = t.processBlobs(k, s.left, s.right);
     ASSERT_TRUE(f.isOk());
