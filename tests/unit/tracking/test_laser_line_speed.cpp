@@ -23,6 +23,7 @@
 #include "adit/tracking/sources/sim/scanner.hpp"
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "curved_stripe.hpp"
+#include "rendered_stripes.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -124,28 +125,10 @@ TEST(LaserLineFloatDog, CentresWithinAThousandthOfAPixelOfTheDoubleKernel) {
   // Rendered frames of the simulator's scanner (plate and bunny: rows without stripe, curved
   // profiles); near-threshold rows may flip.
   for (const std::string scene_name : {"plate", "bunny"}) {
-    auto named = sim::makeNamedScene(scene_name, ADIT_SHARED_DATA_DIR);
-    ASSERT_TRUE(named.isOk()) << named.status().toString();
-    auto scene = sim::Scene::create(named->description);
-    ASSERT_TRUE(scene.isOk());
-    sim::HandheldScannerConfig hc;
-    auto scanner = sim::makeHandheldScanner(hc, 3);
-    ASSERT_TRUE(scanner.isOk());
-    auto motion = sim::makeScannerMotion(**scene, "sweep", sim::ScannerMotionConfig{});
-    ASSERT_TRUE(motion.isOk()) << motion.status().toString();
-    sim::StripeRenderConfig sc;
-    sc.scene_light_dn_at_1m = named->render.light_dn_at_1m;
-    const sim::LineScannerRenderer renderer(*scene, sc);
-    for (double f : {0.3, 0.55}) {
-      const auto step = static_cast<std::size_t>(f * double(motion->T_W_S.size()));
-      sim::LaserProjector projector;
-      projector.T_W_P = motion->T_W_S[step];
-      projector.config = scanner->laser;
-      auto img =
-          renderer.render(scanner->rig.left, motion->T_W_S[step] * scanner->T_S_L, projector, 9);
-      ASSERT_TRUE(img.isOk()) << img.status().toString();
-      worst = std::max(worst, compareArithmetics(img->image, {}, 2, scene_name));
-    }
+    auto images = test::renderSweepStripes(scene_name, 640, {0.3, 0.55}, 9);
+    ASSERT_TRUE(images.isOk()) << images.status().toString();
+    for (const cv::Mat& im : *images)
+      worst = std::max(worst, compareArithmetics(im, {}, 2, scene_name));
   }
   std::printf("float vs double DoG: largest centre difference %.2e px\n", worst);
   EXPECT_LE(worst, kFloatCentreTolPx);

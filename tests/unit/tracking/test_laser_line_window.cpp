@@ -17,9 +17,8 @@
 
 #include "adit/tracking/calibration.hpp"
 #include "adit/tracking/laser_line.hpp"
-#include "adit/tracking/sources/sim/scanner.hpp"
-#include "adit/tracking/sources/sim/simulator.hpp"
 #include "curved_stripe.hpp"
+#include "rendered_stripes.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -150,31 +149,12 @@ TEST(LaserLineWindowed, SameAsFullRowOnConstructedCases) {
 TEST(LaserLineWindowed, SameAsFullRowOnRenderedFrames) {
   std::map<std::string, int> tally;
   for (const std::string scene_name : {"plate", "bunny"}) {
-    auto named = sim::makeNamedScene(scene_name, ADIT_SHARED_DATA_DIR);
-    ASSERT_TRUE(named.isOk()) << named.status().toString();
-    auto scene = sim::Scene::create(named->description);
-    ASSERT_TRUE(scene.isOk());
     for (int width : {640, 1296}) {
-      sim::HandheldScannerConfig hc;
-      hc.width_px = width;
-      hc.height_px = width * 3 / 4;
-      auto scanner = sim::makeHandheldScanner(hc, 3);
-      ASSERT_TRUE(scanner.isOk());
-      sim::ScannerMotionConfig mc;
-      auto motion = sim::makeScannerMotion(**scene, "sweep", mc);
-      ASSERT_TRUE(motion.isOk()) << motion.status().toString();
-      sim::StripeRenderConfig sc;
-      sc.scene_light_dn_at_1m = named->render.light_dn_at_1m;
-      const sim::LineScannerRenderer renderer(*scene, sc);
-      for (double f : width == 640 ? std::vector<double>{0.3, 0.55} : std::vector<double>{0.45}) {
-        const auto step = static_cast<std::size_t>(f * double(motion->T_W_S.size()));
-        sim::LaserProjector projector;
-        projector.T_W_P = motion->T_W_S[step];
-        projector.config = scanner->laser;
-        auto img =
-            renderer.render(scanner->rig.left, motion->T_W_S[step] * scanner->T_S_L, projector, 9);
-        ASSERT_TRUE(img.isOk()) << img.status().toString();
-        const cv::Mat& im = img->image;
+      auto images = test::renderSweepStripes(
+          scene_name, width,
+          width == 640 ? std::vector<double>{0.3, 0.55} : std::vector<double>{0.45}, 9);
+      ASSERT_TRUE(images.isOk()) << images.status().toString();
+      for (const cv::Mat& im : *images) {
         LineExtractionOptions opt;
         opt.stripe_width_px = 5.0 * width / 640.0;  // the stripe scales with the focal length
         opt.max_width_px = 15.0 * width / 640.0;
@@ -322,32 +302,14 @@ void compareWithPreviousPath(const cv::Mat& im, const LineExtractionOptions& opt
 TEST(LaserLinePerImageNoise, SameCentresAsThePreviousPathOnRenderedFrames) {
   NoiseTally tally;
   for (const std::string scene_name : {"plate", "bunny"}) {
-    auto named = sim::makeNamedScene(scene_name, ADIT_SHARED_DATA_DIR);
-    ASSERT_TRUE(named.isOk()) << named.status().toString();
-    auto scene = sim::Scene::create(named->description);
-    ASSERT_TRUE(scene.isOk());
-    sim::HandheldScannerConfig hc;
-    auto scanner = sim::makeHandheldScanner(hc, 3);
-    ASSERT_TRUE(scanner.isOk());
-    sim::ScannerMotionConfig mc;
-    auto motion = sim::makeScannerMotion(**scene, "sweep", mc);
-    ASSERT_TRUE(motion.isOk()) << motion.status().toString();
-    sim::StripeRenderConfig sc;
-    sc.scene_light_dn_at_1m = named->render.light_dn_at_1m;
-    const sim::LineScannerRenderer renderer(*scene, sc);
-    for (double f : {0.3, 0.6}) {
-      const auto step = static_cast<std::size_t>(f * double(motion->T_W_S.size()));
-      sim::LaserProjector projector;
-      projector.T_W_P = motion->T_W_S[step];
-      projector.config = scanner->laser;
-      auto img =
-          renderer.render(scanner->rig.left, motion->T_W_S[step] * scanner->T_S_L, projector, 17);
-      ASSERT_TRUE(img.isOk()) << img.status().toString();
+    auto images = test::renderSweepStripes(scene_name, 640, {0.3, 0.6}, 17);
+    ASSERT_TRUE(images.isOk()) << images.status().toString();
+    for (const cv::Mat& im : *images) {
       for (LineMethod m :
            {LineMethod::kDogParabola, LineMethod::kDogGaussian, LineMethod::kGrayCentroid}) {
         LineExtractionOptions opt;
         opt.method = m;
-        compareWithPreviousPath(img->image, opt, scene_name, tally);
+        compareWithPreviousPath(im, opt, scene_name, tally);
         if (::testing::Test::HasFatalFailure()) return;
       }
     }
