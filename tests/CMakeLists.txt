@@ -68,6 +68,7 @@ adit_add_test(tracking_tests
           unit/tracking/test_laser_line.cpp
           unit/tracking/test_laser_line_window.cpp
           unit/tracking/test_laser_line_speed.cpp
+          unit/tracking/test_laser_line_fast.cpp
           unit/tracking/test_markers.cpp
           unit/tracking/test_absolute_orientation.cpp
           unit/tracking/test_features.cpp

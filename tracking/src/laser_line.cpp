@@ -138,6 +138,11 @@ Eigen::Matrix3d parabolaNormalInverse(int k) {
   return AtA.inverse();
 }
 
+// Requests the cache lines of a row of `width` bytes (a hint; no effect on any result).
+void prefetchRow(const std::uint8_t* row, int width) {
+  for (int c = 0; c < width; c += 64) __builtin_prefetch(row + c, 0, 3);
+}
+
 RowKernel rowKernel(const LineExtractionOptions& opt, int width) {
   RowKernel k;
   int full_half = 0;
@@ -973,10 +978,17 @@ class WindowedSource {
     for (int b = everywhere ? 0 : w_lo_; b <= (everywhere ? nb_ - 1 : w_hi_); ++b)
       if (!done(b) && bound(b) >= level) computeBlock(b);
     double second = 0;
+    const int support_lo = peak - k_.half, support_end = peak + k_.half + 1;
     for (int b = first_; b <= last_; ++b) {
+      const int lo = std::max(1, b * kBlock), hi = std::min(width_ - 1, (b + 1) * kBlock);
+      if (lo >= support_lo && hi <= support_end) {
+        // This block and those up to the one holding support_end lie inside the kernel
+        // support around the peak: nothing to look at (the loop below would skip them).
+        b = std::max(b, support_end / kBlock - 1);
+        continue;
+      }
       if (!done(b)) continue;
-      const int hi = std::min(width_ - 1, (b + 1) * kBlock);
-      for (int x = std::max(1, b * kBlock); x < hi; ++x) {
+      for (int x = lo; x < hi; ++x) {
         if (std::abs(x - peak) <= k_.half) {
           x = peak + k_.half;  // past the kernel support around the peak
           continue;
@@ -1296,6 +1308,10 @@ Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& optio
     const int stride = std::max(1, std::min(options.noise_row_stride, rows / 16));
     row_sigmas.clear();
     for (int r = options.row_begin; r < row_end; r += stride) {
+      // The sampled rows are a stride apart, which the hardware's stream prefetch does not
+      // follow: the row after next is requested now.
+      if (windowed && r + 2 * stride < row_end)
+        prefetchRow(image.ptr<std::uint8_t>(r + 2 * stride), image.cols);
       if (windowed) {
         row_sigmas.push_back(WindowedSource(image.ptr<std::uint8_t>(r), image.cols, kernel,
                                             options.stripe_width_px, scratch)
@@ -1309,6 +1325,9 @@ Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& optio
   }
   if (windowed) {
     for (int r = options.row_begin; r < row_end; ++r) {
+      // Two rows ahead, so their bytes arrive while this row's stripe is fitted (the row's
+      // pass alone is about as fast as the memory, the work after it is not).
+      if (r + 2 < row_end) prefetchRow(image.ptr<std::uint8_t>(r + 2), image.cols);
       WindowedSource src(image.ptr<std::uint8_t>(r), image.cols, kernel, options.stripe_width_px,
                          scratch, sigma_n);
       add(extractRowWith(src, image.cols, r, sat, kernel, options));
@@ -1544,6 +1563,184 @@ Outcome triangulateOne(const StereoRig& rig, const Eigen::Isometry3d& T_R_L,
   return Outcome::kOk;
 }
 
+#if defined(__AVX2__) && defined(__FMA__)
+// triangulateOne for four correspondences at once (lane k: correspondence k), with the
+// closed-form Jacobian. Why: per point, the midpoint, the two reprojections and the Jacobian are
+// one long chain of divisions and square roots that the core cannot overlap across points
+// (bench/run line_speed: about half of the rectify + triangulate stage); four independent points
+// fill the 256-bit lanes. The same formulas in the same order as triangulateOne, midpointUnit,
+// CameraModel::project and midpointJacobian; only the fused multiply-adds differ from the scalar
+// code, in the last bits (LaserStereoBatch.*: the scalar path's outcomes and its points to
+// 1e-12 m; LaserStereoFast.*: triangulateCorrespondences' points). The outcomes are decided per
+// lane as triangulateOne decides them.
+struct Lanes3 {
+  __m256d x, y, z;
+};
+inline __m256d dot4(const Lanes3& a, const Lanes3& b) {
+  return _mm256_fmadd_pd(a.z, b.z, _mm256_fmadd_pd(a.y, b.y, _mm256_mul_pd(a.x, b.x)));
+}
+inline Lanes3 scale4(__m256d s, const Lanes3& a) {
+  return {_mm256_mul_pd(s, a.x), _mm256_mul_pd(s, a.y), _mm256_mul_pd(s, a.z)};
+}
+inline Lanes3 add4(const Lanes3& a, const Lanes3& b) {
+  return {_mm256_add_pd(a.x, b.x), _mm256_add_pd(a.y, b.y), _mm256_add_pd(a.z, b.z)};
+}
+inline __m256d finite4(__m256d v) {  // all-ones where v is finite
+  const __m256d abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), v);
+  return _mm256_cmp_pd(abs, _mm256_set1_pd(std::numeric_limits<double>::max()), _CMP_LE_OQ);
+}
+// Reprojection error of p (camera frame) against the pixel (u, v): CameraModel::project.
+inline __m256d reprojection4(const CameraModel& cam, const Lanes3& p, __m256d u, __m256d v) {
+  const Distortion& d = cam.distortion;
+  const __m256d x = _mm256_div_pd(p.x, p.z), y = _mm256_div_pd(p.y, p.z);
+  const __m256d two = _mm256_set1_pd(2.0);
+  const __m256d r2 = _mm256_fmadd_pd(y, y, _mm256_mul_pd(x, x));
+  const __m256d radial = _mm256_fmadd_pd(
+      r2,
+      _mm256_fmadd_pd(r2, _mm256_fmadd_pd(r2, _mm256_set1_pd(d.k3), _mm256_set1_pd(d.k2)),
+                      _mm256_set1_pd(d.k1)),
+      _mm256_set1_pd(1.0));
+  const __m256d xy = _mm256_mul_pd(x, y);
+  const __m256d p1 = _mm256_set1_pd(d.p1), p2 = _mm256_set1_pd(d.p2);
+  const __m256d xd =
+      _mm256_add_pd(_mm256_fmadd_pd(x, radial, _mm256_mul_pd(_mm256_mul_pd(two, p1), xy)),
+                    _mm256_mul_pd(p2, _mm256_fmadd_pd(_mm256_mul_pd(two, x), x, r2)));
+  const __m256d yd = _mm256_add_pd(
+      _mm256_fmadd_pd(y, radial, _mm256_mul_pd(p1, _mm256_fmadd_pd(_mm256_mul_pd(two, y), y, r2))),
+      _mm256_mul_pd(_mm256_mul_pd(two, p2), xy));
+  const __m256d du =
+      _mm256_sub_pd(_mm256_fmadd_pd(_mm256_set1_pd(cam.fx_px), xd, _mm256_set1_pd(cam.cx_px)), u);
+  const __m256d dv =
+      _mm256_sub_pd(_mm256_fmadd_pd(_mm256_set1_pd(cam.fy_px), yd, _mm256_set1_pd(cam.cy_px)), v);
+  return _mm256_sqrt_pd(_mm256_fmadd_pd(dv, dv, _mm256_mul_pd(du, du)));
+}
+
+// The inputs of four correspondences: c[k], the left ray l[k] and the right ray in L r[k].
+// Writes sp[k] (index not set) and returns the outcomes.
+void triangulateFour(const StereoRig& rig, const Eigen::Isometry3d& T_R_L,
+                     const StereoCorrespondence* const c[4], const PixelRay* const l[4],
+                     const PixelRay* const r[4], const TriangulationOptions& options,
+                     StripePoint3 sp[4], Outcome outcome[4]) {
+  alignas(32) double in[18][4];
+  for (int k = 0; k < 4; ++k) {
+    const double v[18] = {l[k]->ray.x(),      l[k]->ray.y(),       l[k]->ray.z(),
+                          l[k]->d_ray_dx.x(), l[k]->d_ray_dx.y(),  l[k]->d_ray_dx.z(),
+                          r[k]->ray.x(),      r[k]->ray.y(),       r[k]->ray.z(),
+                          r[k]->d_ray_dx.x(), r[k]->d_ray_dx.y(),  r[k]->d_ray_dx.z(),
+                          c[k]->left_px.x(),  c[k]->left_px.y(),   c[k]->right_px.x(),
+                          c[k]->right_px.y(), c[k]->left_sigma_px, c[k]->right_sigma_px};
+    for (int i = 0; i < 18; ++i) in[i][k] = v[i];
+  }
+  const auto ld = [&](int i) { return _mm256_load_pd(in[i]); };
+  const Lanes3 a{ld(0), ld(1), ld(2)}, da{ld(3), ld(4), ld(5)};
+  const Lanes3 b{ld(6), ld(7), ld(8)}, db{ld(9), ld(10), ld(11)};
+  const Eigen::Vector3d o2v = rig.T_L_R.translation();
+  const Lanes3 o2{_mm256_set1_pd(o2v.x()), _mm256_set1_pd(o2v.y()), _mm256_set1_pd(o2v.z())};
+  const __m256d half = _mm256_set1_pd(0.5), two = _mm256_set1_pd(2.0);
+  // midpointUnit on the normalised directions (Eigen's normalized(): v / sqrt(v.v)).
+  const __m256d na = _mm256_sqrt_pd(dot4(a, a)), nb = _mm256_sqrt_pd(dot4(b, b));
+  const Lanes3 dl{_mm256_div_pd(a.x, na), _mm256_div_pd(a.y, na), _mm256_div_pd(a.z, na)};
+  const Lanes3 dr{_mm256_div_pd(b.x, nb), _mm256_div_pd(b.y, nb), _mm256_div_pd(b.z, nb)};
+  const __m256d ma = dot4(dl, dl), mb = dot4(dl, dr), mc = dot4(dr, dr);
+  const __m256d md = dot4(dl, o2), me = dot4(dr, o2);
+  const __m256d den = _mm256_fmsub_pd(ma, mc, _mm256_mul_pd(mb, mb));
+  const __m256d ok_den = _mm256_cmp_pd(den, _mm256_set1_pd(1e-12), _CMP_GT_OQ);
+  const __m256d ms = _mm256_div_pd(_mm256_fmsub_pd(md, mc, _mm256_mul_pd(mb, me)), den);
+  const __m256d mt = _mm256_div_pd(_mm256_fmsub_pd(mb, md, _mm256_mul_pd(ma, me)), den);
+  const Lanes3 p = scale4(half, add4(add4(scale4(ms, dl), o2), scale4(mt, dr)));
+  const __m256d ok_p =
+      _mm256_and_pd(ok_den, _mm256_and_pd(finite4(p.x), _mm256_and_pd(finite4(p.y), finite4(p.z))));
+  // p_R = T_R_L p.
+  const Eigen::Matrix3d R = T_R_L.linear();
+  const Eigen::Vector3d t = T_R_L.translation();
+  const auto row = [&](int i) {
+    return _mm256_fmadd_pd(
+        _mm256_set1_pd(R(i, 2)), p.z,
+        _mm256_fmadd_pd(_mm256_set1_pd(R(i, 1)), p.y,
+                        _mm256_fmadd_pd(_mm256_set1_pd(R(i, 0)), p.x, _mm256_set1_pd(t(i)))));
+  };
+  const Lanes3 pR{row(0), row(1), row(2)};
+  const __m256d zmin = _mm256_set1_pd(options.min_depth_m);
+  const __m256d ok_depth = _mm256_and_pd(
+      ok_p,
+      _mm256_and_pd(_mm256_cmp_pd(p.z, zmin, _CMP_NLT_UQ), _mm256_cmp_pd(pR.z, zmin, _CMP_NLT_UQ)));
+  const __m256d rep_l = reprojection4(rig.left, p, ld(12), ld(13));
+  const __m256d rep_r = reprojection4(rig.right, pR, ld(14), ld(15));
+  const __m256d maxrep = _mm256_set1_pd(options.max_reprojection_px);
+  const __m256d ok_rep = _mm256_and_pd(_mm256_cmp_pd(rep_l, maxrep, _CMP_NGT_UQ),
+                                       _mm256_cmp_pd(rep_r, maxrep, _CMP_NGT_UQ));
+  // midpointJacobian on the unnormalised rays.
+  const __m256d aa = dot4(a, a), ab = dot4(a, b), bb = dot4(b, b), ao = dot4(a, o2),
+                bo = dot4(b, o2);
+  const __m256d det = _mm256_fmsub_pd(ab, ab, _mm256_mul_pd(aa, bb));
+  const __m256d absdet = _mm256_andnot_pd(_mm256_set1_pd(-0.0), det);
+  const __m256d ok_det = _mm256_cmp_pd(
+      absdet, _mm256_mul_pd(_mm256_mul_pd(_mm256_set1_pd(1e-12), aa), bb), _CMP_GT_OQ);
+  const __m256d inv = _mm256_div_pd(_mm256_set1_pd(1.0), det);
+  const __m256d js = _mm256_mul_pd(
+      inv, _mm256_fmadd_pd(ab, bo, _mm256_mul_pd(_mm256_sub_pd(_mm256_setzero_pd(), bb), ao)));
+  const __m256d jt = _mm256_mul_pd(
+      inv, _mm256_fmadd_pd(aa, bo, _mm256_mul_pd(_mm256_sub_pd(_mm256_setzero_pd(), ab), ao)));
+  const auto solve = [&](__m256d r0, __m256d r1, __m256d& ds, __m256d& dt) {
+    ds = _mm256_mul_pd(
+        inv, _mm256_fmadd_pd(ab, r1, _mm256_mul_pd(_mm256_sub_pd(_mm256_setzero_pd(), bb), r0)));
+    dt = _mm256_mul_pd(
+        inv, _mm256_fmadd_pd(aa, r1, _mm256_mul_pd(_mm256_sub_pd(_mm256_setzero_pd(), ab), r0)));
+  };
+  __m256d ds, dt;
+  const __m256d adl = dot4(a, da), bdl = dot4(b, da);
+  solve(_mm256_fmadd_pd(bdl, jt, _mm256_fnmadd_pd(_mm256_mul_pd(two, adl), js, dot4(da, o2))),
+        _mm256_mul_pd(_mm256_sub_pd(_mm256_setzero_pd(), bdl), js), ds, dt);
+  const Lanes3 J0 = scale4(half, add4(add4(scale4(ds, a), scale4(dt, b)), scale4(js, da)));
+  const __m256d adr = dot4(a, db), bdr = dot4(b, db);
+  solve(_mm256_mul_pd(adr, jt),
+        _mm256_fmadd_pd(_mm256_mul_pd(two, bdr), jt, _mm256_fnmadd_pd(adr, js, dot4(db, o2))), ds,
+        dt);
+  const Lanes3 J1 = scale4(half, add4(add4(scale4(ds, a), scale4(dt, b)), scale4(jt, db)));
+  __m256d ok_j = ok_det;
+  for (const __m256d v : {J0.x, J0.y, J0.z, J1.x, J1.y, J1.z})
+    ok_j = _mm256_and_pd(ok_j, finite4(v));
+  const __m256d sl = ld(16), sr = ld(17);
+  const __m256d vl = _mm256_mul_pd(sl, sl), vr = _mm256_mul_pd(sr, sr);
+  const __m256d j0[3] = {J0.x, J0.y, J0.z}, j1[3] = {J1.x, J1.y, J1.z};
+  alignas(32) double cov[3][3][4], pl[3][4], rl[4], rr[4];
+  for (int i = 0; i < 3; ++i)
+    for (int k = i; k < 3; ++k)
+      _mm256_store_pd(cov[i][k], _mm256_fmadd_pd(_mm256_mul_pd(vr, j1[i]), j1[k],
+                                                 _mm256_mul_pd(_mm256_mul_pd(vl, j0[i]), j0[k])));
+  _mm256_store_pd(pl[0], p.x);
+  _mm256_store_pd(pl[1], p.y);
+  _mm256_store_pd(pl[2], p.z);
+  _mm256_store_pd(rl, rep_l);
+  _mm256_store_pd(rr, rep_r);
+  const int m_depth = _mm256_movemask_pd(ok_depth), m_rep = _mm256_movemask_pd(ok_rep),
+            m_j = _mm256_movemask_pd(ok_j);
+  for (int k = 0; k < 4; ++k) {
+    if (!((m_depth >> k) & 1)) {
+      outcome[k] = Outcome::kDepth;
+      continue;
+    }
+    sp[k].p_L = Eigen::Vector3d(pl[0][k], pl[1][k], pl[2][k]);
+    sp[k].reprojection_left_px = rl[k];
+    sp[k].reprojection_right_px = rr[k];
+    if (!((m_rep >> k) & 1)) {
+      outcome[k] = Outcome::kReprojection;
+      continue;
+    }
+    if (!((m_j >> k) & 1)) {
+      outcome[k] = Outcome::kDepth;
+      continue;
+    }
+    for (int i = 0; i < 3; ++i)
+      for (int j = i; j < 3; ++j) {
+        sp[k].cov_L(i, j) = cov[i][j][k];
+        sp[k].cov_L(j, i) = cov[i][j][k];
+      }
+    outcome[k] = Outcome::kOk;
+  }
+}
+#endif
+
 void count(Outcome o, TriangulationResult& out) {
   if (o == Outcome::kDepth) ++out.rejected_depth;
   if (o == Outcome::kReprojection) ++out.rejected_reprojection;
@@ -1736,7 +1933,35 @@ Status triangulateStripe(const StereoRig& rig, const StereoRectification& rectif
   }
   // Triangulated in a second loop: in the first, the pairs' undistortions are independent of
   // each other and overlap (with triangulateOne between them they did not).
-  for (const Pending& q : pending) {
+  std::size_t next = 0;
+#if defined(__AVX2__) && defined(__FMA__)
+  // Four at a time (triangulateFour; the closed-form Jacobian only), in the same order.
+  if (options.jacobian == TriangulationOptions::Jacobian::kClosedForm)
+    for (; next + 4 <= pending.size(); next += 4) {
+      const StereoCorrespondence* c[4];
+      const PixelRay* l[4];
+      const PixelRay* r[4];
+      for (int k = 0; k < 4; ++k) {
+        const Pending& q = pending[next + static_cast<std::size_t>(k)];
+        c[k] = &q.c;
+        l[k] = &left_ray[q.i];
+        r[k] = &q.r_L;
+      }
+      StripePoint3 sp[4];
+      Outcome o[4];
+      triangulateFour(rig, T_R_L, c, l, r, options, sp, o);
+      for (int k = 0; k < 4; ++k) {
+        if (o[k] == Outcome::kOk) {
+          sp[k].index = pending[next + static_cast<std::size_t>(k)].i;
+          out.points.push_back(sp[k]);
+        } else {
+          count(o[k], out);
+        }
+      }
+    }
+#endif
+  for (; next < pending.size(); ++next) {
+    const Pending& q = pending[next];
     StripePoint3 sp;
     sp.index = q.i;
     const Outcome o = triangulateOne(rig, T_R_L, q.c, left_ray[q.i], q.r_L, options, sp);

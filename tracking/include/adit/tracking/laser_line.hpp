@@ -228,8 +228,10 @@ StatusOr<TriangulationResult> triangulateCorrespondences(
 // row-inconsistent pairs are. Each centre is undistorted once (from the previous row's ray) and
 // its ray reused for the rectification and the triangulation; the interpolated right pixel is
 // undistorted from the interpolated rays. Same points (1e-10 m) as triangulateCorrespondences on
-// the correspondences built with rectifyPoints. Errors: rig/rectification validate() status,
-// option fields.
+// the correspondences built with rectifyPoints. With the closed-form Jacobian the midpoints,
+// reprojection checks and covariances run four correspondences at a time in 256-bit lanes: the
+// scalar path's outcomes, its points to about 1e-15 m (only the fused multiply-adds differ).
+// Errors: rig/rectification validate() status, option fields.
 StatusOr<TriangulationResult> triangulateStripe(const StereoRig& rig,
                                                 const StereoRectification& rectification,
                                                 const LineExtractionResult& left,
