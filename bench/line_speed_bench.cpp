@@ -26,7 +26,8 @@
 // per leaf and slice (PointIntegrationOptions::Kernel::kSlices) instead of the ray walk (kAuto
 // picks kRayWalk on one core); integrate_ms_per_pair and integrate_previous_kernel_ms_per_pair
 // time the integration alone, both kernels on every pair of the breakdown passes, in
-// alternating order. --profile N runs only N warm pipeline passes (for perf).
+// alternating order. --profile N runs only N warm pipeline passes (for perf);
+// --profile-integrate N only N passes of the pairs' lines (measured once) into the volume.
 #include <tbb/global_control.h>
 
 #if defined(__AVX2__)
@@ -121,7 +122,8 @@ int main(int argc, char** argv) {
   fs::path cache;
   std::string scene_name = "plate";
   int pairs_n = 6, repeats = 15, width = 2592, height = 1944;
-  int profile_passes = 0;  // --profile N: only N warm pipeline passes (for perf), no figures
+  int profile_passes = 0;     // --profile N: only N warm pipeline passes (for perf), no figures
+  int profile_integrate = 0;  // --profile-integrate N: only N passes of the lines' integration
   double voxel_mm = 0.5;
   for (int i = 1; i < argc; ++i) {
     const auto arg = [&](const char* name) {
@@ -145,10 +147,13 @@ int main(int argc, char** argv) {
       voxel_mm = std::atof(argv[++i]);
     else if (arg("--profile"))
       profile_passes = std::atoi(argv[++i]);
+    else if (arg("--profile-integrate"))
+      profile_integrate = std::atoi(argv[++i]);
     else {
       std::fprintf(stderr,
                    "usage: line_speed_bench [--data DIR] [--cache DIR] [--scene NAME] [--pairs N] "
-                   "[--repeats N] [--width W] [--height H] [--voxel-mm V] [--profile N]\n");
+                   "[--repeats N] [--width W] [--height H] [--voxel-mm V] [--profile N] "
+                   "[--profile-integrate N]\n");
       return 2;
     }
   }
@@ -289,6 +294,31 @@ int main(int argc, char** argv) {
         if (Status s = onePair(pairs[k], static_cast<mapping::ViewId>(k + 1)); !s)
           return fail(s.toString());
     std::printf("profile: %d passes of %zu pairs\n", profile_passes, pairs.size());
+    return 0;
+  }
+  if (profile_integrate > 0) {
+    // For `perf record` of the integration alone: the pairs' lines (measured once) integrated
+    // N times each into the warm volume, nothing else after the setup.
+    std::vector<LineMeasurement> lines;
+    for (std::size_t k = 0; k < pairs.size(); ++k) {
+      const Pair& p = pairs[k];
+      auto ao = absoluteOrientation(p.leds_T1, scanner->leds_S);
+      if (!ao) return fail(ao.status().toString());
+      PoseEstimate pose;
+      pose.T = motion->T_W_T1 * ao->T_A_B;
+      auto m = line_scanner->process(p.stamp_ns, p.left, p.right, pose,
+                                     static_cast<mapping::ViewId>(k + 1));
+      if (!m) return fail(m.status().toString());
+      lines.push_back(std::move(*m));
+    }
+    const double t0 = threadSeconds();
+    for (int rep = 0; rep < profile_integrate; ++rep)
+      for (const LineMeasurement& line : lines)
+        if (auto changed = integrateLine(**volume, line, current_integration); !changed)
+          return fail(changed.status().toString());
+    std::printf("profile-integrate: %d passes of %zu lines, %.4f ms per line\n", profile_integrate,
+                lines.size(),
+                1e3 * (threadSeconds() - t0) / (profile_integrate * double(lines.size())));
     return 0;
   }
 

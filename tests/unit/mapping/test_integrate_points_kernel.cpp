@@ -1,10 +1,10 @@
 // integratePoints' two band kernels (PointIntegrationOptions::Kernel): the ray walk (each
 // ray's band once, across its leaves, rays in input order) and the per-leaf slices must give
-// the same volume -- the same observed voxels with the same distances and weights (the
-// kernels share the arithmetic, so the tolerance is only a guard against float rounding), the
-// same view banks, moments and changed blocks -- on random rays, laser lines, rays along the
-// axes and diagonals with exact (tie) distances, leaf borders, every option, bands that cross
-// into leaves that do not exist yet, de-integration and long bands.
+// the same volume -- the same observed voxels with the same distances and weights (bit for
+// bit: the kernels share the arithmetic), the same view banks, moments and changed blocks --
+// on random rays, laser lines, the same lines again up to the weight cap and back, rays along
+// the axes and diagonals with exact (tie) distances, leaf borders, every option, bands that
+// cross into leaves that do not exist yet, de-integration and long bands.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -21,8 +21,10 @@ namespace {
 
 using Kernel = PointIntegrationOptions::Kernel;
 
-// Relative tolerance of distances and weights between the kernels.
-constexpr double kRelTol = 1e-6;
+// Relative tolerance of distances and weights between the kernels: none. The kernels apply
+// the same float operations to each voxel in the same order (the ray walk's windows are
+// built to reproduce the per-leaf kernel's), so they agree bit for bit.
+constexpr double kRelTol = 0;
 
 struct Scan {
   Eigen::Isometry3d T_W_S = Eigen::Isometry3d::Identity();
@@ -184,6 +186,38 @@ TEST(IntegratePointsKernel, LaserLinesSameVolume) {
         laserLine(Eigen::Vector3d(2.0 + 5e-4 * k, 0.3, 1.2), 0.25, 0.35, 0.2 + 0.01 * k, 1943));
   integrateBoth(walk, slices, scans, {});
   EXPECT_GT(expectSameVolume(walk, slices, "laser lines"), 20000u);
+}
+
+TEST(IntegratePointsKernel, RepeatedLinesToTheWeightCapAndBackSameVolume) {
+  // The bench's warm case: the same lines again and again into voxels that exist, up to the weight
+  // cap, with the sensor a fraction of a voxel from the world origin in y (the leaves' frames o -
+  // lo round differently); then every second line de-integrated (voxels emptied and dropped while
+  // their leaf's others stay), then two lines into a volume shifted by half a voxel (new voxels
+  // among existing ones in the same leaves).
+  for (const double voxel_m : {5e-4, 1e-3}) {
+    VolumeConfig c = config(voxel_m, 4);
+    c.max_weight = 3e4f;
+    TsdfVolume walk(c), slices(c);
+    std::vector<Scan> lines;
+    for (int k = 0; k < 6; ++k)
+      lines.push_back(laserLine(Eigen::Vector3d(-0.05 + 0.4 * voxel_m * k, 0.3 * voxel_m, 0.45),
+                                0.3, -0.25, 0.1 + 0.02 * k, 1943));
+    for (int pass = 0; pass < 4; ++pass) integrateBoth(walk, slices, lines, {}, 1);
+    EXPECT_GT(expectSameVolume(walk, slices, "repeated lines " + std::to_string(voxel_m)), 5000u);
+    PointIntegrationOptions deint;
+    deint.deintegrate = true;
+    for (int k = 1; k < 6; k += 2) {
+      integrateBoth(walk, slices, {lines[static_cast<std::size_t>(k)]}, deint,
+                    static_cast<ViewId>(k + 1));
+      integrateBoth(walk, slices, {lines[static_cast<std::size_t>(k)]}, deint,
+                    static_cast<ViewId>(k + 1));
+    }
+    EXPECT_GT(expectSameVolume(walk, slices, "lines removed " + std::to_string(voxel_m)), 5000u);
+    std::vector<Scan> shifted = {lines[0], lines[3]};
+    for (Scan& s : shifted) s.T_W_S.translation() += Eigen::Vector3d(0.5, 0.5, 0.5) * voxel_m;
+    integrateBoth(walk, slices, shifted, {}, 7);
+    EXPECT_GT(expectSameVolume(walk, slices, "shifted lines " + std::to_string(voxel_m)), 5000u);
+  }
 }
 
 TEST(IntegratePointsKernel, AxisAndDiagonalRaysWithExactDistances) {
@@ -363,14 +397,18 @@ TEST(IntegratePointsKernel, ManyViewsAndUnorderedPointsSameVolume) {
 }
 
 TEST(IntegratePointsKernel, LongBandsSameVolume) {
-  // Truncation of 20 voxels: bands cross more leaves than the walk keeps per ray.
-  std::mt19937 rng(61);
-  std::vector<Scan> scans;
-  for (int k = 0; k < 2; ++k)
-    scans.push_back(randomScan(rng, Eigen::Vector3d(1.5, 1.5, 1.5), 0.2, 0.3, 800, true));
-  TsdfVolume walk(config(5e-4, 20)), slices(config(5e-4, 20));
-  integrateBoth(walk, slices, scans, {});
-  EXPECT_GT(expectSameVolume(walk, slices, "long bands"), 1000u);
+  // Truncation of 20 voxels: bands span more than the four leaves per axis of the ray walk's
+  // one-pass frame; of 40 voxels: more than the eight leaves it bins per ray (both go leaf by
+  // leaf).
+  for (const double trunc_voxels : {20.0, 40.0}) {
+    std::mt19937 rng(61);
+    std::vector<Scan> scans;
+    for (int k = 0; k < 2; ++k)
+      scans.push_back(randomScan(rng, Eigen::Vector3d(1.5, 1.5, 1.5), 0.2, 0.3, 800, true));
+    TsdfVolume walk(config(5e-4, trunc_voxels)), slices(config(5e-4, trunc_voxels));
+    integrateBoth(walk, slices, scans, {});
+    EXPECT_GT(expectSameVolume(walk, slices, "long bands " + std::to_string(trunc_voxels)), 1000u);
+  }
 }
 
 TEST(IntegratePointsKernel, AutoMatchesBothAndBadPointsAreSkipped) {
