@@ -12,7 +12,9 @@
 //                   [--scene hall] [--motion longrange] [--frames N] [--tracker-px WxH]
 //                   [--et-min-leds N (E_t reference with N LEDs, 0 = all; default 6)]
 //                   [--start-m S] [--length-m L] [--window T0] [--max-missed N]
-//                   [--no-deblend] [--no-candidates] [--psf-centroid] [--verbose (a line per step)]
+//                   [--no-deblend] [--no-candidates] [--psf-centroid] [--no-temporal]
+//                   [--temporal-window N] [--temporal-degree D]
+//                   [--verbose (a line per step)]
 //                   [--diagnose (per step and tracker, with counts against the truth)]
 #include <unistd.h>
 
@@ -104,6 +106,9 @@ int main(int argc, char** argv) {
   int et_min_leds = 6;
   double start_m = -1, length_m = -1;  // < 0: the simulator's defaults (2 m, 14 m)
   bool diagnose = false, deblend = true, candidates = true, psf_centroid = false;
+  bool temporal = true;
+  int temporal_window = TemporalFilterOptions{}.window_frames;
+  int temporal_degree = TemporalFilterOptions{}.degree;
   int window_frames = LedTrackingOptions{}.window_frames;
   int max_missed = LedTrackingOptions{}.max_missed_frames;
   // The paper's trackers: 5-megapixel cameras behind 16 mm lenses, 50 deg FOV (000, Sect. 3).
@@ -120,6 +125,8 @@ int main(int argc, char** argv) {
       candidates = false;
     else if (a == "--psf-centroid")
       psf_centroid = true;
+    else if (a == "--no-temporal")
+      temporal = false;
     else if (a == "--diagnose")
       diagnose = verbose = true;
     else if (i + 1 < argc && a == "--start-m")
@@ -134,6 +141,10 @@ int main(int argc, char** argv) {
       scene = argv[++i];
     else if (i + 1 < argc && a == "--seed")
       seed = std::stoull(argv[++i]);
+    else if (i + 1 < argc && a == "--temporal-window")
+      temporal_window = std::stoi(argv[++i]);
+    else if (i + 1 < argc && a == "--temporal-degree")
+      temporal_degree = std::stoi(argv[++i]);
     else if (i + 1 < argc && a == "--window")
       window_frames = std::stoi(argv[++i]);
     else if (i + 1 < argc && a == "--max-missed")
@@ -201,6 +212,17 @@ int main(int argc, char** argv) {
   led_options.deblend.enabled = deblend;
   led_options.deblend.psf_centroid = psf_centroid;
   if (psf_centroid) bench::note("  LED centres of unsplit blobs: one-PSF fit");
+  // The matched LEDs' points filtered over time (led_tracking.hpp, TemporalFilterOptions): the
+  // per-frame centroid noise sets E_t far away, and the hand's motion is smooth over seconds.
+  led_options.temporal.enabled = temporal;
+  led_options.temporal.window_frames = temporal_window;
+  led_options.temporal.degree = temporal_degree;
+  if (temporal)
+    bench::note("  LED points: causal degree-%d fit over the last %d frames (gate chi2 %.2f)",
+                led_options.temporal.degree, led_options.temporal.window_frames,
+                led_options.temporal.gate_chi2);
+  else
+    bench::note("  LED points: each frame on its own (--no-temporal)");
   // Ambiguous same-row pairs are reported, and the chain resolves them by the predicted pose.
   led_options.report_candidates = candidates;
   bench::note("  LED deblending: %s", deblend ? "on (k <= 3 PSFs per merged blob)" : "off");
@@ -392,11 +414,13 @@ int main(int argc, char** argv) {
             "  diag t%d: rejected%s split %zu->%zu blobs %zu/%zu tracks %zu/%zu (left aged>=5: "
             "%zu) leds %zu "
             "ambiguous %zu "
-            "rejected_depth %zu row_offset %.3f px; truth: scanner separable %d triangulated %d, "
+            "rejected_depth %zu filter resets %zu row_offset %.3f px; truth: scanner separable %d "
+            "triangulated %d, "
             "wrong pairs %d; separation px:%s; led err mm:%s; dy:%s",
             t + 1, rej.c_str(), f.split_blobs, f.split_components, f.left_blobs, f.right_blobs,
             f.left_tracks, f.right_tracks, aged, f.leds.size(), f.ambiguous, f.rejected_depth,
-            lt.rowOffsetPx(), separable, hit, wrong, seps.c_str(), errs.c_str(), dys.c_str());
+            f.filter_resets, lt.rowOffsetPx(), separable, hit, wrong, seps.c_str(), errs.c_str(),
+            dys.c_str());
       }
     }
     if (k % 30 == 0 || p2->handed_over || verbose) {

@@ -94,6 +94,11 @@ adit_add_test(led_deblend_tests
   SOURCES unit/tracking/test_led_deblend.cpp
   LIBS adit_tracking opencv_core)
 
+# Temporal filtering of the triangulated LEDs.
+adit_add_test(led_temporal_tests
+  SOURCES unit/tracking/test_led_temporal.cpp
+  LIBS adit_tracking)
+
 # The Embree simulator (sources/sim).
 adit_add_test(sim_tests
   SOURCES unit/tracking/test_simulator.cpp

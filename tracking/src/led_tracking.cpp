@@ -442,9 +442,79 @@ StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
   return out;
 }
 
+Status TemporalFilterOptions::validate() const {
+  if (window_frames < 1 || window_frames > 1000)
+    return Status::invalidArgument("window_frames", "must be in [1, 1000]");
+  if (degree < 0 || degree > 3) return Status::invalidArgument("degree", "must be in [0, 3]");
+  if (!positiveFinite(gate_chi2)) return Status::invalidArgument("gate_chi2", "must be positive");
+  if (min_scale_frames < 1) return Status::invalidArgument("min_scale_frames", "must be >= 1");
+  if (!positiveFinite(min_scale)) return Status::invalidArgument("min_scale", "must be positive");
+  if (!positiveFinite(max_reduced_chi2))
+    return Status::invalidArgument("max_reduced_chi2", "must be positive");
+  return Status::ok();
+}
+
+bool fitLedTrajectory(const std::deque<LedStereoTracker::Track::FilterSample>& samples,
+                      std::uint64_t frame, int degree, LedTrajectoryFit& fit) {
+  if (samples.empty() || degree < 0) return false;
+  const int deg = std::min(degree, static_cast<int>(samples.size()) - 1);
+  const int m = deg + 1;  // coefficients per axis
+  // tau = (frame_i - frame) / span keeps the normal equations well conditioned.
+  double span = 1;
+  for (const auto& smp : samples)
+    span = std::max(span, std::abs(static_cast<double>(smp.frame) - static_cast<double>(frame)));
+  // p(tau) = sum_j c_j tau^j (c_j in R^3); normal equations N c = g with the 3 x 3 blocks
+  // N_jk = sum_i tau_i^(j + k) W_i, g_j = sum_i tau_i^j W_i p_i (W_i = C_i^-1).
+  Eigen::MatrixXd N = Eigen::MatrixXd::Zero(3 * m, 3 * m);
+  Eigen::VectorXd g = Eigen::VectorXd::Zero(3 * m);
+  std::vector<Eigen::Matrix3d> W(samples.size());
+  std::vector<double> tau(samples.size());
+  for (std::size_t i = 0; i < samples.size(); ++i) {
+    const auto& smp = samples[i];
+    Eigen::LDLT<Eigen::Matrix3d> ldlt(smp.cov_T);
+    if (ldlt.info() != Eigen::Success || !(ldlt.vectorD().minCoeff() > 0)) return false;
+    W[i] = ldlt.solve(Eigen::Matrix3d::Identity());
+    tau[i] = (static_cast<double>(smp.frame) - static_cast<double>(frame)) / span;
+    double pj = 1;
+    for (int j = 0; j < m; ++j) {
+      double pk = 1;
+      for (int k = 0; k < m; ++k) {
+        N.block<3, 3>(3 * j, 3 * k) += pj * pk * W[i];
+        pk *= tau[i];
+      }
+      g.segment<3>(3 * j) += pj * W[i] * smp.p_T;
+      pj *= tau[i];
+    }
+  }
+  Eigen::LDLT<Eigen::MatrixXd> ldlt(N);
+  if (ldlt.info() != Eigen::Success) return false;
+  const Eigen::VectorXd c = ldlt.solve(g);
+  const Eigen::MatrixXd Ninv = ldlt.solve(Eigen::MatrixXd::Identity(3 * m, 3 * m));
+  if (!c.allFinite() || !Ninv.allFinite()) return false;
+  // The value at tau = 0 is c_0, its covariance N^-1's first block.
+  fit.p_T = c.head<3>();
+  fit.cov_T = 0.5 * (Ninv.topLeftCorner<3, 3>() + Ninv.topLeftCorner<3, 3>().transpose());
+  double chi2 = 0;
+  for (std::size_t i = 0; i < samples.size(); ++i) {
+    Eigen::Vector3d q = Eigen::Vector3d::Zero();
+    double pj = 1;
+    for (int j = 0; j < m; ++j) {
+      q += pj * c.segment<3>(3 * j);
+      pj *= tau[i];
+    }
+    const Eigen::Vector3d r = samples[i].p_T - q;
+    chi2 += r.dot(W[i] * r);
+  }
+  fit.dof = 3 * static_cast<int>(samples.size()) - 3 * m;
+  fit.reduced_chi2 = fit.dof > 0 ? chi2 / fit.dof : 1.0;
+  return fit.p_T.allFinite() && fit.cov_T.allFinite();
+}
+
 Status LedTrackingOptions::validate() const {
   if (Status s = blobs.validate(); !s)
     return Status::invalidArgument("blobs." + s.field(), s.message());
+  if (Status s = temporal.validate(); !s)
+    return Status::invalidArgument("temporal." + s.field(), s.message());
   if (Status s = deblend.validate(); !s)
     return Status::invalidArgument("deblend." + s.field(), s.message());
   if (!positiveFinite(gate_px)) return Status::invalidArgument("gate_px", "must be positive");
@@ -819,6 +889,79 @@ bool LedStereoTracker::pairConsistent(const Track& l, const Track& r) const {
   return z >= options_.min_depth_m && z <= options_.max_depth_m;
 }
 
+bool LedStereoTracker::filterPair(Track& l, const Track& r, std::uint64_t frame,
+                                  LedObservation& o) const {
+  const TemporalFilterOptions& tf = options_.temporal;
+  const auto window = static_cast<std::uint64_t>(tf.window_frames);
+  auto& hist = l.filter;
+  // Adds one point, first gated against the fit of the points before it; true: restarted.
+  const auto add = [&](std::uint64_t f, const Eigen::Vector3d& p, const Eigen::Matrix3d& C) {
+    while (!hist.empty() && hist.front().frame + window <= f) hist.pop_front();
+    bool reset = false;
+    LedTrajectoryFit pred;
+    // The gate needs a prediction of the full degree (fewer points cannot extrapolate the
+    // motion: a point's one predecessor predicts no velocity) with a degree of freedom to spare.
+    if (static_cast<int>(hist.size()) >= tf.degree + 2 &&
+        fitLedTrajectory(hist, f, tf.degree, pred)) {
+      const double scale = static_cast<int>(hist.size()) >= tf.min_scale_frames
+                               ? std::max(l.filter_scale, tf.min_scale)
+                               : 1.0;
+      const Eigen::Vector3d d = p - pred.p_T;
+      const Eigen::Matrix3d S = scale * (C + pred.cov_T);
+      Eigen::LDLT<Eigen::Matrix3d> ldlt(S);
+      const double chi2 = d.dot(ldlt.solve(d));
+      if (!(chi2 <= tf.gate_chi2)) reset = true;
+    }
+    if (reset) {
+      hist.clear();
+      l.filter_scale = 1;
+    }
+    hist.push_back({f, p, C});
+    return reset;
+  };
+  o.raw_p_T = o.p_T;
+  o.raw_cov_T = o.cov_T;
+  if (l.filter_partner != r.id) {
+    // A new pair: start from the common frames the two tracks still hold, gated one by one.
+    hist.clear();
+    l.filter_scale = 1;
+    l.filter_partner = r.id;
+    auto ir = r.samples.begin();
+    for (const Sample& sl : l.samples) {
+      if (sl.frame >= frame) break;
+      while (ir != r.samples.end() && ir->frame < sl.frame) ++ir;
+      if (ir == r.samples.end()) break;
+      if (ir->frame != sl.frame) continue;
+      Eigen::Vector3d p;
+      Eigen::Matrix3d C;
+      if (!triangulateRectifiedLed(geometry_, rect_.R1, sl.px, ir->px, sl.sigma_px, ir->sigma_px, p,
+                                   C))
+        continue;
+      add(sl.frame, p, C);
+    }
+  }
+  bool reset = add(frame, o.p_T, o.cov_T);
+  LedTrajectoryFit fit;
+  if (!fitLedTrajectory(hist, frame, tf.degree, fit)) {
+    o.filtered_frames = 1;
+    return reset;
+  }
+  if (fit.dof > 0 && fit.reduced_chi2 > tf.max_reduced_chi2) {
+    // The window's points scatter more than their covariances allow: not one LED on a smooth
+    // path (two LEDs sharing the track, a centre drifting with a neighbour's merge); its fit
+    // would pass a biased point with an inflated covariance. This frame's point alone.
+    hist.erase(hist.begin(), hist.end() - 1);
+    l.filter_scale = 1;
+    o.filtered_frames = 1;
+    return true;
+  }
+  l.filter_scale = fit.dof > 0 ? fit.reduced_chi2 : 1.0;
+  o.p_T = fit.p_T;
+  o.cov_T = fit.cov_T;
+  o.filtered_frames = static_cast<int>(hist.size());
+  return reset;
+}
+
 double LedStereoTracker::offsetFor(const Track& l) const {
   for (const auto& [id, offset] : local_offset_)
     if (id == l.id) return offset;
@@ -1074,7 +1217,11 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
   }
 
   // Triangulate the pairs seen now.
-  for (const Track& l : left_) {
+  for (Track& l : left_) {
+    if (l.partner == 0) {
+      l.filter.clear();
+      l.filter_partner = 0;
+    }
     if (l.partner == 0 || !l.seenAt(frame)) continue;
     Track* r = findTrack(right_, l.partner);
     if (r == nullptr || !r->seenAt(frame)) continue;
@@ -1094,6 +1241,7 @@ StatusOr<LedFrame> LedStereoTracker::processBlobs(std::int64_t stamp_ns,
     o.descriptor_rms_px = descriptorRms(l, *r, o.descriptor_frames);
     o.matched_since = l.matched_since;
     o.from_split = a.split || b.split;
+    if (options_.temporal.enabled && filterPair(l, *r, frame, o)) ++out.filter_resets;
     out.leds.push_back(o);
   }
   out.left_tracks = left_.size();

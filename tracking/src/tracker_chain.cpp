@@ -345,11 +345,16 @@ Status TrackerChain::addLinkObservation(std::size_t k, const LedFrame& frame,
     if (std::find(exclude_tracks.begin(), exclude_tracks.end(), o.left_track) !=
         exclude_tracks.end())
       continue;
+    // The frame's own triangulation when the LED tracker filtered it over time: the link
+    // averages the stationary LEDs over frames itself, and its scatter test and covariance
+    // (mean_cov / n) assume independent frames, which filtered points are not.
+    const bool filtered = o.filtered_frames > 0;
+    const Eigen::Vector3d& p = filtered ? o.raw_p_T : o.p_T;
     TrackAccumulator& a = link.tracks[o.left_track];
     ++a.n;
-    a.sum += o.p_T;
-    a.sum_outer += o.p_T * o.p_T.transpose();
-    a.sum_cov += o.cov_T;
+    a.sum += p;
+    a.sum_outer += p * p.transpose();
+    a.sum_cov += filtered ? o.raw_cov_T : o.cov_T;
   }
   return Status::ok();
 }

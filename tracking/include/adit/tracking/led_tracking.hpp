@@ -122,6 +122,50 @@ struct BlobDeblend {
 StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
                                   const BlobDetection& detection, const DeblendOptions& options);
 
+// Temporal filtering of the triangulated LEDs (off by default; TemporalFilterOptions::enabled).
+// 000_ffe26f2a8e264b69.txt (Sect. 2.1) triangulates every frame on its own. Far from a tracker
+// that leaves the per-frame centroid noise in every point: at 8 m from a 5 MP tracker with a
+// 0.5 m baseline 0.02 px of disparity (near the centroids' Cramer-Rao bound) is 0.9 mm of depth
+// per LED, and it dominates the tracking error E_t there (bench longrange). The LEDs ride on a
+// hand-held body whose motion is smooth over seconds (15 frames/s), so each matched pair's
+// triangulated point is the value at the newest frame of a causal polynomial fit over its last
+// window_frames points (degree 2: constant acceleration), weighted by the points' covariances;
+// its covariance is the fit's.
+//
+// Why the triangulated point and not the two image centres on their own: the rectified centres
+// are the point's homogeneous coordinates divided by its depth (x = f X / Z), and 1/Z is far
+// from a low-order polynomial over a window of seconds when the body moves along the line of
+// sight (at 8 m and 0.55 m/s the disparity's third derivative is about 0.9 px/s^3: a quadratic
+// over 2 s misses the newest disparity by about 0.06 px, three times the noise it removes),
+// while (X, Y, Z) moves as the hand does. A lag of the whole body (translation, rotation) does
+// not change the distances between its LEDs to first order, which E_t and the pose fit see.
+//
+// Jumps: once the fit holds degree + 2 points, a point whose chi-square distance to the fit's
+// prediction (its covariance plus the
+// prediction's, both scaled by the window's own reduced chi-square once min_scale_frames are in
+// it: the stated centroid sigmas are floored at min_centroid_sigma_px, several times the real
+// noise far away) exceeds gate_chi2 restarts the fit from that point (a merge, a wrong pair, a
+// centre that jumped); so does a new partner (a new pair starts from the common samples the two
+// tracks still hold), and a window whose points scatter about their fit more than their
+// covariances allow (reduced chi-square above max_reduced_chi2: two LEDs sharing a track, a
+// centre drifting with a merge; the stated sigmas are floored, so one LED on a smooth path stays
+// far below 1): that frame's point is output alone. The fit's covariance is not inflated by the
+// scatter: a biased point with a large covariance would pass the chain's gates. A centre that
+// turns from a single blob's into a split blob's (DeblendOptions) or back does not restart the
+// fit: far away blobs flicker between the two from frame to frame, and restarting at every
+// change left nothing to filter (bench longrange, 14 m: 0.84 -> 0.81 mm; kept: 0.51 mm); fitting
+// the two states apart was worse too (0.76 mm).
+struct TemporalFilterOptions {
+  bool enabled = false;
+  int window_frames = 30;   // 2 s at 15 frames/s
+  int degree = 2;           // 0 .. 3; fewer points than degree + 1: the degree they allow
+  double gate_chi2 = 25.0;  // chi-square, 3 dof: 1.5e-5 false restarts per point
+  int min_scale_frames = 8;
+  double min_scale = 0.01;  // lower bound of the reduced chi-square that scales the gate
+  double max_reduced_chi2 = 4.0;
+  Status validate() const;  // names the bad field
+};
+
 struct LedTrackingOptions {
   // Blob detection; elongation limited harder than detectBlobs' default, since two LEDs merged
   // into one blob (far away, or seen edge-on) give a point between them that fits no LED.
@@ -143,6 +187,8 @@ struct LedTrackingOptions {
   // detectBlobs runs without its elongation limit and a blob more elongated than
   // blobs.max_elongation is kept only if it splits.
   DeblendOptions deblend;
+  // Matched pairs' points filtered over time (off by default; see TemporalFilterOptions).
+  TemporalFilterOptions temporal;
   // --- Tracks (per camera, rectified pixels).
   // A track with a velocity claims the nearest blob within this of its prediction.
   double gate_px = 4.0;
@@ -213,6 +259,11 @@ struct LedObservation {
   double descriptor_rms_px = 0;     // RMS of y_l - y_r over them
   std::uint64_t matched_since = 0;  // frame index at which the pair was accepted
   bool from_split = false;          // either centre came from a deblended blob
+  // Points the temporal filter combined into p_T (0: filter off; 1: this frame's alone), and
+  // with the filter on, this frame's own triangulation (the unfiltered p_T and cov_T).
+  int filtered_frames = 0;
+  Eigen::Vector3d raw_p_T = Eigen::Vector3d::Zero();
+  Eigen::Matrix3d raw_cov_T = Eigen::Matrix3d::Zero();
 };
 
 struct LedFrame {
@@ -230,6 +281,7 @@ struct LedFrame {
   std::vector<LedObservation> candidates;
   std::size_t split_blobs = 0;       // blobs (both images) split by deblending into ...
   std::size_t split_components = 0;  // ... this many components
+  std::size_t filter_resets = 0;     // temporal filters restarted by their gate this frame
 };
 
 // Step 1 of the pipeline on one raw image: detectBlobs, then per blob its centre (detectBlobs',
@@ -294,6 +346,16 @@ class LedStereoTracker {
     int missed = 0;
     std::uint64_t partner = 0;  // matched track of the other camera (0 = none)
     std::uint64_t matched_since = 0;
+    // Temporal filter of the pair (left tracks only; TemporalFilterOptions): its points in T,
+    // oldest first, the partner they belong to and the last fit's reduced chi-square.
+    struct FilterSample {
+      std::uint64_t frame = 0;
+      Eigen::Vector3d p_T = Eigen::Vector3d::Zero();
+      Eigen::Matrix3d cov_T = Eigen::Matrix3d::Identity();
+    };
+    std::deque<FilterSample> filter;
+    std::uint64_t filter_partner = 0;
+    double filter_scale = 1;
     bool seenAt(std::uint64_t frame) const {
       return !samples.empty() && samples.back().frame == frame;
     }
@@ -311,6 +373,9 @@ class LedStereoTracker {
   // The row offset for left track l this frame (local estimate, else the global one).
   double offsetFor(const Track& l) const;
   void updateLocalOffsets(std::uint64_t frame);
+  // TemporalFilterOptions: adds this frame's point of the pair (l, r) to l's filter and replaces
+  // o's point and covariance by the filtered ones; returns true when the gate restarted it.
+  bool filterPair(Track& l, const Track& r, std::uint64_t frame, LedObservation& o) const;
 
   StereoRig rig_;
   StereoRectification rect_;
@@ -343,6 +408,20 @@ bool triangulateRectifiedLed(const StereoGeometry& g, const Eigen::Matrix3d& R1,
                              const Eigen::Vector2d& left_px, const Eigen::Vector2d& right_px,
                              double left_sigma_px, double right_sigma_px, Eigen::Vector3d& p_T,
                              Eigen::Matrix3d& cov_T);
+
+// The temporal filter's fit (TemporalFilterOptions): the weighted least-squares polynomial of
+// degree min(degree, samples - 1) through the points (weights: their inverse covariances),
+// evaluated at `frame`. fit.p_T, fit.cov_T (the fit's, not scaled), fit.reduced_chi2 (chi-square
+// of the points per degree of freedom; 1 when there is none). false: no sample, or a singular
+// system. Exposed for tests.
+struct LedTrajectoryFit {
+  Eigen::Vector3d p_T = Eigen::Vector3d::Zero();
+  Eigen::Matrix3d cov_T = Eigen::Matrix3d::Zero();
+  double reduced_chi2 = 1;
+  int dof = 0;
+};
+bool fitLedTrajectory(const std::deque<LedStereoTracker::Track::FilterSample>& samples,
+                      std::uint64_t frame, int degree, LedTrajectoryFit& fit);
 
 // Centroid sigma of a detected blob (see the header comment); floor applied.
 double blobCentroidSigmaPx(const Blob& blob, double noise_dn, double floor_px);
