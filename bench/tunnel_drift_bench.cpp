@@ -111,6 +111,14 @@ struct Options {
   double self_calibrate_lr_check_px = -1;
   double self_calibrate_lr_sigma_px = -1;
   bool self_calibrate_diagnose = false;
+  // --self-calibrate-compare-models: also adjust the same tracks with the other two models and
+  // print each one's rig errors after (CalibrationEffect); the run goes on with --self-calibrate-
+  // model's rigs.
+  bool self_calibrate_compare_models = false;
+  // --self-calibrate-temporal translation|affine: SurveyTrackOptions::temporal_model.
+  std::optional<TemporalModel> self_calibrate_temporal;
+  // --self-calibrate-model full|intrinsics|disparity: SurveyCalibrationOptions::model.
+  SurveyCalibrationModel self_calibrate_model = SurveyCalibrationModel::kFull;
   double self_calibrate_max_depth_m = -1;  // --self-calibrate-max-depth M: max_depth_m
   // --self-calibrate-mounts on|off: SurveyCalibrationOptions::estimate_mounts (default on).
   bool self_calibrate_mounts = true;
@@ -658,14 +666,38 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
       Atb[r] += row * e;
       if (std::abs(e) > 1 && gross_printed < 24) {
         ++gross_printed;
-        std::size_t gross_in_track = 0;
-        for (const SurveyObservation& o2 : t.observations) (void)o2, ++gross_in_track;
+        const std::size_t gross_in_track = t.observations.size();
+        // What the measured right pixel sees (its ray from the true right camera), the depth
+        // range under the left template (15 x 15 px: occlusion boundary?), the row error.
+        const Eigen::Isometry3d T_W_R = T_W_L * rig.T_L_R;
+        const Eigen::Vector3d dR_W = T_W_R.linear() * rig.right.backproject(ob.right_px);
+        const sim::SceneHit hm = scene->intersect(T_W_R.translation(), dR_W);
+        double z_right = -1, dist_m = -1;
+        if (hm.geometry >= 0) {
+          const Eigen::Vector3d Y_W = T_W_R.translation() + hm.t * dR_W;
+          z_right = (T_W_L.inverse() * Y_W).z();
+          dist_m = (Y_W - X_W).norm();
+        }
+        double z_min = 1e9, z_max = 0;
+        for (int dy = -7; dy <= 7; dy += 7)
+          for (int dx = -7; dx <= 7; dx += 7) {
+            const Eigen::Vector3d dp =
+                T_W_L.linear() * rig.left.backproject(ob.left_px + Eigen::Vector2d(dx, dy));
+            const sim::SceneHit hp = scene->intersect(T_W_L.translation(), dp);
+            if (hp.geometry < 0) continue;
+            const double zp = (T_W_L.inverse() * (T_W_L.translation() + hp.t * dp)).z();
+            z_min = std::min(z_min, zp);
+            z_max = std::max(z_max, zp);
+          }
         bench::note(
-            "    gross: rig %zu frame %zu left (%.1f, %.1f) e %+.2f px, z %.2f m, incidence %.0f "
-            "deg, a %+.3f b %+.3f, lr %.3f sigma %.3f slope %.3f resid %.3f, track of %zu",
-            r, ob.frame, ob.left_px.x(), ob.left_px.y(), e, p_L.z(), incidence, a, b,
-            ob.left_right_px, ob.sigma_x_px, std::max(std::abs(ob.slope_x), std::abs(ob.slope_y)),
-            ob.residual_rel, gross_in_track);
+            "    gross: rig %zu frame %zu left (%.1f, %.1f) e %+.2f px (row %+.2f), z %.2f m, "
+            "incidence %.0f deg, a %+.3f b %+.3f, lr %.3f sigma %.3f slope %.3f resid %.3f, "
+            "track of %zu; right pixel sees z %.2f m (%.2f m from the point, geometry %d vs "
+            "%d), template depths %.2f-%.2f m",
+            r, ob.frame, ob.left_px.x(), ob.left_px.y(), e, ob.right_px.y() - uR.y(), p_L.z(),
+            incidence, a, b, ob.left_right_px, ob.sigma_x_px,
+            std::max(std::abs(ob.slope_x), std::abs(ob.slope_y)), ob.residual_rel, gross_in_track,
+            z_right, dist_m, hm.geometry, hit.geometry, z_min, z_max);
       }
       scored.push_back({r, e, ob.left_right_px, ob.sigma_x_px,
                         std::max(std::abs(ob.slope_x), std::abs(ob.slope_y)), ob.residual_rel});
@@ -748,6 +780,132 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
   return 0;
 }
 
+// --self-calibrate-diagnose, the temporal half: each track's left pixel in every frame against
+// the truth's. The track's first stereo observation's left ray (TRUE left camera, TRUE pose) is
+// ray-cast into the scene; that point, projected into the true left camera at every later
+// frame's true pose, is where the track should be (occluded frames skipped). Error = measured -
+// true (raw px), split along the true image motion since the first observation (the flow) and
+// across it; `flow scale` = the least-squares factor eps of e_along = eps |flow| (a track that
+// lags its feature by eps makes the temporal parallax, hence the depth from motion, (1 - eps)
+// times the true one: what the adjustment would take for a depth scale error).
+int diagnoseTracks(const Options& o, const DatasetReader& reader, const SurveyBody& body,
+                   const std::vector<std::int64_t>& stamps, const std::vector<SurveyTrack>& tracks,
+                   const std::string& tag, bench::Report& report) {
+  const std::optional<TruthScene> truth_scene = loadTruthScene(o);
+  if (!truth_scene) return 1;
+  const sim::Scene* scene = truth_scene->scene.get();
+  std::map<std::int64_t, Eigen::Isometry3d> truth;
+  for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
+  sim::VehicleRigConfig vc;
+  vc.width_px = o.width;
+  vc.height_px = o.height;
+  const sim::VehicleRig tr = sim::makeVehicleRig(vc);
+  struct Acc {
+    std::size_t n = 0;
+    double along = 0, across = 0, sq = 0, flow_e = 0, flow_sq = 0;
+    void add(double a, double c, double f) {
+      ++n;
+      along += a;
+      across += c;
+      sq += a * a + c * c;
+      flow_e += a * f;
+      flow_sq += f * f;
+    }
+    std::string str() const {
+      if (n == 0) return " -";
+      char buf[112];
+      const double k = static_cast<double>(n);
+      std::snprintf(buf, sizeof buf, " %zu: %+.3f/%+.3f/%.3f eps %+.4f", n, along / k, across / k,
+                    std::sqrt(sq / k), flow_sq > 0 ? flow_e / flow_sq : 0.0);
+      return buf;
+    }
+  };
+  constexpr int kAges = 9;  // 1..8, 9+
+  const std::vector<double> z_edges = {0, 2, 3.5, 5, 7, 100};
+  const std::vector<double> loom_edges = {0, 0.005, 0.01, 0.02, 0.04, 1e9};  // |z0/zk - 1| / age
+  std::vector<std::vector<Acc>> by_age(tr.rigs.size(), std::vector<Acc>(kAges)),
+      by_z(tr.rigs.size(), std::vector<Acc>(z_edges.size() - 1)),
+      by_loom(tr.rigs.size(), std::vector<Acc>(loom_edges.size() - 1));
+  std::vector<Acc> all(tr.rigs.size());
+  std::vector<std::size_t> gross(tr.rigs.size(), 0), first_missed(tr.rigs.size(), 0);
+  const auto bin = [](const std::vector<double>& edges, double v) {
+    for (std::size_t b = 0; b + 1 < edges.size(); ++b)
+      if (v >= edges[b] && v < edges[b + 1]) return static_cast<int>(b);
+    return -1;
+  };
+  for (const SurveyTrack& t : tracks) {
+    if (t.rig >= tr.rigs.size() || t.observations.size() < 2) continue;
+    const std::size_t r = t.rig;
+    const CameraModel& cam = tr.rigs[r].left;
+    const SurveyObservation& first = t.observations.front();
+    if (first.frame >= stamps.size()) continue;
+    const auto it0 = truth.find(stamps[first.frame]);
+    if (it0 == truth.end()) continue;
+    const Eigen::Isometry3d T0 = it0->second * tr.T_V_L[r];
+    const Eigen::Vector3d dir0 = T0.linear() * cam.backproject(first.left_px);
+    const sim::SceneHit h0 = scene->intersect(T0.translation(), dir0);
+    if (h0.geometry < 0) {
+      ++first_missed[r];
+      continue;
+    }
+    const Eigen::Vector3d X_W = T0.translation() + h0.t * dir0;
+    const double z0 = (T0.inverse() * X_W).z();
+    const Eigen::Vector2d u0 = cam.project(T0.inverse() * X_W);
+    for (std::size_t k = 1; k < t.observations.size(); ++k) {
+      const SurveyObservation& ob = t.observations[k];
+      if (ob.frame >= stamps.size()) continue;
+      const auto it = truth.find(stamps[ob.frame]);
+      if (it == truth.end()) continue;
+      const Eigen::Isometry3d T = it->second * tr.T_V_L[r];
+      const Eigen::Vector3d to_X = X_W - T.translation();
+      const sim::SceneHit h = scene->intersect(T.translation(), to_X);
+      if (h.geometry >= 0 && h.t < 1 - 0.01 / to_X.norm()) continue;  // occluded now
+      const Eigen::Vector3d p_L = T.inverse() * X_W;
+      if (!(p_L.z() > 0.1)) continue;
+      const Eigen::Vector2d u = cam.project(p_L);
+      const Eigen::Vector2d e = ob.left_px - u;
+      const Eigen::Vector2d flow = u - u0;
+      const double f = flow.norm();
+      const Eigen::Vector2d dir = f > 1e-6 ? Eigen::Vector2d(flow / f) : Eigen::Vector2d::UnitX();
+      const double along = e.dot(dir), across = dir.x() * e.y() - dir.y() * e.x();
+      if (e.norm() > 2) {
+        ++gross[r];
+        continue;
+      }
+      const int age = static_cast<int>(std::min<std::size_t>(ob.frame - first.frame, kAges)) - 1;
+      const double loom = std::abs(z0 / p_L.z() - 1) / static_cast<double>(ob.frame - first.frame);
+      all[r].add(along, across, f);
+      if (age >= 0) by_age[r][static_cast<std::size_t>(age)].add(along, across, f);
+      if (int b = bin(z_edges, p_L.z()); b >= 0)
+        by_z[r][static_cast<std::size_t>(b)].add(along, across, f);
+      if (int b = bin(loom_edges, loom); b >= 0)
+        by_loom[r][static_cast<std::size_t>(b)].add(along, across, f);
+    }
+  }
+  bench::note(
+      "  temporal-track diagnosis (left px error vs the track's first observation's true "
+      "point; n: mean along the flow / mean across / rms, eps = flow scale error; |e| > 2 px "
+      "counted as gross)");
+  for (std::size_t r = 0; r < tr.rigs.size(); ++r) {
+    std::string age, z, loom;
+    for (const Acc& a : by_age[r]) age += a.str();
+    for (const Acc& a : by_z[r]) z += a.str();
+    for (const Acc& a : by_loom[r]) loom += a.str();
+    bench::note("    rig %zu all%s; gross %zu; first ray missed %zu", r, all[r].str().c_str(),
+                gross[r], first_missed[r]);
+    bench::note("    rig %zu by age 1..8,9+ frames:%s", r, age.c_str());
+    bench::note("    rig %zu by depth [0,2,3.5,5,7,inf) m:%s", r, z.c_str());
+    bench::note("    rig %zu by looming |z0/z - 1| per frame [0,.005,.01,.02,.04,inf):%s", r,
+                loom.c_str());
+    const std::string suffix = "_rig" + std::to_string(r) + "_" + tag;
+    const double n = static_cast<double>(std::max<std::size_t>(1, all[r].n));
+    report.info("selfcal_track_error_rms_px" + suffix, std::sqrt(all[r].sq / n), 4);
+    report.info("selfcal_track_flow_scale" + suffix,
+                all[r].flow_sq > 0 ? all[r].flow_e / all[r].flow_sq : 0.0, 5);
+  }
+  return 0;
+}
+
 // --self-calibrate N: the rigs refined from the first N frame sets (images only; the truth only
 // scores the result), printed as the calibration error's effect before and after.
 int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag, SurveyBody* body,
@@ -767,14 +925,20 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
   if (o.self_calibrate_track_frames > 0)
     track_options.max_track_frames = o.self_calibrate_track_frames;
   if (o.self_calibrate_lr) track_options.left_right.model = *o.self_calibrate_lr;
+  if (o.self_calibrate_temporal) track_options.temporal_model = *o.self_calibrate_temporal;
   if (o.self_calibrate_lr_check_px > 0)
     track_options.max_left_right_px = o.self_calibrate_lr_check_px;
   if (o.self_calibrate_max_depth_m > 0) track_options.max_depth_m = o.self_calibrate_max_depth_m;
   if (o.self_calibrate_lr_sigma_px >= 0)
     track_options.max_left_right_sigma_px = o.self_calibrate_lr_sigma_px;
-  bench::note("  self-calibration front end: left-right %s, check %.3f px, sigma gate %.3f px",
-              track_options.left_right.model == LeftRightModel::kAffine ? "affine" : "translation",
-              track_options.max_left_right_px, track_options.max_left_right_sigma_px);
+  bench::note(
+      "  self-calibration front end: left-right %s, check %.3f px, sigma gate %.3f px; frame to "
+      "frame %s",
+      track_options.left_right.model == LeftRightModel::kAffine ? "affine" : "translation",
+      track_options.max_left_right_px, track_options.max_left_right_sigma_px,
+      track_options.temporal_model == TemporalModel::kAnchorAffine
+          ? "Lucas-Kanade + affine against the anchor patch"
+          : "Lucas-Kanade (translation)");
   std::vector<std::int64_t> stamps;
   auto builder = SurveyTrackBuilder::create(body->rigs, track_options);
   if (!builder) {
@@ -795,11 +959,13 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
     }
     if (o.progress_every > 0 && k % o.progress_every == 0) {
       std::string line;
-      for (const auto& c : builder->lastCounts())
-        line += " " + std::to_string(c.tracked) + "/" + std::to_string(c.started) + "/" +
-                std::to_string(c.candidates) + "/" + std::to_string(c.stereo) + " (" +
-                std::to_string(c.refine_failed) + "/" + std::to_string(c.check_failed) + "/" +
-                std::to_string(c.other_failed) + ")";
+      for (const auto& c : builder->lastCounts()) {
+        char buf[160];
+        std::snprintf(buf, sizeof buf, " %zu/%zu/%zu/%zu (%zu/%zu/%zu; temporal %zu)", c.tracked,
+                      c.started, c.candidates, c.stereo, c.refine_failed, c.check_failed,
+                      c.other_failed, c.temporal_failed);
+        line += buf;
+      }
       std::fprintf(stderr,
                    "self-calibration frame %lld: tracked/new/candidates/stereo (refused: "
                    "refinement/check/other) per rig%s\n",
@@ -811,10 +977,59 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
   if (o.self_calibrate_diagnose)
     if (int rc = diagnoseLeftRight(o, *reader, *body, stamps, tracks, tag, report); rc != 0)
       return rc;
+  if (o.self_calibrate_diagnose)
+    if (int rc = diagnoseTracks(o, *reader, *body, stamps, tracks, tag, report); rc != 0) return rc;
   SurveyCalibrationOptions calibration_options;
   calibration_options.estimate_mounts = o.self_calibrate_mounts;
-  bench::note("  self-calibration back end: mounts %s",
-              calibration_options.estimate_mounts ? "estimated" : "held at the input");
+  calibration_options.model = o.self_calibrate_model;
+  bench::note(
+      "  self-calibration back end: model %s, mounts %s",
+      o.self_calibrate_model == SurveyCalibrationModel::kFull ? "full"
+      : o.self_calibrate_model == SurveyCalibrationModel::kIntrinsics
+          ? "intrinsics (focal scales, principal points)"
+          : "disparity (one focal scale + the right cx per rig)",
+      calibration_options.estimate_mounts && o.self_calibrate_model == SurveyCalibrationModel::kFull
+          ? "estimated"
+          : "held at the input");
+  if (o.self_calibrate_compare_models) {
+    sim::VehicleRigConfig vc;
+    vc.width_px = o.width;
+    vc.height_px = o.height;
+    const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+    for (SurveyCalibrationModel m :
+         {SurveyCalibrationModel::kFull, SurveyCalibrationModel::kIntrinsics,
+          SurveyCalibrationModel::kDisparity}) {
+      SurveyCalibrationOptions co = calibration_options;
+      co.model = m;
+      const char* name = m == SurveyCalibrationModel::kFull         ? "full"
+                         : m == SurveyCalibrationModel::kIntrinsics ? "intrinsics"
+                                                                    : "disparity";
+      const auto t_m = Clock::now();
+      auto rm = calibrateSurveyRigs(body->rigs, tracks, co);
+      if (!rm) {
+        bench::note("  model %s: refused: %s", name, rm.status().toString().c_str());
+        continue;
+      }
+      std::string line;
+      for (std::size_t r = 0; r < body->rigs.size() && r < truth_rigs.rigs.size(); ++r) {
+        const CalibrationEffect e =
+            calibrationEffect(truth_rigs.rigs[r], rm->rigs[r].rig, truth_rigs.T_V_L[r]);
+        char buf[200];
+        std::snprintf(buf, sizeof buf,
+                      "; rig %zu scale %+.5f, depth error at 2 / 5 m %+.4f / %+.4f %%, disparity "
+                      "offset %+.3f px, residual %.4f m",
+                      r, e.scale_minus_1, 100 * e.depth_error_rel_2m, 100 * e.depth_error_rel_5m,
+                      e.disparity_offset_px, e.residual_rms_m);
+        line += buf;
+        report.info(
+            std::string("selfcal_model_") + name + "_scale_rig" + std::to_string(r) + "_" + tag,
+            e.scale_minus_1, 5);
+      }
+      bench::note("  model %s: %zu estimated, rms %.3f -> %.3f px, %.1f s%s", name,
+                  rm->estimated_index.size(), rm->rms_before_px, rm->rms_after_px,
+                  seconds(t_m, Clock::now()), line.c_str());
+    }
+  }
   auto res = calibrateSurveyRigs(body->rigs, tracks, calibration_options);
   if (!res) {
     std::fprintf(stderr, "tunnel_drift: self-calibration refused: %s\n",
@@ -1496,7 +1711,20 @@ int main(int argc, char** argv) {
       o.self_calibrate_mounts = std::strcmp(argv[++i], "off") != 0;
     else if (arg("--self-calibrate-max-depth"))
       o.self_calibrate_max_depth_m = std::atof(argv[++i]);
-    else if (std::strcmp(argv[i], "--self-calibrate-diagnose") == 0)
+    else if (arg("--self-calibrate-temporal")) {
+      ++i;
+      o.self_calibrate_temporal = std::strcmp(argv[i], "translation") == 0
+                                      ? TemporalModel::kTranslation
+                                      : TemporalModel::kAnchorAffine;
+    } else if (arg("--self-calibrate-model")) {
+      ++i;
+      o.self_calibrate_model =
+          std::strcmp(argv[i], "intrinsics") == 0  ? SurveyCalibrationModel::kIntrinsics
+          : std::strcmp(argv[i], "disparity") == 0 ? SurveyCalibrationModel::kDisparity
+                                                   : SurveyCalibrationModel::kFull;
+    } else if (std::strcmp(argv[i], "--self-calibrate-compare-models") == 0) {
+      o.self_calibrate_compare_models = true;
+    } else if (std::strcmp(argv[i], "--self-calibrate-diagnose") == 0)
       o.self_calibrate_diagnose = true;
     else if (arg("--seed"))
       o.seed = std::strtoull(argv[++i], nullptr, 10);
@@ -1514,6 +1742,8 @@ int main(int argc, char** argv) {
           "N] [--self-calibrate-lr translation|affine] [--self-calibrate-lr-check PX] "
           "[--self-calibrate-lr-sigma PX] [--self-calibrate-max-depth M] "
           "[--self-calibrate-mounts on|off] "
+          "[--self-calibrate-temporal translation|affine] "
+          "[--self-calibrate-model full|intrinsics|disparity] [--self-calibrate-compare-models] "
           "[--self-calibrate-diagnose]\n");
       return 2;
     }

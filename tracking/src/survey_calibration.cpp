@@ -200,15 +200,23 @@ struct Layout {
   }
 };
 
+// tie[k] (when given): the parameter whose column k shares (k itself if none; the tied-to
+// parameter comes first). A tied parameter is estimated with its partner, so `estimated` is read
+// only for untied ones; its correction equals its partner's.
 Layout makeLayout(std::size_t frames, const std::vector<bool>& estimated,
-                  const std::vector<bool>& gauge) {
+                  const std::vector<bool>& gauge, const std::vector<std::size_t>& tie = {}) {
   Layout l;
   l.frames = frames;
   l.gauge = gauge;
   int c = static_cast<int>(6 * (frames - 1));
   l.param_col.assign(estimated.size(), -1);
-  for (std::size_t k = 0; k < estimated.size(); ++k)
+  for (std::size_t k = 0; k < estimated.size(); ++k) {
+    if (k < tie.size() && tie[k] != k) {
+      l.param_col[k] = l.param_col[tie[k]];
+      continue;
+    }
     if (estimated[k]) l.param_col[k] = c++;
+  }
   l.n = c;
   return l;
 }
@@ -680,6 +688,105 @@ std::optional<LeftRightMatch> matchLeftRight(const cv::Mat& left, const cv::Mat&
   return m;
 }
 
+namespace {
+
+// The template of refineAffinePatch: bilinear samples of src at src_px + (u, v), |u|, |v| <= r.
+bool sampleTemplate(const cv::Mat& src, const Eigen::Vector2d& src_px, int r,
+                    std::vector<float>* T) {
+  const int side = 2 * r + 1;
+  T->resize(static_cast<std::size_t>(side * side));
+  std::size_t i = 0;
+  for (int v = -r; v <= r; ++v)
+    for (int u = -r; u <= r; ++u, ++i) {
+      double s;
+      if (!sampleBilinear(src, src_px.x() + u, src_px.y() + v, &s)) return false;
+      (*T)[i] = static_cast<float>(s);
+    }
+  return true;
+}
+
+std::optional<AffinePatchRefinement> refineAffineTemplate(const std::vector<float>& T, int r,
+                                                          const cv::Mat& dst,
+                                                          const Eigen::Vector2d& dst_guess_px,
+                                                          const Eigen::Matrix2d& A0,
+                                                          const AffinePatchOptions& o) {
+  const int side = 2 * r + 1;
+  const auto n = static_cast<std::size_t>(side * side);
+  if (T.size() != n || dst.type() != CV_32FC1 || dst.cols < 4 || dst.rows < 4) return std::nullopt;
+  // Parameters: centre x, y; A - I (a11, a12, a21, a22); gain; offset.
+  Eigen::Matrix<double, 8, 1> p;
+  p << dst_guess_px.x(), dst_guess_px.y(), A0(0, 0) - 1, A0(0, 1), A0(1, 0), A0(1, 1) - 1, 1.0, 0.0;
+  Eigen::Matrix<double, 8, 8> H;
+  Eigen::Matrix<double, 8, 1> g, J;
+  AffinePatchRefinement out;
+  double ssq = 0;
+  for (int it = 0; it < o.max_iterations; ++it) {
+    H.setZero();
+    g.setZero();
+    ssq = 0;
+    const double a11 = 1 + p(2), a12 = p(3), a21 = p(4), a22 = 1 + p(5), gain = p(6), off = p(7);
+    std::size_t i = 0;
+    for (int v = -r; v <= r; ++v)
+      for (int u = -r; u <= r; ++u, ++i) {
+        const double x = p(0) + a11 * u + a12 * v;
+        const double y = p(1) + a21 * u + a22 * v;
+        double D, Dxp, Dxm, Dyp, Dym;
+        if (!sampleBilinear(dst, x, y, &D) || !sampleBilinear(dst, x + 0.5, y, &Dxp) ||
+            !sampleBilinear(dst, x - 0.5, y, &Dxm) || !sampleBilinear(dst, x, y + 0.5, &Dyp) ||
+            !sampleBilinear(dst, x, y - 0.5, &Dym))
+          return std::nullopt;
+        const double gx = gain * (Dxp - Dxm), gy = gain * (Dyp - Dym);
+        const double res = gain * D + off - T[i];
+        J << gx, gy, gx * u, gx * v, gy * u, gy * v, D, 1.0;
+        H.selfadjointView<Eigen::Lower>().rankUpdate(J);
+        g += J * res;
+        ssq += res * res;
+      }
+    const Eigen::Matrix<double, 8, 8> Hf = H.selfadjointView<Eigen::Lower>();
+    const Eigen::LDLT<Eigen::Matrix<double, 8, 8>> ldlt(Hf);
+    if (ldlt.info() != Eigen::Success || !(ldlt.vectorD().minCoeff() > 1e-12)) return std::nullopt;
+    const Eigen::Matrix<double, 8, 1> step = -ldlt.solve(g);
+    if (!step.allFinite()) return std::nullopt;
+    p += step;
+    out.iterations = it + 1;
+    if ((p.head<2>() - dst_guess_px).norm() > o.max_shift_px) return std::nullopt;
+    if (p.segment<4>(2).cwiseAbs().maxCoeff() > o.max_deformation) return std::nullopt;
+    const double move = std::max(step.head<2>().norm(), r * step.segment<4>(2).norm());
+    if (move < o.step_tolerance_px) break;
+  }
+  const Eigen::Matrix<double, 8, 8> Hf = H.selfadjointView<Eigen::Lower>();
+  const Eigen::Matrix<double, 8, 8> C = Hf.inverse();
+  const double s2 = ssq / static_cast<double>(static_cast<int>(n) - 8);
+  out.dst_px = p.head<2>();
+  out.A << 1 + p(2), p(3), p(4), 1 + p(5);
+  out.gain = p(6);
+  out.offset = p(7);
+  out.sigma_px = std::sqrt(std::max(0.0, s2 * std::max(C(0, 0), C(1, 1))));
+  out.rms = std::sqrt(ssq / static_cast<double>(n));
+  double m1 = 0, m2 = 0;
+  for (float t : T) {
+    m1 += t;
+    m2 += static_cast<double>(t) * t;
+  }
+  m1 /= static_cast<double>(n);
+  out.template_std = std::sqrt(std::max(0.0, m2 / static_cast<double>(n) - m1 * m1));
+  if (!out.dst_px.allFinite() || !(out.gain > 0)) return std::nullopt;
+  return out;
+}
+
+}  // namespace
+
+std::optional<AffinePatchRefinement> refineAffinePatch(const cv::Mat& src, const cv::Mat& dst,
+                                                       const Eigen::Vector2d& src_px,
+                                                       const Eigen::Vector2d& dst_guess_px,
+                                                       const Eigen::Matrix2d& A0,
+                                                       const AffinePatchOptions& options) {
+  if (src.type() != CV_32FC1 || options.radius_px < 1) return std::nullopt;
+  std::vector<float> T;
+  if (!sampleTemplate(src, src_px, options.radius_px, &T)) return std::nullopt;
+  return refineAffineTemplate(T, options.radius_px, dst, dst_guess_px, A0, options);
+}
+
 // ---- options --------------------------------------------------------------------------------
 
 Status SurveyTrackOptions::validate() const {
@@ -695,6 +802,16 @@ Status SurveyTrackOptions::validate() const {
   if (klt_levels < 0 || klt_levels > 6) return bad("klt_levels", "must be in [0, 6]");
   if (!(max_forward_backward_px > 0)) return bad("max_forward_backward_px", "must be positive");
   if (max_track_frames < 2) return bad("max_track_frames", "must be at least 2");
+  if (temporal.radius_px < 2 || temporal.radius_px > 15)
+    return bad("temporal.radius_px", "must be in [2, 15]");
+  if (temporal.max_iterations < 1) return bad("temporal.max_iterations", "must be at least 1");
+  if (!(temporal.step_tolerance_px > 0))
+    return bad("temporal.step_tolerance_px", "must be positive");
+  if (!(temporal.max_deformation > 0 && temporal.max_deformation < 1))
+    return bad("temporal.max_deformation", "must be in (0, 1)");
+  if (!(temporal.max_shift_px > 0)) return bad("temporal.max_shift_px", "must be positive");
+  if (!(max_temporal_shift_px > 0)) return bad("max_temporal_shift_px", "must be positive");
+  if (!(max_temporal_residual_rel > 0)) return bad("max_temporal_residual_rel", "must be positive");
   if (template_radius_px < 2 || template_radius_px > 15)
     return bad("template_radius_px", "must be in [2, 15]");
   if (row_search_px < 0 || row_search_px > 10) return bad("row_search_px", "must be in [0, 10]");
@@ -750,6 +867,9 @@ struct SurveyTrackBuilder::Impl {
     cv::Point2f pt;
     float disparity = -1;
     int frames = 0;
+    // kAnchorAffine: the first frame's patch (band-passed float) and the current warp.
+    std::vector<float> anchor;
+    Eigen::Matrix2d A = Eigen::Matrix2d::Identity();
   };
   struct Rig {
     BodyRig body;
@@ -1005,6 +1125,19 @@ Status SurveyTrackBuilder::add(const StereoFrameSet& frame) {
         if (!inside(p1[i])) continue;
         if (rig.live[i].frames + 1 > o.max_track_frames) continue;
         Impl::Live lv = rig.live[i];
+        if (o.temporal_model == TemporalModel::kAnchorAffine) {
+          const Eigen::Vector2d klt(p1[i].x, p1[i].y);
+          const auto a =
+              refineAffineTemplate(lv.anchor, o.temporal.radius_px, Lf, klt, lv.A, o.temporal);
+          if (!a || (a->dst_px - klt).norm() > o.max_temporal_shift_px ||
+              a->rms > o.max_temporal_residual_rel * a->template_std) {
+            ++m.counts[r].temporal_failed;
+            continue;
+          }
+          p1[i] = cv::Point2f(static_cast<float>(a->dst_px.x()), static_cast<float>(a->dst_px.y()));
+          if (!inside(p1[i])) continue;
+          lv.A = a->A;
+        }
         lv.pt = p1[i];
         ++lv.frames;
         kept.push_back(lv);
@@ -1033,6 +1166,9 @@ Status SurveyTrackBuilder::add(const StereoFrameSet& frame) {
         lv.track = m.tracks.size();
         lv.pt = c;
         lv.frames = 1;
+        if (o.temporal_model == TemporalModel::kAnchorAffine &&
+            !sampleTemplate(Lf, Eigen::Vector2d(c.x, c.y), o.temporal.radius_px, &lv.anchor))
+          continue;
         ++m.counts[r].started;
         SurveyTrack t;
         t.rig = r;
@@ -1295,20 +1431,52 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
       always_fixed[b + static_cast<std::size_t>(RigParameter::kRightK2)] = true;
     }
   }
+  // The reduced models (SurveyCalibrationModel): only what moves a rig's depths.
+  std::vector<std::size_t> tie(pr.parameters);
+  std::iota(tie.begin(), tie.end(), std::size_t{0});
+  if (options.model != SurveyCalibrationModel::kFull)
+    for (std::size_t r = 0; r < rigs.size(); ++r) {
+      const std::size_t b = static_cast<std::size_t>(kP) * r;
+      const auto at = [&](RigParameter q) { return b + static_cast<std::size_t>(q); };
+      for (RigParameter q :
+           {RigParameter::kLeftK1, RigParameter::kLeftK2, RigParameter::kRightK1,
+            RigParameter::kRightK2, RigParameter::kRotationX, RigParameter::kRotationY,
+            RigParameter::kRotationZ, RigParameter::kTranslationY, RigParameter::kTranslationZ})
+        always_fixed[at(q)] = true;
+      for (int k = 0; k < kSurveyMountParameters; ++k)
+        always_fixed[b + static_cast<std::size_t>(kMount + k)] = true;
+      if (options.model == SurveyCalibrationModel::kDisparity) {
+        for (RigParameter q :
+             {RigParameter::kLeftCx, RigParameter::kLeftCy, RigParameter::kRightCy})
+          always_fixed[at(q)] = true;
+        tie[at(RigParameter::kRightFocalScale)] = at(RigParameter::kLeftFocalScale);
+      }
+    }
   for (std::size_t k = 0; k < pr.parameters; ++k) estimated[k] = !always_fixed[k];
+  // A tied parameter is estimated exactly when its partner is.
+  const auto syncTies = [&] {
+    for (std::size_t k = 0; k < pr.parameters; ++k)
+      if (tie[k] != k) estimated[k] = estimated[tie[k]];
+  };
+  syncTies();
+  const int pose_columns = static_cast<int>(6 * (frames - 1));
 
   // Observability: the data's information alone (the prior left out). A weak direction is
   // fixed through its largest prior-free parameter; directions whose parameters all have a prior
   // are left to it (they are reported in prior_dominated after the solution).
   const auto analyse = [&](const State& st) {
     for (;;) {
-      const Layout l = makeLayout(frames, estimated, gauge);
+      const Layout l = makeLayout(frames, estimated, gauge, tie);
       const auto [Sm, dH] = sharedInformation(pr, st, l, huber, false);
       const auto ns = Sm.rows();
       if (ns == 0) return 0.0;
-      std::vector<std::size_t> param_of;  // column -> parameter
-      for (std::size_t k = 0; k < pr.parameters; ++k)
-        if (estimated[k]) param_of.push_back(k);
+      // column -> its (first) parameter
+      std::vector<std::size_t> param_of(static_cast<std::size_t>(ns), pr.parameters);
+      for (std::size_t k = 0; k < pr.parameters; ++k) {
+        const int c = l.param_col[k] - pose_columns;
+        if (c >= 0 && param_of[static_cast<std::size_t>(c)] == pr.parameters)
+          param_of[static_cast<std::size_t>(c)] = k;
+      }
       Eigen::VectorXd scale(ns);
       for (Eigen::Index i = 0; i < ns; ++i) scale(i) = 1.0 / std::sqrt(std::max(1e-300, dH(i)));
       const Eigen::MatrixXd Ss = scale.asDiagonal() * Sm * scale.asDiagonal();
@@ -1327,6 +1495,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
         }
         if (pick == pr.parameters) continue;
         estimated[pick] = false;
+        syncTies();
         out.fixed_unobservable.push_back(surveyParameterName(static_cast<int>(pick)));
         fixed_one = true;
         break;
@@ -1341,7 +1510,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   double sigma0 = options.pixel_sigma_px;
   std::size_t outliers = 0;
   for (int round = 0; round <= options.outlier_rounds; ++round) {
-    const Layout l = makeLayout(frames, estimated, gauge);
+    const Layout l = makeLayout(frames, estimated, gauge, tie);
     rep = levenbergMarquardt(pr, &s, l, options, huber);
     out.iterations += rep.iterations;
     if (!rep.converged) {
@@ -1351,8 +1520,8 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
       return Status(StatusCode::kFailedPrecondition, m.str(), "options.max_iterations");
     }
     CostSummary cs = cost(pr, s, huber);
-    std::size_t n_unknowns = 6 * (frames - 1) + 3 * pr.points.size();
-    for (bool e : estimated) n_unknowns += e ? 1 : 0;
+    const std::size_t n_unknowns =
+        6 * (frames - 1) + 3 * pr.points.size() + static_cast<std::size_t>(l.n - pose_columns);
     sigma0 = std::sqrt(cs.weighted_sq /
                        static_cast<double>(std::max<std::size_t>(
                            1, cs.residuals > n_unknowns ? cs.residuals - n_unknowns : 1)));
@@ -1375,7 +1544,7 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   }
 
   // Covariance of the estimated parameters and the final figures.
-  const Layout l = makeLayout(frames, estimated, gauge);
+  const Layout l = makeLayout(frames, estimated, gauge, tie);
   const auto [Sm, dH] = sharedInformation(pr, s, l, huber, true);
   (void)dH;
   const auto ns = Sm.rows();
@@ -1386,12 +1555,12 @@ StatusOr<SurveyCalibrationResult> calibrateSurveyRigs(const std::vector<BodyRig>
   }
   out.estimated = estimated;
   out.sigma = Eigen::VectorXd::Zero(static_cast<Eigen::Index>(pr.parameters));
-  for (std::size_t k = 0, c = 0; k < pr.parameters; ++k)
-    if (estimated[k]) {
-      out.estimated_index.push_back(static_cast<int>(k));
-      const auto ci = static_cast<Eigen::Index>(c++);
-      out.sigma(static_cast<Eigen::Index>(k)) = std::sqrt(std::max(0.0, out.covariance(ci, ci)));
-    }
+  for (std::size_t k = 0; k < pr.parameters; ++k) {
+    if (!estimated[k] || l.param_col[k] < 0) continue;
+    const auto ci = static_cast<Eigen::Index>(l.param_col[k] - pose_columns);
+    if (tie[k] == k) out.estimated_index.push_back(static_cast<int>(k));
+    out.sigma(static_cast<Eigen::Index>(k)) = std::sqrt(std::max(0.0, out.covariance(ci, ci)));
+  }
   for (std::size_t k = 0; k < pr.parameters; ++k) {
     const double info = pr.prior_information(static_cast<Eigen::Index>(k));
     if (!estimated[k] || info <= 0) continue;

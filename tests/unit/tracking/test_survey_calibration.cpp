@@ -12,6 +12,7 @@
 #include <cstdio>
 #include <limits>
 #include <opencv2/imgproc.hpp>
+#include <opencv2/video/tracking.hpp>
 #include <random>
 #include <tuple>
 
@@ -222,6 +223,111 @@ INSTANTIATE_TEST_SUITE_P(SimulatorDefaultErrors, SurveyCalibrationSeeds,
                          ::testing::Values(std::make_tuple(1, true), std::make_tuple(2, true),
                                            std::make_tuple(3, true), std::make_tuple(1, false)));
 
+// The reduced models. kDisparity: the input differs from the truth by exactly what it estimates
+// (per rig both focal lengths scaled by 1 + s, the right camera's cx shifted by dc), so the
+// answer is exact up to the 0.1 px noise; the right focal scale is tied to the left.
+TEST(SurveyCalibration, DisparityModelRecoversOneScaleAndOffsetPerRig) {
+  const sim::VehicleRig truth = trueVehicle();
+  std::vector<BodyRig> input = bodyRigs(truth);
+  const std::array<double, 2> scale = {8e-4, -6e-4}, dcx = {0.3, -0.25};
+  for (std::size_t r = 0; r < input.size(); ++r) {
+    for (CameraModel* c : {&input[r].rig.left, &input[r].rig.right}) {
+      c->fx_px *= 1 + scale[r];
+      c->fy_px *= 1 + scale[r];
+    }
+    input[r].rig.right.cx_px += dcx[r];
+  }
+  std::mt19937_64 rng(11);
+  const Drive drive = forwardDrive(40, 4.0);
+  const std::vector<SurveyTrack> tracks = observe(truth, drive, tunnelPoints(2500, rng), 0.1, rng);
+  SurveyCalibrationOptions options;
+  options.model = SurveyCalibrationModel::kDisparity;
+  options.pixel_sigma_px = 0.1;
+  options.prior = SurveyCalibrationPrior{0, 0, 0, 0, 0, 0, 0, 0};
+  auto res = calibrateSurveyRigs(input, tracks, options);
+  ASSERT_TRUE(res.isOk()) << res.status().toString();
+  EXPECT_TRUE(res->fixed_unobservable.empty());
+  ASSERT_EQ(res->estimated_index.size(), 4u);  // two columns per rig
+  EXPECT_EQ(res->covariance.rows(), 4);
+  for (std::size_t r = 0; r < input.size(); ++r) {
+    const int b = static_cast<int>(r) * kSurveyRigParameters;
+    const auto at = [&](RigParameter q) {
+      return static_cast<Eigen::Index>(b + static_cast<int>(q));
+    };
+    const Eigen::VectorXd truth_corr = rigParameterDifference(input[r].rig, truth.rigs[r]);
+    for (int k = 0; k < kSurveyRigParameters; ++k) {
+      const auto q = static_cast<RigParameter>(k);
+      const bool expected = k < kRigParameterCount &&
+                            (q == RigParameter::kLeftFocalScale ||
+                             q == RigParameter::kRightFocalScale || q == RigParameter::kRightCx);
+      EXPECT_EQ(res->estimated[static_cast<std::size_t>(b + k)], expected)
+          << surveyParameterName(b + k);
+      if (!expected) {
+        EXPECT_NEAR(res->correction(b + k), 0.0, 1e-15) << surveyParameterName(b + k);
+      }
+    }
+    const double fl = res->correction(at(RigParameter::kLeftFocalScale));
+    const double fr = res->correction(at(RigParameter::kRightFocalScale));
+    const double cx = res->correction(at(RigParameter::kRightCx));
+    const double sf = res->sigma(at(RigParameter::kLeftFocalScale));
+    const double sc = res->sigma(at(RigParameter::kRightCx));
+    std::printf(
+        "  rig %zu: focal %+.3e (true %+.3e, sigma %.1e), right cx %+.4f (true %+.4f, "
+        "sigma %.4f)\n",
+        r, fl, truth_corr(static_cast<int>(RigParameter::kLeftFocalScale)), sf, cx,
+        truth_corr(static_cast<int>(RigParameter::kRightCx)), sc);
+    EXPECT_NEAR(fl, fr, 1e-12);
+    EXPECT_EQ(res->sigma(at(RigParameter::kRightFocalScale)), sf);
+    EXPECT_GT(sf, 0);
+    EXPECT_GT(sc, 0);
+    EXPECT_LT(std::abs(fl - truth_corr(static_cast<int>(RigParameter::kLeftFocalScale))), 4 * sf);
+    EXPECT_LT(std::abs(cx - truth_corr(static_cast<int>(RigParameter::kRightCx))), 4 * sc);
+    const double before = relativeDepthErrorRms(truth.rigs[r], input[r].rig);
+    const double after = relativeDepthErrorRms(truth.rigs[r], res->rigs[r].rig);
+    std::printf("  rig %zu: relative depth error rms %.5f -> %.5f\n", r, before, after);
+    EXPECT_LT(5 * after, before);
+  }
+}
+
+// kIntrinsics on the simulator's full calibration error (distortion and the rigs' rotations
+// too): only focal scales and principal points move, the rest stays at the input, and the depth
+// error still drops (it cannot reach the full model's, test above).
+TEST(SurveyCalibration, IntrinsicsModelMovesOnlyFocalScalesAndPrincipalPoints) {
+  const sim::VehicleRig truth = trueVehicle();
+  const std::vector<BodyRig> input = perturbed(truth, 1);
+  std::mt19937_64 rng(101);
+  const Drive drive = forwardDrive(40, 4.0);
+  const std::vector<SurveyTrack> tracks = observe(truth, drive, tunnelPoints(2500, rng), 0.1, rng);
+  SurveyCalibrationOptions options;
+  options.model = SurveyCalibrationModel::kIntrinsics;
+  options.pixel_sigma_px = 0.1;
+  auto res = calibrateSurveyRigs(input, tracks, options);
+  ASSERT_TRUE(res.isOk()) << res.status().toString();
+  double before_ss = 0, after_ss = 0;
+  for (std::size_t r = 0; r < input.size(); ++r) {
+    const int b = static_cast<int>(r) * kSurveyRigParameters;
+    for (int k = 0; k < kSurveyRigParameters; ++k) {
+      const auto q = static_cast<RigParameter>(k);
+      const bool allowed =
+          k < kRigParameterCount &&
+          (q == RigParameter::kLeftFocalScale || q == RigParameter::kRightFocalScale ||
+           q == RigParameter::kLeftCx || q == RigParameter::kLeftCy ||
+           q == RigParameter::kRightCx || q == RigParameter::kRightCy);
+      if (!allowed) {
+        EXPECT_FALSE(res->estimated[static_cast<std::size_t>(b + k)]) << surveyParameterName(b + k);
+        EXPECT_NEAR(res->correction(b + k), 0.0, 1e-15) << surveyParameterName(b + k);
+      }
+    }
+    EXPECT_TRUE(res->rigs[r].T_B_L.isApprox(input[r].T_B_L, 1e-12));
+    const double before = relativeDepthErrorRms(truth.rigs[r], input[r].rig);
+    const double after = relativeDepthErrorRms(truth.rigs[r], res->rigs[r].rig);
+    std::printf("  rig %zu: relative depth error rms %.5f -> %.5f\n", r, before, after);
+    before_ss += before * before;
+    after_ss += after * after;
+  }
+  EXPECT_LT(2 * std::sqrt(after_ss), std::sqrt(before_ss));
+}
+
 // A stretch without left-right matches cuts every track (frames 20 on are seen only by new
 // tracks): the frames after it cannot be chained to frame 0. With allow_segments they form a
 // second segment (its own gauge) and still calibrate the rigs; without, they are left out.
@@ -332,60 +438,79 @@ TEST(SurveyCalibration, BadInputNamesTheField) {
 
 // ---- Left-right patch refinement on a rendered plane (exact answer) --------------------------
 
-// A rectified pair (f, cx, cy, baseline b along x) looking at the plane n . X_L = c, its
-// texture a sum of sinusoids of the plane's own coordinates (wavelengths 4-12 cm: 10-30 px at
-// 2 m fronto-parallel, 5-15 px across a wall at 60 degrees), each pixel the mean of 4 x 4 sub-pixel
-// rays (the sensor's area), then blurred as the front end blurs (sigma 1 px).
+// A plane n . X = c (in the first camera's frame), its texture a sum of sinusoids of the
+// plane's own coordinates (wavelengths 4-12 cm: 10-30 px at 2 m fronto-parallel, 5-15 px across
+// a wall at 60 degrees), seen by pinhole cameras (f, cx, cy) translated by `origin` (no
+// rotation); each pixel the mean of 4 x 4 sub-pixel rays (the sensor's area), then blurred as
+// the front end blurs (sigma 1 px).
+struct TexturedPlane {
+  double f = 500, cx = 160, cy = 120;
+  Eigen::Vector3d n, e1, e2;
+  double c = 0;
+  std::vector<std::array<double, 3>> waves;  // kx, ky, phase
+
+  TexturedPlane(const Eigen::Vector3d& normal, double c_m) : n(normal.normalized()), c(c_m) {
+    e1 = n.unitOrthogonal();
+    e2 = n.cross(e1);
+    std::mt19937_64 rng(7);
+    std::uniform_real_distribution<double> ang(0, 2 * kPi), wl(0.04, 0.12), ph(0, 2 * kPi);
+    for (int i = 0; i < 24; ++i) {
+      const double a = ang(rng), k = 2 * kPi / wl(rng);
+      waves.push_back({k * std::cos(a), k * std::sin(a), ph(rng)});
+    }
+  }
+  // The plane point on the ray of pixel (x, y) of the camera at `origin`.
+  Eigen::Vector3d hit(double x, double y, const Eigen::Vector3d& origin) const {
+    const Eigen::Vector3d r((x - cx) / f, (y - cy) / f, 1.0);
+    return origin + (c - n.dot(origin)) / n.dot(r) * r;
+  }
+  Eigen::Vector2d project(const Eigen::Vector3d& X, const Eigen::Vector3d& origin) const {
+    const Eigen::Vector3d p = X - origin;
+    return {f * p.x() / p.z() + cx, f * p.y() / p.z() + cy};
+  }
+  double texture(const Eigen::Vector3d& X) const {
+    const double u = X.dot(e1), v = X.dot(e2);
+    double t = 0;
+    for (const auto& w : waves) t += std::sin(w[0] * u + w[1] * v + w[2]);
+    return 128 + 12 * t;
+  }
+  // s x s sub-pixel rays per pixel.
+  cv::Mat render(const Eigen::Vector3d& origin, int s = 4) const {
+    cv::Mat img(240, 320, CV_32FC1);
+    const double step = 1.0 / s, first = -0.5 + 0.5 * step;
+    for (int y = 0; y < img.rows; ++y)
+      for (int x = 0; x < img.cols; ++x) {
+        double sum = 0;
+        for (int sy = 0; sy < s; ++sy)
+          for (int sx = 0; sx < s; ++sx)
+            sum += texture(hit(x + first + step * sx, y + first + step * sy, origin));
+        img.at<float>(y, x) = static_cast<float>(sum / (s * s));
+      }
+    cv::GaussianBlur(img, img, cv::Size(0, 0), 1.0);
+    return img;
+  }
+};
+
+// A rectified pair (baseline b along x) looking at the plane.
 struct PlanePair {
   cv::Mat left, right;  // CV_32FC1
   double f = 500, cx = 160, cy = 120, b = 0.3;
   Eigen::Vector3d n;
   double c = 0;
-  // The plane point on the ray of rectified pixel (x, y) of the camera at `origin`.
-  Eigen::Vector3d hit(double x, double y, const Eigen::Vector3d& origin) const {
-    const Eigen::Vector3d r((x - cx) / f, (y - cy) / f, 1.0);
-    return origin + (c - n.dot(origin)) / n.dot(r) * r;
-  }
   double trueDisparity(double x, double y) const {
-    const Eigen::Vector3d X = hit(x, y, Eigen::Vector3d::Zero());
+    const TexturedPlane geometry(n, c);
+    const Eigen::Vector3d X = geometry.hit(x, y, Eigen::Vector3d::Zero());
     return x - (f * (X.x() - b) / X.z() + cx);
   }
 };
 
 PlanePair renderPlane(const Eigen::Vector3d& normal, double c) {
+  const TexturedPlane plane(normal, c);
   PlanePair p;
-  p.n = normal.normalized();
+  p.n = plane.n;
   p.c = c;
-  // A basis of the plane.
-  const Eigen::Vector3d e1 = p.n.unitOrthogonal(), e2 = p.n.cross(e1);
-  std::mt19937_64 rng(7);
-  std::uniform_real_distribution<double> ang(0, 2 * kPi), wl(0.04, 0.12), ph(0, 2 * kPi);
-  std::vector<std::array<double, 3>> waves;  // kx, ky, phase
-  for (int i = 0; i < 24; ++i) {
-    const double a = ang(rng), k = 2 * kPi / wl(rng);
-    waves.push_back({k * std::cos(a), k * std::sin(a), ph(rng)});
-  }
-  const auto texture = [&](const Eigen::Vector3d& X) {
-    const double u = X.dot(e1), v = X.dot(e2);
-    double t = 0;
-    for (const auto& w : waves) t += std::sin(w[0] * u + w[1] * v + w[2]);
-    return 128 + 12 * t;
-  };
-  const auto render = [&](const Eigen::Vector3d& origin) {
-    cv::Mat img(240, 320, CV_32FC1);
-    for (int y = 0; y < img.rows; ++y)
-      for (int x = 0; x < img.cols; ++x) {
-        double sum = 0;
-        for (int sy = 0; sy < 4; ++sy)
-          for (int sx = 0; sx < 4; ++sx)
-            sum += texture(p.hit(x - 0.375 + 0.25 * sx, y - 0.375 + 0.25 * sy, origin));
-        img.at<float>(y, x) = static_cast<float>(sum / 16);
-      }
-    cv::GaussianBlur(img, img, cv::Size(0, 0), 1.0);
-    return img;
-  };
-  p.left = render(Eigen::Vector3d::Zero());
-  p.right = render(Eigen::Vector3d(p.b, 0, 0));
+  p.left = plane.render(Eigen::Vector3d::Zero());
+  p.right = plane.render(Eigen::Vector3d(p.b, 0, 0));
   return p;
 }
 
@@ -515,6 +640,135 @@ TEST(SurveyLeftRight, AffineCheckKeepsTheSlantedWall) {
   EXPECT_GT(pass_af, pass_tr);
 }
 
+// ---- Frame-to-frame tracks on a looming wall (exact answer) ----------------------------------
+
+// A camera driving towards a wall (normal 45 degrees from the optical axis, met at 2 m on the
+// axis) by 6 cm a frame (0.4 m/s at 7 frames/s), 8 frames: every patch grows by 3-4 % a frame and
+// shears. Each point of a grid is tracked as the front end tracks: pyramidal Lucas-Kanade frame
+// to frame on 8-bit images (window 31, 4 levels; measured: rms 1.1 px after 7 frames, up to 3
+// px) and, for kAnchorAffine, each position refined against the frame-0 patch by
+// refineAffinePatch (0.04 px rms: the perspective part of the wall over 15 x 15 px). The truth
+// is the frame-0 ray's wall point projected into each frame.
+struct TrackErrors {
+  double rms = 0, mean_along = 0, max_abs = 0;
+  int n = 0;
+};
+
+std::array<TrackErrors, 2> trackLoomingWall() {
+  const double t = 45 * kPi / 180;
+  const TexturedPlane wall(Eigen::Vector3d(std::sin(t), 0, -std::cos(t)), -2 * std::cos(t));
+  constexpr int kFrames = 8;
+  std::vector<cv::Mat> f32, u8;
+  std::vector<Eigen::Vector3d> origin;
+  for (int k = 0; k < kFrames; ++k) {
+    origin.emplace_back(0, 0, 0.06 * k);
+    f32.push_back(wall.render(origin.back(), 2));
+    cv::Mat b;
+    f32.back().convertTo(b, CV_8U);
+    u8.push_back(b);
+  }
+  std::vector<cv::Point2f> p0;
+  for (int y = 60; y <= 180; y += 12)
+    for (int x = 90; x <= 230; x += 14)
+      p0.emplace_back(static_cast<float>(x), static_cast<float>(y));
+  std::array<TrackErrors, 2> out;  // [0] translation, [1] anchor affine
+  for (int model = 0; model < 2; ++model) {
+    std::vector<cv::Point2f> pts = p0;
+    std::vector<Eigen::Matrix2d> A(p0.size(), Eigen::Matrix2d::Identity());
+    std::vector<bool> alive(p0.size(), true);
+    for (int k = 1; k < kFrames; ++k) {
+      std::vector<cv::Point2f> next;
+      std::vector<unsigned char> st;
+      std::vector<float> err;
+      cv::calcOpticalFlowPyrLK(u8[static_cast<std::size_t>(k - 1)], u8[static_cast<std::size_t>(k)],
+                               pts, next, st, err, cv::Size(31, 31), 4);
+      for (std::size_t i = 0; i < pts.size(); ++i) {
+        if (!st[i]) alive[i] = false;
+        if (!alive[i]) continue;
+        if (model == 1) {
+          const auto a = refineAffinePatch(f32[0], f32[static_cast<std::size_t>(k)],
+                                           Eigen::Vector2d(p0[i].x, p0[i].y),
+                                           Eigen::Vector2d(next[i].x, next[i].y), A[i]);
+          if (!a) {
+            alive[i] = false;
+            continue;
+          }
+          A[i] = a->A;
+          next[i] =
+              cv::Point2f(static_cast<float>(a->dst_px.x()), static_cast<float>(a->dst_px.y()));
+        }
+        pts[i] = next[i];
+      }
+    }
+    TrackErrors& e = out[static_cast<std::size_t>(model)];
+    for (std::size_t i = 0; i < p0.size(); ++i) {
+      if (!alive[i]) continue;
+      const Eigen::Vector3d X = wall.hit(p0[i].x, p0[i].y, origin[0]);
+      const Eigen::Vector2d u = wall.project(X, origin[kFrames - 1]);
+      const Eigen::Vector2d flow = u - Eigen::Vector2d(p0[i].x, p0[i].y);
+      const Eigen::Vector2d d = Eigen::Vector2d(pts[i].x, pts[i].y) - u;
+      e.rms += d.squaredNorm();
+      e.mean_along += flow.norm() > 1e-9 ? d.dot(flow.normalized()) : 0.0;
+      e.max_abs = std::max(e.max_abs, d.norm());
+      ++e.n;
+    }
+    if (e.n > 0) {
+      e.rms = std::sqrt(e.rms / e.n);
+      e.mean_along /= e.n;
+    }
+  }
+  return out;
+}
+
+TEST(SurveyTemporal, AnchorAffineTracksALoomingWallWithoutDrift) {
+  const std::array<TrackErrors, 2> e = trackLoomingWall();
+  std::printf(
+      "looming wall, 7 frames: translation n %d rms %.4f px (mean along the flow %+.4f, max "
+      "%.3f); anchor affine n %d rms %.4f (%+.4f, max %.3f)\n",
+      e[0].n, e[0].rms, e[0].mean_along, e[0].max_abs, e[1].n, e[1].rms, e[1].mean_along,
+      e[1].max_abs);
+  ASSERT_GT(e[0].n, 100);
+  ASSERT_GT(e[1].n, 100);
+  // What is left is the perspective part of a 45-degree wall over 15 x 15 px (not affine).
+  EXPECT_LT(e[1].rms, 0.05);
+  EXPECT_LT(std::abs(e[1].mean_along), 0.01);
+  EXPECT_LT(e[1].max_abs, 0.2);
+  EXPECT_GT(e[0].rms, 10 * e[1].rms);
+}
+
+// The warp itself: a patch scaled by 1.2 and sheared comes back with that A and the exact centre.
+TEST(SurveyTemporal, AffinePatchRecoversAKnownWarp) {
+  const TexturedPlane plane(Eigen::Vector3d(0, 0, 1), 2.0);
+  const cv::Mat src = plane.render(Eigen::Vector3d::Zero());
+  // dst(x) = src(c0 + A^-1 (x - c1)): the src patch at c0 lands at c1 warped by A.
+  Eigen::Matrix2d A;
+  A << 1.2, 0.05, -0.03, 1.15;
+  const Eigen::Vector2d c0(150.3, 118.6), c1(162.8, 111.1);
+  const Eigen::Matrix2d Ai = A.inverse();
+  cv::Mat mapx(src.size(), CV_32FC1), mapy(src.size(), CV_32FC1);
+  for (int y = 0; y < src.rows; ++y)
+    for (int x = 0; x < src.cols; ++x) {
+      const Eigen::Vector2d q = c0 + Ai * (Eigen::Vector2d(x, y) - c1);
+      mapx.at<float>(y, x) = static_cast<float>(q.x());
+      mapy.at<float>(y, x) = static_cast<float>(q.y());
+    }
+  cv::Mat dst;
+  cv::remap(src, dst, mapx, mapy, cv::INTER_CUBIC, cv::BORDER_REPLICATE);
+  dst = 0.8 * dst + 10.0;  // another exposure
+  const auto a = refineAffinePatch(src, dst, c0, c1 + Eigen::Vector2d(0.8, -0.6));
+  ASSERT_TRUE(a.has_value());
+  std::printf("known warp: centre error %.4f px, A error %.4f, gain %.4f\n",
+              (a->dst_px - c1).norm(), (a->A - A).cwiseAbs().maxCoeff(), a->gain);
+  EXPECT_LT((a->dst_px - c1).norm(), 0.02);
+  EXPECT_LT((a->A - A).cwiseAbs().maxCoeff(), 0.01);
+  EXPECT_NEAR(a->gain, 1 / 0.8, 0.04);  // the magnified texture loses a little contrast
+  // Too far from the guess, or beyond the deformation bound: refused.
+  AffinePatchOptions tight;
+  tight.max_deformation = 0.1;
+  EXPECT_FALSE(refineAffinePatch(src, dst, c0, c1, Eigen::Matrix2d::Identity(), tight));
+  EXPECT_FALSE(refineAffinePatch(src, src, Eigen::Vector2d(3, 3), Eigen::Vector2d(3, 3)));
+}
+
 TEST(SurveyLeftRight, BadOptionsNameTheField) {
   SurveyTrackOptions o;
   o.left_right.radius_px = 1;
@@ -525,6 +779,12 @@ TEST(SurveyLeftRight, BadOptionsNameTheField) {
   o = SurveyTrackOptions{};
   o.max_left_right_sigma_px = -1;
   EXPECT_EQ(o.validate().field(), "options.max_left_right_sigma_px");
+  o = SurveyTrackOptions{};
+  o.temporal.max_deformation = 1.0;
+  EXPECT_EQ(o.validate().field(), "options.temporal.max_deformation");
+  o = SurveyTrackOptions{};
+  o.max_temporal_shift_px = 0;
+  EXPECT_EQ(o.validate().field(), "options.max_temporal_shift_px");
   // Wrong image type: refused, not a crash.
   const cv::Mat u8(64, 64, CV_8UC1, cv::Scalar(0));
   EXPECT_FALSE(matchLeftRight(u8, u8, Eigen::Vector2d(32, 32), Eigen::Vector2d(30, 32)));

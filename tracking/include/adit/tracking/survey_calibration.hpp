@@ -20,9 +20,10 @@
 //     unrectifyPoint), band-passed (the vehicle's lamp moves with the cameras, so its smooth
 //     fall-off is not on the rock; the auto exposure changes the gain) and normalised, then
 //     Shi-Tomasi corners on the rectified left image are tracked frame to frame by pyramidal
-//     Lucas-Kanade (forward-backward checked) for at most max_track_frames frames, and matched
-//     into the rectified right image by zero-mean NCC along the row over the horopter
-//     (uniqueness-tested), refined to sub-pixel by an affine Gauss-Newton patch match
+//     Lucas-Kanade (forward-backward checked; kAnchorAffine: each position then refined
+//     against the track's first patch by an affine warp) for at most max_track_frames frames,
+//     and matched into the rectified right image by zero-mean NCC along the row over the
+//     horopter (uniqueness-tested), refined to sub-pixel by an affine Gauss-Newton patch match
 //     (matchLeftRight, LeftRightModel::kAffine; kTranslation: OpenCV's Lucas-Kanade) and
 //     right-to-left checked on the same model. Every observation
 //     is stored in RAW pixel coordinates of both cameras, since the parameters being estimated
@@ -41,6 +42,17 @@
 //     gradient-energy centroid's offset from the patch centre); the right-to-left check
 //     then mostly keeps gross mismatches out (beyond 1 px: 0.8 % of rig 1's matches, 5.7 % of
 //     rig 0's, without the check).
+//     The temporal tracks limited it next (the same diagnosis, 2026-12-14, each track's left
+//     pixel against its first observation's ray-cast point in the true later frames, 0.4 m/s,
+//     250 frame sets): translation-only Lucas-Kanade's error rms grew with the track's age (rig
+//     1: 0.14 / 0.24 / 0.33 / 0.41 / 0.48 / 0.53 / 0.55 px at 1-7 frames) and led the image
+//     motion by 0.3-0.45 % at 3.5-7 m (none below 2 m) -- a depth-dependent parallax error the
+//     adjustment took for a disparity offset (-0.15 px, -0.45 / -0.54 % scale from the TRUE
+//     rigs); it also let tracks slide onto a near occluder's texture (rig 0's 33-67 px
+//     left-right "mismatches": a left pixel on the far floor whose template, 2.5-7.5 m deep,
+//     the near rock dominated). TemporalModel::kAnchorAffine (the default) refines every
+//     position against the track's first patch (refineAffinePatch): rms 0.18-0.23 px at every
+//     age, no lead, those gross matches gone; from the true rigs -0.15 / -0.05 %.
 //  2. calibrateSurveyRigs (back end): a sparse bundle adjustment. Unknowns: per frame the
 //     vehicle pose T_W_B (frame 0 fixed: W = B at frame 0; with allow_segments each further
 //     chained segment has its own W and fixed first frame), per track its point X_W (3-D,
@@ -168,6 +180,43 @@ std::optional<LeftRightMatch> matchLeftRight(const cv::Mat& left, const cv::Mat&
                                              const Eigen::Vector2d& right_guess_px,
                                              const LeftRightRefineOptions& options = {});
 
+// ---- Frame-to-frame patch refinement (the front end's temporal tracks) ---------------------
+// As the vehicle drives on, a feature's patch grows (looming: scale z_0 / z_k between its first
+// frame and frame k) and shears; frame-to-frame translation-only Lucas-Kanade measures the
+// motion of the patch's gradient-energy centroid, so each step moves the tracked point by
+// (centroid offset) x (scale change) and the error adds up along the track. kAnchorAffine
+// refines every Lucas-Kanade position against the track's FIRST patch (its anchor) with a full
+// affine warp x = c + A (u, v) and a brightness gain and offset (Shi & Tomasi's affine
+// feature model): the measured centre is then the anchor patch centre's image for any
+// planar patch, whatever the scale change, and nothing accumulates.
+struct AffinePatchOptions {
+  int radius_px = 7;  // template (2 r + 1)^2
+  int max_iterations = 30;
+  double step_tolerance_px = 1e-3;  // converged when the centre (and r x A's entries) move less
+  double max_deformation = 0.5;     // |A - I| entries beyond this: refused
+  double max_shift_px = 3.0;        // the centre may move this far from the guess
+};
+
+struct AffinePatchRefinement {
+  Eigen::Vector2d dst_px = Eigen::Vector2d::Zero();  // where the source patch's centre lands
+  Eigen::Matrix2d A = Eigen::Matrix2d::Identity();   // d dst / d src around the centre
+  double gain = 1, offset = 0;
+  double sigma_px = 0;      // larger 1-sigma of dst_px's coordinates (Gauss-Newton x residuals)
+  double rms = 0;           // residual rms (image units)
+  double template_std = 0;  // the source patch's standard deviation (image units)
+  int iterations = 0;
+};
+
+// Gauss-Newton refinement of the source patch around src_px (bilinear template) into dst, from
+// dst_guess_px with the warp A0. Images CV_32FC1. nullopt when it leaves the image, diverges
+// beyond the options' bounds or the system is singular.
+std::optional<AffinePatchRefinement> refineAffinePatch(
+    const cv::Mat& src, const cv::Mat& dst, const Eigen::Vector2d& src_px,
+    const Eigen::Vector2d& dst_guess_px, const Eigen::Matrix2d& A0 = Eigen::Matrix2d::Identity(),
+    const AffinePatchOptions& options = {});
+
+enum class TemporalModel { kTranslation, kAnchorAffine };
+
 // One stereo observation of a tracked feature: raw (distorted) pixels of both cameras.
 struct SurveyObservation {
   std::size_t frame = 0;  // index of the frame set (0-based, in add() order)
@@ -201,6 +250,14 @@ struct SurveyTrackOptions {
   // A track is cut after this many frames: frame-to-frame Lucas-Kanade drifts along long tracks
   // (reprojection rms at the true rigs on Edgar 0.38 px at 60 frames, 0.27 px at 8).
   int max_track_frames = 8;
+  // kTranslation: the Lucas-Kanade positions as they are; kAnchorAffine: each refined against
+  // the track's first patch (refineAffinePatch with `temporal`), the track cut when the
+  // refinement fails, lands more than max_temporal_shift_px from Lucas-Kanade or leaves a
+  // residual above max_temporal_residual_rel x the template's standard deviation.
+  TemporalModel temporal_model = TemporalModel::kAnchorAffine;
+  AffinePatchOptions temporal{};
+  double max_temporal_shift_px = 1.0;
+  double max_temporal_residual_rel = 0.6;
   // Left-right matching in the rectified pair: NCC template (2 r + 1)^2 along the row (+-
   // row_search_px rows: the calibration error leaves a small vertical disparity), disparities
   // from the depth range [min_depth_m, max_depth_m].
@@ -242,6 +299,7 @@ class SurveyTrackBuilder {
     // Candidates refused: the sub-pixel refinement failed (or its sigma gate), the
     // right-to-left check, the other tests (shift from the NCC guess, row, disparity range).
     std::size_t refine_failed = 0, check_failed = 0, other_failed = 0;
+    std::size_t temporal_failed = 0;  // tracks cut by the kAnchorAffine refinement
   };
   const std::vector<RigCounts>& lastCounts() const;
   // The tracks so far (finished and live) with at least min_track_frames observations.
@@ -271,7 +329,17 @@ struct SurveyCalibrationPrior {
   double mount_translation_m = 5e-3;
 };
 
+// Which shared parameters are estimated. kFull: all of the header's (per camera focal scale, cx,
+// cy, k1, k2; the right camera's pose; rig r > 0's mount). The reduced models estimate per rig
+// only what a calibration error moves the rig's depths by, everything else held at the input
+// (mounts included): kIntrinsics the two cameras' focal scales and principal points (6 per
+// rig); kDisparity one focal scale shared by both cameras (the depth scale, Z = f b / d) and the
+// right camera's cx (a disparity offset), 2 per rig. Fewer parameters cannot trade against each
+// other (or against the poses) to explain a front-end error as calibration.
+enum class SurveyCalibrationModel { kFull, kIntrinsics, kDisparity };
+
 struct SurveyCalibrationOptions {
+  SurveyCalibrationModel model = SurveyCalibrationModel::kFull;
   SurveyCalibrationPrior prior;
   double prior_dominated_ratio = 0.8;  // see SurveyCalibrationResult::prior_dominated
   bool estimate_k2 = true;
@@ -317,7 +385,8 @@ struct SurveyCalibrationResult {
   std::vector<BodyRig> rigs;  // refined (names and sizes of the input)
   // Per shared parameter: estimated, the correction (refined - input, as rigParameterDifference
   // for the rig part) and its 1-sigma (0 if fixed); covariance over the estimated ones in
-  // index order (estimated_index).
+  // index order (estimated_index; a parameter tied to another by kDisparity -- the right focal
+  // scale to the left -- shares its partner's row and is not listed there).
   std::vector<bool> estimated;
   Eigen::VectorXd correction;
   Eigen::VectorXd sigma;
