@@ -19,6 +19,7 @@
 #include "adit/tracking/calibration.hpp"
 #include "adit/tracking/laser_line.hpp"
 #include "curved_stripe.hpp"
+#include "scanner_rig.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -80,39 +81,13 @@ TEST(LaserLineFast, WindowedEqualsFullRowOnRandomImagesOfEveryWidthClass) {
   EXPECT_GT(compared, 1000);
 }
 
-CameraModel distortedCamera(const std::string& name, double fx) {
-  CameraModel c;
-  c.name = name;
-  c.width_px = 2592;
-  c.height_px = 1944;
-  c.fx_px = fx;
-  c.fy_px = fx * 1.002;
-  c.cx_px = 1290.5;
-  c.cy_px = 975.0;
-  c.distortion = {-0.11, 0.04, 0.0008, -0.0005, 0.002};
-  return c;
-}
-
-StereoRig distortedRig() {
-  StereoRig r;
-  r.name = "scanner";
-  r.left = distortedCamera("left", 3100);
-  r.right = distortedCamera("right", 3120);
-  r.T_L_R = Eigen::Isometry3d::Identity();
-  r.T_L_R.linear() = (Eigen::AngleAxisd(-28 * M_PI / 180, Eigen::Vector3d::UnitY()) *
-                      Eigen::AngleAxisd(0.3 * M_PI / 180, Eigen::Vector3d::UnitX()))
-                         .toRotationMatrix();
-  r.T_L_R.translation() = Eigen::Vector3d(0.2, 0.001, 0.05);
-  return r;
-}
-
 // The four-lane path (closed-form Jacobian, the default) and the scalar one (the central
 // differences run triangulateOne per point) on stripes paired through the rectification of a
 // slightly rotated rig (the paired rays then miss each other by up to a few tenths of a pixel:
 // rejections under the tighter reprojection limits), with a depth limit through the surface
 // (depth rejections), and point counts that are not multiples of four.
 TEST(LaserStereoBatch, SameOutcomesAndPointsAsTheScalarPath) {
-  const StereoRig rig = distortedRig();
+  const StereoRig rig = test::scannerRig();
   StereoRig rotated = rig;
   rotated.T_L_R.linear() =
       rig.T_L_R.linear() * Eigen::AngleAxisd(0.01 * M_PI / 180, Eigen::Vector3d::UnitZ());

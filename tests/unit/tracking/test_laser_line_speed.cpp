@@ -24,6 +24,7 @@
 #include "adit/tracking/sources/sim/simulator.hpp"
 #include "curved_stripe.hpp"
 #include "rendered_stripes.hpp"
+#include "scanner_rig.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -159,38 +160,12 @@ TEST(LaserLineFloatDog, DoubleKernelWindowedEqualsFullRow) {
 
 // ----- Undistortion: a small Newton step ends the iteration -----
 
-CameraModel camera(const std::string& name, double fx, const Distortion& d) {
-  CameraModel c;
-  c.name = name;
-  c.width_px = 2592;
-  c.height_px = 1944;
-  c.fx_px = fx;
-  c.fy_px = fx * 1.002;
-  c.cx_px = 1290.5;
-  c.cy_px = 975.0;
-  c.distortion = d;
-  return c;
-}
-
-StereoRig rigWith(const Distortion& d) {
-  StereoRig r;
-  r.name = "scanner";
-  r.left = camera("left", 3100, d);
-  r.right = camera("right", 3120, d);
-  r.T_L_R = Eigen::Isometry3d::Identity();
-  r.T_L_R.linear() = (Eigen::AngleAxisd(-28 * M_PI / 180, Eigen::Vector3d::UnitY()) *
-                      Eigen::AngleAxisd(0.3 * M_PI / 180, Eigen::Vector3d::UnitX()))
-                         .toRotationMatrix();
-  r.T_L_R.translation() = Eigen::Vector3d(0.2, 0.001, 0.05);
-  return r;
-}
-
 // The rigs: strong distortion (k1 = -0.11 with tangential terms), the bench's k1 = -0.05 and
 // the simulator's scanner with its own default calibration (at 2592 x 1944).
 std::vector<std::pair<std::string, StereoRig>> rigs() {
   std::vector<std::pair<std::string, StereoRig>> out;
-  out.emplace_back("strong", rigWith({-0.11, 0.04, 0.0008, -0.0005, 0.002}));
-  out.emplace_back("k1=-0.05", rigWith({-0.05, 0, 0, 0, 0}));
+  out.emplace_back("strong", test::scannerRig());
+  out.emplace_back("k1=-0.05", test::scannerRig({-0.05, 0, 0, 0, 0}));
   sim::HandheldScannerConfig hc;
   hc.width_px = 2592;
   hc.height_px = 1944;

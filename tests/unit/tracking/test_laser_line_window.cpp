@@ -19,6 +19,7 @@
 #include "adit/tracking/laser_line.hpp"
 #include "curved_stripe.hpp"
 #include "rendered_stripes.hpp"
+#include "scanner_rig.hpp"
 
 namespace adit::tracking {
 namespace {
@@ -397,32 +398,6 @@ TEST(LaserLinePerImageNoise, RejectionsStaySensible) {
 
 // ----- Triangulation with cached rays vs an oracle written from the definitions -----
 
-CameraModel distortedCamera(const std::string& name, double fx) {
-  CameraModel c;
-  c.name = name;
-  c.width_px = 2592;
-  c.height_px = 1944;
-  c.fx_px = fx;
-  c.fy_px = fx * 1.002;
-  c.cx_px = 1290.5;
-  c.cy_px = 975.0;
-  c.distortion = {-0.11, 0.04, 0.0008, -0.0005, 0.002};
-  return c;
-}
-
-StereoRig distortedRig() {
-  StereoRig r;
-  r.name = "scanner";
-  r.left = distortedCamera("left", 3100);
-  r.right = distortedCamera("right", 3120);
-  r.T_L_R = Eigen::Isometry3d::Identity();
-  r.T_L_R.linear() = (Eigen::AngleAxisd(-28 * M_PI / 180, Eigen::Vector3d::UnitY()) *
-                      Eigen::AngleAxisd(0.3 * M_PI / 180, Eigen::Vector3d::UnitX()))
-                         .toRotationMatrix();
-  r.T_L_R.translation() = Eigen::Vector3d(0.2, 0.001, 0.05);
-  return r;
-}
-
 // The midpoint of the two pixel rays with CameraModel::backproject (003 Sect. 3.3).
 bool oracleMidpoint(const StereoRig& rig, const Eigen::Vector2d& l, const Eigen::Vector2d& r,
                     Eigen::Vector3d& p) {
@@ -437,7 +412,7 @@ bool oracleMidpoint(const StereoRig& rig, const Eigen::Vector2d& l, const Eigen:
 }
 
 TEST(LaserStereoFast, CorrespondencesMatchTheOracle) {
-  const StereoRig rig = distortedRig();
+  const StereoRig rig = test::scannerRig();
   std::mt19937 rng(2);
   std::uniform_real_distribution<double> u(-1.0, 1.0);
   std::vector<StereoCorrespondence> pairs;
@@ -483,7 +458,7 @@ TEST(LaserStereoFast, CorrespondencesMatchTheOracle) {
 // guess) gives the points triangulateCorrespondences gives on the correspondences built from
 // rectifyPoints by the documented rule.
 TEST(LaserStereoFast, StripeMatchesCorrespondencesBuiltFromRectifyPoints) {
-  const StereoRig rig = distortedRig();
+  const StereoRig rig = test::scannerRig();
   RectificationOptions ro;
   ro.alpha = 1;
   auto rect = computeRectification(rig, ro);
@@ -551,7 +526,7 @@ TEST(LaserStereoFast, StripeMatchesCorrespondencesBuiltFromRectifyPoints) {
 
 // The midpoint's covariance: the closed-form Jacobian against its central differences.
 TEST(LineTriangulation, ClosedFormJacobianEqualsCentralDifferences) {
-  const StereoRig rig = distortedRig();
+  const StereoRig rig = test::scannerRig();
   std::mt19937 rng(5);
   std::uniform_real_distribution<double> u(-1.0, 1.0);
   std::vector<StereoCorrespondence> pairs;
