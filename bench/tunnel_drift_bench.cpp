@@ -571,6 +571,15 @@ std::optional<TruthScene> loadTruthScene(const Options& o) {
   return TruthScene{std::move(named->description), std::move(*scene)};
 }
 
+// The rigs the simulator rendered with (sim::makeVehicleRig at the dataset's size: ground
+// truth, for scoring and --true-calibration only).
+sim::VehicleRig truthRigs(const Options& o) {
+  sim::VehicleRigConfig vc;
+  vc.width_px = o.width;
+  vc.height_px = o.height;
+  return sim::makeVehicleRig(vc);
+}
+
 // --self-calibrate-diagnose: each stereo observation's right pixel against the truth's (the
 // left raw pixel's ray from the TRUE left camera at the TRUE pose, ray-cast into the scene,
 // the hit projected into the TRUE right camera), by the surface's slant. The left pixel is
@@ -586,10 +595,7 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
   const sim::Scene* scene = truth_scene->scene.get();
   std::map<std::int64_t, Eigen::Isometry3d> truth;
   for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
-  sim::VehicleRigConfig vc;
-  vc.width_px = o.width;
-  vc.height_px = o.height;
-  const sim::VehicleRig tr = sim::makeVehicleRig(vc);
+  const sim::VehicleRig tr = truthRigs(o);
   struct Bin {
     double sum = 0, sq = 0;
     std::vector<double> e;
@@ -796,10 +802,7 @@ int diagnoseTracks(const Options& o, const DatasetReader& reader, const SurveyBo
   const sim::Scene* scene = truth_scene->scene.get();
   std::map<std::int64_t, Eigen::Isometry3d> truth;
   for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
-  sim::VehicleRigConfig vc;
-  vc.width_px = o.width;
-  vc.height_px = o.height;
-  const sim::VehicleRig tr = sim::makeVehicleRig(vc);
+  const sim::VehicleRig tr = truthRigs(o);
   struct Acc {
     std::size_t n = 0;
     double along = 0, across = 0, sq = 0, flow_e = 0, flow_sq = 0;
@@ -992,10 +995,7 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
           ? "estimated"
           : "held at the input");
   if (o.self_calibrate_compare_models) {
-    sim::VehicleRigConfig vc;
-    vc.width_px = o.width;
-    vc.height_px = o.height;
-    const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+    const sim::VehicleRig truth_rigs = truthRigs(o);
     for (SurveyCalibrationModel m :
          {SurveyCalibrationModel::kFull, SurveyCalibrationModel::kIntrinsics,
           SurveyCalibrationModel::kDisparity}) {
@@ -1053,10 +1053,7 @@ int selfCalibrate(const Options& o, const fs::path& dir, const std::string& tag,
   for (const std::string& f : res->prior_dominated) held += " " + f;
   bench::note("  held by the prior (data barely moved them):%s",
               held.empty() ? " none" : held.c_str());
-  sim::VehicleRigConfig vc;
-  vc.width_px = o.width;
-  vc.height_px = o.height;
-  const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+  const sim::VehicleRig truth_rigs = truthRigs(o);
   for (std::size_t r = 0; r < body->rigs.size() && r < truth_rigs.rigs.size(); ++r) {
     const Eigen::VectorXd true_corr = rigParameterDifference(body->rigs[r].rig, truth_rigs.rigs[r]);
     for (int k = 0; k < kSurveyRigParameters; ++k) {
@@ -1138,10 +1135,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   if (o.true_calibration) {
     // The rigs the simulator rendered with (sim::makeVehicleRig at the dataset's size); the
     // mounts T_V_L are the manifest's already (the simulator perturbs only the rigs).
-    sim::VehicleRigConfig vc;
-    vc.width_px = o.width;
-    vc.height_px = o.height;
-    const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+    const sim::VehicleRig truth_rigs = truthRigs(o);
     if (truth_rigs.rigs.size() != body->rigs.size()) {
       std::fprintf(stderr, "tunnel_drift: --true-calibration: rig count differs\n");
       return 1;
@@ -1154,10 +1148,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   }
   std::vector<double> true_offset_px;  // per rig, the calibration error's (0 with the truth)
   {
-    sim::VehicleRigConfig vc;
-    vc.width_px = o.width;
-    vc.height_px = o.height;
-    const sim::VehicleRig truth_rigs = sim::makeVehicleRig(vc);
+    const sim::VehicleRig truth_rigs = truthRigs(o);
     for (std::size_t r = 0; r < std::min(truth_rigs.rigs.size(), body->rigs.size()); ++r) {
       const CalibrationEffect ce =
           calibrationEffect(truth_rigs.rigs[r], body->rigs[r].rig, truth_rigs.T_V_L[r]);

@@ -790,8 +790,16 @@ std::optional<AffinePatchRefinement> refineAffinePatch(const cv::Mat& src, const
 // ---- options --------------------------------------------------------------------------------
 
 Status SurveyTrackOptions::validate() const {
-  const auto bad = [](const char* f, const char* m) {
-    return Status::invalidArgument(std::string("options.") + f, m);
+  const auto bad = [](const std::string& f, const char* m) {
+    return Status::invalidArgument("options." + f, m);
+  };
+  // The two patch refinements (temporal, left-right) share their iteration settings.
+  const auto patchRefinement = [&bad](const auto& p, const std::string& name) {
+    if (p.radius_px < 2 || p.radius_px > 15) return bad(name + ".radius_px", "must be in [2, 15]");
+    if (p.max_iterations < 1) return bad(name + ".max_iterations", "must be at least 1");
+    if (!(p.step_tolerance_px > 0)) return bad(name + ".step_tolerance_px", "must be positive");
+    if (!(p.max_shift_px > 0)) return bad(name + ".max_shift_px", "must be positive");
+    return Status::ok();
   };
   if (max_features_per_rig < 8) return bad("max_features_per_rig", "must be at least 8");
   if (min_distance_px < 1) return bad("min_distance_px", "must be at least 1");
@@ -802,14 +810,9 @@ Status SurveyTrackOptions::validate() const {
   if (klt_levels < 0 || klt_levels > 6) return bad("klt_levels", "must be in [0, 6]");
   if (!(max_forward_backward_px > 0)) return bad("max_forward_backward_px", "must be positive");
   if (max_track_frames < 2) return bad("max_track_frames", "must be at least 2");
-  if (temporal.radius_px < 2 || temporal.radius_px > 15)
-    return bad("temporal.radius_px", "must be in [2, 15]");
-  if (temporal.max_iterations < 1) return bad("temporal.max_iterations", "must be at least 1");
-  if (!(temporal.step_tolerance_px > 0))
-    return bad("temporal.step_tolerance_px", "must be positive");
+  if (Status s = patchRefinement(temporal, "temporal"); !s.isOk()) return s;
   if (!(temporal.max_deformation > 0 && temporal.max_deformation < 1))
     return bad("temporal.max_deformation", "must be in (0, 1)");
-  if (!(temporal.max_shift_px > 0)) return bad("temporal.max_shift_px", "must be positive");
   if (!(max_temporal_shift_px > 0)) return bad("max_temporal_shift_px", "must be positive");
   if (!(max_temporal_residual_rel > 0)) return bad("max_temporal_residual_rel", "must be positive");
   if (template_radius_px < 2 || template_radius_px > 15)
@@ -818,14 +821,9 @@ Status SurveyTrackOptions::validate() const {
   if (!(min_score > 0 && min_score < 1)) return bad("min_score", "must be in (0, 1)");
   if (!(uniqueness_margin >= 0)) return bad("uniqueness_margin", "must not be negative");
   if (!(max_left_right_px > 0)) return bad("max_left_right_px", "must be positive");
-  if (left_right.radius_px < 2 || left_right.radius_px > 15)
-    return bad("left_right.radius_px", "must be in [2, 15]");
-  if (left_right.max_iterations < 1) return bad("left_right.max_iterations", "must be at least 1");
-  if (!(left_right.step_tolerance_px > 0))
-    return bad("left_right.step_tolerance_px", "must be positive");
+  if (Status s = patchRefinement(left_right, "left_right"); !s.isOk()) return s;
   if (!(left_right.max_slope > 0 && left_right.max_slope < 1))
     return bad("left_right.max_slope", "must be in (0, 1)");
-  if (!(left_right.max_shift_px > 0)) return bad("left_right.max_shift_px", "must be positive");
   if (!(max_left_right_sigma_px >= 0))
     return bad("max_left_right_sigma_px", "must not be negative");
   if (!(min_depth_m > 0)) return bad("min_depth_m", "must be positive");
