@@ -571,6 +571,14 @@ std::optional<TruthScene> loadTruthScene(const Options& o) {
   return TruthScene{std::move(named->description), std::move(*scene)};
 }
 
+// The vehicle's true poses by time stamp (ground truth, for scoring only).
+std::map<std::int64_t, Eigen::Isometry3d> truthPoses(const DatasetReader& reader,
+                                                     const SurveyBody& body) {
+  std::map<std::int64_t, Eigen::Isometry3d> truth;
+  for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
+  return truth;
+}
+
 // The rigs the simulator rendered with (sim::makeVehicleRig at the dataset's size: ground
 // truth, for scoring and --true-calibration only).
 sim::VehicleRig truthRigs(const Options& o) {
@@ -593,8 +601,7 @@ int diagnoseLeftRight(const Options& o, const DatasetReader& reader, const Surve
   const std::optional<TruthScene> truth_scene = loadTruthScene(o);
   if (!truth_scene) return 1;
   const sim::Scene* scene = truth_scene->scene.get();
-  std::map<std::int64_t, Eigen::Isometry3d> truth;
-  for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
+  const std::map<std::int64_t, Eigen::Isometry3d> truth = truthPoses(reader, body);
   const sim::VehicleRig tr = truthRigs(o);
   struct Bin {
     double sum = 0, sq = 0;
@@ -800,8 +807,7 @@ int diagnoseTracks(const Options& o, const DatasetReader& reader, const SurveyBo
   const std::optional<TruthScene> truth_scene = loadTruthScene(o);
   if (!truth_scene) return 1;
   const sim::Scene* scene = truth_scene->scene.get();
-  std::map<std::int64_t, Eigen::Isometry3d> truth;
-  for (const GroundTruthPose& p : surveyGroundTruth(reader, body)) truth[p.stamp_ns] = p.T_W_S;
+  const std::map<std::int64_t, Eigen::Isometry3d> truth = truthPoses(reader, body);
   const sim::VehicleRig tr = truthRigs(o);
   struct Acc {
     std::size_t n = 0;
@@ -1164,8 +1170,7 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   if (o.self_calibrate > 0) {
     if (int rc = selfCalibrate(o, *dir, tag, &*body, report); rc != 0) return rc;
   }
-  std::map<std::int64_t, Eigen::Isometry3d> truth;
-  for (const GroundTruthPose& p : surveyGroundTruth(*reader, *body)) truth[p.stamp_ns] = p.T_W_S;
+  const std::map<std::int64_t, Eigen::Isometry3d> truth = truthPoses(*reader, *body);
   auto source = SurveyFrameSource::create(&*reader, *body);
   if (!source) {
     std::fprintf(stderr, "tunnel_drift: %s\n", source.status().toString().c_str());

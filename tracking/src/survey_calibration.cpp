@@ -559,6 +559,20 @@ inline bool sampleBilinear(const cv::Mat& img, double x, double y, double* v) {
   return true;
 }
 
+// The image at (x, y) and its central differences over one pixel (the patch refinements'
+// gradient, so the Gauss-Newton steps of refineStereoPatch and refineAffinePatch agree).
+inline bool sampleWithGradient(const cv::Mat& img, double x, double y, double* v, double* dx,
+                               double* dy) {
+  double xp, xm, yp, ym;
+  if (!sampleBilinear(img, x, y, v) || !sampleBilinear(img, x + 0.5, y, &xp) ||
+      !sampleBilinear(img, x - 0.5, y, &xm) || !sampleBilinear(img, x, y + 0.5, &yp) ||
+      !sampleBilinear(img, x, y - 0.5, &ym))
+    return false;
+  *dx = xp - xm;
+  *dy = yp - ym;
+  return true;
+}
+
 }  // namespace
 
 std::optional<LeftRightRefinement> refineStereoPatch(const cv::Mat& src, const cv::Mat& dst,
@@ -606,12 +620,9 @@ std::optional<LeftRightRefinement> refineStereoPatch(const cv::Mat& src, const c
     for (std::size_t i = 0; i < n; ++i) {
       const double x = p(0) + (1 + sx) * U[i] + sy * V[i];
       const double y = p(1) + V[i];
-      double D, Dxp, Dxm, Dyp, Dym;
-      if (!sampleBilinear(dst, x, y, &D) || !sampleBilinear(dst, x + 0.5, y, &Dxp) ||
-          !sampleBilinear(dst, x - 0.5, y, &Dxm) || !sampleBilinear(dst, x, y + 0.5, &Dyp) ||
-          !sampleBilinear(dst, x, y - 0.5, &Dym))
-        return std::nullopt;
-      const double gx = gain * (Dxp - Dxm), gy = gain * (Dyp - Dym);
+      double D, Dx, Dy;
+      if (!sampleWithGradient(dst, x, y, &D, &Dx, &Dy)) return std::nullopt;
+      const double gx = gain * Dx, gy = gain * Dy;
       const double res = gain * D + off - T[i];
       J(0) = gx;
       J(1) = gy;
@@ -730,12 +741,9 @@ std::optional<AffinePatchRefinement> refineAffineTemplate(const std::vector<floa
       for (int u = -r; u <= r; ++u, ++i) {
         const double x = p(0) + a11 * u + a12 * v;
         const double y = p(1) + a21 * u + a22 * v;
-        double D, Dxp, Dxm, Dyp, Dym;
-        if (!sampleBilinear(dst, x, y, &D) || !sampleBilinear(dst, x + 0.5, y, &Dxp) ||
-            !sampleBilinear(dst, x - 0.5, y, &Dxm) || !sampleBilinear(dst, x, y + 0.5, &Dyp) ||
-            !sampleBilinear(dst, x, y - 0.5, &Dym))
-          return std::nullopt;
-        const double gx = gain * (Dxp - Dxm), gy = gain * (Dyp - Dym);
+        double D, Dx, Dy;
+        if (!sampleWithGradient(dst, x, y, &D, &Dx, &Dy)) return std::nullopt;
+        const double gx = gain * Dx, gy = gain * Dy;
         const double res = gain * D + off - T[i];
         J << gx, gy, gx * u, gx * v, gy * u, gy * v, D, 1.0;
         H.selfadjointView<Eigen::Lower>().rankUpdate(J);
