@@ -82,6 +82,8 @@ struct Options {
   int downsample = -1;      // dense disparity resolution divisor; < 0 = the tracker's default
   std::optional<SgbmMode> sgbm_mode;  // --sgbm-mode 5path|3way|8path|hh4; none = the default
   double max_fused_sigma_m = -1;      // < 0: the tracker's default
+  // --full-res-far M: VisualOdometryConfig::full_resolution_far_depth_m (< 0: the default).
+  double full_resolution_far_depth_m = -1;
   // --dump K DIR: frame set K's rectified left images, disparity and features per rig as PNGs.
   std::int64_t dump_frame = -1;
   fs::path dump_dir;
@@ -433,7 +435,10 @@ struct CoverageBuilder {
         const std::size_t i = static_cast<std::size_t>(v) * static_cast<std::size_t>(left.cols) +
                               static_cast<std::size_t>(u);
         const int nx = std::min(l.cols - 1, (2 * u + factor) / (2 * factor));
-        const float zf = fused.depth_m.ptr<float>(v)[u];
+        // The fused depth: the coarse map's or the far band's full-resolution one (disjoint).
+        float zf = fused.depth_m.ptr<float>(v)[u];
+        if (!std::isfinite(zf) && !fused.depth_full_resolution_m.empty())
+          zf = fused.depth_full_resolution_m.ptr<float>(v)[u];
         DepthPixelCode code = DepthPixelCode::kNoMatch;
         float z = std::numeric_limits<float>::quiet_NaN();
         if (std::isfinite(zf)) {
@@ -1190,6 +1195,10 @@ int runOne(const Options& o, double speed, bench::Report& report) {
   if (o.downsample > 0) config.stereo.downsample = o.downsample;
   if (o.sgbm_mode) config.stereo.sgbm_mode = *o.sgbm_mode;
   if (o.max_fused_sigma_m > 0) config.max_fused_sigma_m = o.max_fused_sigma_m;
+  if (o.full_resolution_far_depth_m >= 0)
+    config.full_resolution_far_depth_m = o.full_resolution_far_depth_m;
+  bench::note("  full-resolution far band from %.2f m (0 = off)",
+              config.full_resolution_far_depth_m);
   if (o.reanchor_m >= 0) config.reanchor_distance_m = o.reanchor_m;
   if (o.offset_calibration) config.estimate_disparity_offset = *o.offset_calibration;
   if (o.offset_apply_sigma_px >= 0)
@@ -1667,6 +1676,8 @@ int main(int argc, char** argv) {
       o.dump_dir = argv[++i];
     } else if (arg("--max-fused-sigma"))
       o.max_fused_sigma_m = std::atof(argv[++i]);
+    else if (arg("--full-res-far"))
+      o.full_resolution_far_depth_m = std::atof(argv[++i]);
     else if (arg("--downsample"))
       o.downsample = std::atoi(argv[++i]);
     else if (arg("--sgbm-mode") && bench::sgbmModeFromName(argv[i + 1]))
@@ -1731,7 +1742,8 @@ int main(int argc, char** argv) {
           "NAME] [--speeds 0.3,0.4,0.5] [--frames N] [--length-m L] [--route-m M] [--width W] "
           "[--height H] [--seed S] [--progress-every N] [--dump K DIR] [--downsample 1|2|4] "
           "[--sgbm-mode 5path|3way|8path|hh4] "
-          "[--max-fused-sigma M] [--stop-after N] [--trace FILE.csv] [--true-calibration] "
+          "[--max-fused-sigma M] [--full-res-far M] [--stop-after N] [--trace FILE.csv] "
+          "[--true-calibration] "
           "[--offset-calibration on|off] [--offset-apply-sigma S] "
           "[--reanchor-m M] [--diagnose-map] [--mesh-min-weight W] "
           "[--mesh-weight-sweep W1,W2,...] [--self-calibrate N] [--self-calibrate-track-frames "

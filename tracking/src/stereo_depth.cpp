@@ -704,6 +704,108 @@ StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& r
   return r;
 }
 
+Status FarBandOptions::validate() const {
+  if (max_disparity_px < 1) return Status::invalidArgument("max_disparity_px", "must be >= 1");
+  if (!(max_difference_px >= 0) || !std::isfinite(max_difference_px))
+    return Status::invalidArgument("max_difference_px", "must be >= 0 and finite");
+  return Status::ok();
+}
+
+StatusOr<DisparityResult> computeFarBandDisparity(const cv::Mat& left, const cv::Mat& right,
+                                                  const DisparityResult& coarse,
+                                                  const StereoMatchingOptions& options,
+                                                  const FarBandOptions& band) {
+  StereoMatchingOptions fine = options;
+  fine.downsample = 1;
+  fine.fill_holes = false;
+  fine.probe_search_range = false;
+  if (Status s = checkPair(left, right, fine); !s) return s;
+  if (Status s = band.validate(); !s) return s;
+  if (coarse.disparity_px.size() != left.size() || coarse.disparity_px.type() != CV_32FC1 ||
+      coarse.flags.size() != left.size() || coarse.flags.type() != CV_8UC1) {
+    return Status::invalidArgument("coarse", "must be a disparity result of the pair's size");
+  }
+  const int w = left.cols, h = left.rows;
+  DisparityResult out;
+  out.disparity_px = cv::Mat(h, w, CV_32FC1, cv::Scalar(kNaN));
+  out.flags = cv::Mat(h, w, CV_8UC1, cv::Scalar(kDisparityNone));
+  // The band's coarse pixels and their bounding box.
+  const float band_max = static_cast<float>(band.max_disparity_px);
+  int u0 = w, u1 = -1, v0 = h, v1 = -1;
+  for (int v = 0; v < h; ++v) {
+    const float* d = coarse.disparity_px.ptr<float>(v);
+    const std::uint8_t* f = coarse.flags.ptr<std::uint8_t>(v);
+    for (int u = 0; u < w; ++u)
+      if (f[u] == kDisparityMeasured && d[u] <= band_max) {
+        u0 = std::min(u0, u);
+        u1 = std::max(u1, u);
+        v0 = std::min(v0, v);
+        v1 = std::max(v1, v);
+      }
+  }
+  if (u1 < 0 || band.max_disparity_px <= options.min_disparity_px) return out;
+  // The search reaches a little beyond the band (as lr_narrow_right_search does), so a band
+  // pixel whose best full-resolution match lies just outside is found there and fails the
+  // agreement test rather than taking the best inside.
+  const int margin_px =
+      static_cast<int>(std::ceil(band.max_difference_px - 1e-9)) + kRightSearchMarginPx;
+  fine.max_disparity_px =
+      std::min(options.max_disparity_px,
+               std::max(options.min_disparity_px + 1, band.max_disparity_px + margin_px));
+  // The crop: the box, widened by the matching window and the speckle/aggregation context
+  // (kCropContextPx) on every side, and on the left by the search range, so every band pixel's
+  // matches in the right image lie inside the crop (the pad then only covers the context).
+  constexpr int kCropContextPx = 16;
+  const int context = kCropContextPx + options.block_size_px;
+  const int cu0 = std::max(0, u0 - fine.max_disparity_px - context);
+  const int cu1 = std::min(w, u1 + 1 + context);
+  const int cv0 = std::max(0, v0 - context);
+  const int cv1 = std::min(h, v1 + 1 + context);
+  const cv::Rect crop(cu0, cv0, cu1 - cu0, cv1 - cv0);
+  if (crop.width < 2 * options.block_size_px || crop.height < 2 * options.block_size_px) return out;
+  const cv::Mat lc = left(crop), rc = right(crop);
+  cv::Mat df_map, ff_map;  // the crop's full-resolution disparities and flags
+  std::optional<SubpixelRefiner> refiner;
+  if (band.left_right_check) {
+    auto matched = computeDisparity(lc, rc, fine);
+    if (!matched) return matched.status();
+    df_map = matched->disparity_px;
+    ff_map = matched->flags;
+  } else {
+    // One-way match and speckle filter; the sub-pixel refinement below only at the band's
+    // pixels that the agreement test can still accept.
+    StereoMatchingOptions one = fine;
+    one.subpixel_refine_iterations = 0;
+    df_map = oneWay(lc, rc, one);
+    if (fine.subpixel && fine.subpixel_refine_iterations > 0) refiner.emplace(lc, rc, fine);
+  }
+  const float max_diff = static_cast<float>(band.max_difference_px);
+  // The refinement moves a disparity by at most kRefineMaxStepPx: beyond max_diff + that, the
+  // match cannot agree.
+  const float pre_diff = max_diff + static_cast<float>(refiner ? kRefineMaxStepPx : 0.0);
+  for (int v = v0; v <= v1; ++v) {
+    const float* dc = coarse.disparity_px.ptr<float>(v);
+    const std::uint8_t* fc = coarse.flags.ptr<std::uint8_t>(v);
+    const float* df = df_map.ptr<float>(v - cv0);
+    const std::uint8_t* ff = ff_map.empty() ? nullptr : ff_map.ptr<std::uint8_t>(v - cv0);
+    float* d = out.disparity_px.ptr<float>(v);
+    std::uint8_t* f = out.flags.ptr<std::uint8_t>(v);
+    for (int u = u0; u <= u1; ++u) {
+      if (fc[u] != kDisparityMeasured || !(dc[u] <= band_max)) continue;
+      const int x = u - cu0;
+      if (ff != nullptr && ff[x] != kDisparityMeasured) continue;
+      float value = df[x];
+      if (!(std::abs(value - dc[u]) <= pre_diff)) continue;  // also NaN: no match
+      if (refiner) value = refiner->refine(x, v - cv0, value);
+      if (!(std::abs(value - dc[u]) <= max_diff)) continue;
+      d[u] = value;
+      f[u] = kDisparityMeasured;
+      ++out.measured;
+    }
+  }
+  return out;
+}
+
 Status StereoGeometry::validate() const {
   auto positive = [](double x) { return std::isfinite(x) && x > 0; };
   if (!positive(fx_px)) return Status::invalidArgument("fx_px", "must be positive");

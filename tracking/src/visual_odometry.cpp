@@ -121,6 +121,9 @@ Status VisualOdometryConfig::validate() const {
   if (!(map_max_sigma_m > 0) || !std::isfinite(map_max_sigma_m)) {
     return Status::invalidArgument("map_max_sigma_m", "must be positive and finite");
   }
+  if (!(full_resolution_far_depth_m >= 0) || !std::isfinite(full_resolution_far_depth_m)) {
+    return Status::invalidArgument("full_resolution_far_depth_m", "must be >= 0 and finite");
+  }
   if (horopter_from_depth_range && !(min_depth_m > 0 && min_depth_m < max_depth_m)) {
     return Status::invalidArgument("min_depth_m", "must be in (0, max_depth_m)");
   }
@@ -222,8 +225,20 @@ Status fuseRigDepth(mapping::TsdfVolume& volume, const RigDepth& d, mapping::Vie
   o.weights.focal_px = d.focal_px;
   o.weights.baseline_m = d.baseline_m;
   o.weights.sigma_disparity_px = d.sigma_disparity_px;
-  auto changed =
-      mapping::integrateDepth(volume, image, d.intrinsics, T_W_Cr ? *T_W_Cr : d.T_W_Cr, o);
+  const Eigen::Isometry3d& pose = T_W_Cr ? *T_W_Cr : d.T_W_Cr;
+  auto changed = mapping::integrateDepth(volume, image, d.intrinsics, pose, o);
+  if (!changed) return changed.status();
+  if (d.depth_full_resolution_m.empty()) return Status::ok();
+  // The far band's full-resolution pixels: disjoint from depth_m's, so one more projective pass
+  // with their own noise is the per-pixel weight of a single pass (each voxel reads one pixel).
+  if (d.depth_full_resolution_m.type() != CV_32FC1 || !d.depth_full_resolution_m.isContinuous() ||
+      d.depth_full_resolution_m.size() != d.depth_m.size()) {
+    return Status::invalidArgument("depth_full_resolution_m",
+                                   "must be a continuous CV_32FC1 image of depth_m's size");
+  }
+  image.depth_m = d.depth_full_resolution_m.ptr<float>();
+  o.weights.sigma_disparity_px = d.sigma_disparity_full_resolution_px;
+  changed = mapping::integrateDepth(volume, image, d.intrinsics, pose, o);
   return changed ? Status::ok() : changed.status();
 }
 
@@ -544,12 +559,15 @@ struct RigState {
   cv::Mat left_rect, right_rect;  // reused between frames
   cv::Mat left_f32;               // left_rect as float, for the correlation (reused)
   StereoMatchingOptions stereo;   // config.stereo with this rig's horopter
+  // config.full_resolution_far_depth_m's band for this rig; nullopt when off.
+  std::optional<FarBandOptions> far_band;
 };
 
 struct RigFrame {
   DisparityResult disparity;
   RigFeatures features;
   cv::Mat depth_m;
+  cv::Mat depth_full_resolution_m;  // empty unless the rig has a far band
   Status status;
 };
 
@@ -770,29 +788,60 @@ StatusOr<std::vector<RigFrame>> VisualOdometryImpl::perRig(const StereoFrameSet&
       return;
     }
     rf.features = std::move(*feats);
+    // The far band at full resolution (config full_resolution_far_depth_m): for the map only,
+    // so the features above keep the coarse map.
+    std::optional<DisparityResult> far;
+    if (rs.far_band) {
+      auto fd = computeFarBandDisparity(rs.left_rect, rs.right_rect, rf.disparity, rs.stereo,
+                                        *rs.far_band);
+      if (!fd) {
+        rf.status = fd.status();
+        return;
+      }
+      far = std::move(*fd);
+    }
     // Depth of the measured pixels only (filled disparities are not measurements).
     const StereoGeometry& g = rs.geometry;
-    rf.depth_m.create(rf.disparity.disparity_px.size(), CV_32FC1);
+    const cv::Size size = rf.disparity.disparity_px.size();
+    rf.depth_m.create(size, CV_32FC1);
+    if (far) rf.depth_full_resolution_m.create(size, CV_32FC1);
     const float fb = static_cast<float>(g.fx_px * g.baseline_m);
     // The disparity offset as calibrated plus the self-calibrated correction (see the config).
     const float doffs = static_cast<float>(g.doffs_px + offset_applied_[k]);
     // Fused depth: up to max_depth_m and only where the dense map's 1-sigma depth noise,
-    // z^2 s_d / (f b), stays within max_fused_sigma_m.
-    const double sigma_d = config_.noise.sigma_disparity_px * config_.stereo.downsample;
-    const float max_depth = static_cast<float>(
-        std::min(config_.max_depth_m,
-                 std::sqrt(config_.max_fused_sigma_m * g.fx_px * g.baseline_m / sigma_d)));
-    for (int y = 0; y < rf.depth_m.rows; ++y) {
+    // z^2 s_d / (f b), stays within max_fused_sigma_m (s_d at the map's own resolution).
+    const auto maxDepth = [&](double sigma_d) {
+      return static_cast<float>(
+          std::min(config_.max_depth_m,
+                   std::sqrt(config_.max_fused_sigma_m * g.fx_px * g.baseline_m / sigma_d)));
+    };
+    const float max_depth = maxDepth(config_.noise.sigma_disparity_px * config_.stereo.downsample);
+    const float max_depth_full = maxDepth(config_.noise.sigma_disparity_px);
+    constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
+    for (int y = 0; y < size.height; ++y) {
       const float* d = rf.disparity.disparity_px.ptr<float>(y);
       const std::uint8_t* f = rf.disparity.flags.ptr<std::uint8_t>(y);
+      const float* d_far = far ? far->disparity_px.ptr<float>(y) : nullptr;
+      const std::uint8_t* f_far = far ? far->flags.ptr<std::uint8_t>(y) : nullptr;
       float* z = rf.depth_m.ptr<float>(y);
-      for (int x = 0; x < rf.depth_m.cols; ++x) {
-        float v = std::numeric_limits<float>::quiet_NaN();
+      float* z_far = far ? rf.depth_full_resolution_m.ptr<float>(y) : nullptr;
+      for (int x = 0; x < size.width; ++x) {
+        z[x] = kNaN;
+        if (z_far != nullptr) {
+          z_far[x] = kNaN;
+          if (f_far[x] == kDisparityMeasured) {
+            // The full-resolution value replaces the coarse one (never both: one measurement).
+            if (d_far[x] + doffs > 0) {
+              const float depth = fb / (d_far[x] + doffs);
+              if (depth <= max_depth_full) z_far[x] = depth;
+            }
+            continue;
+          }
+        }
         if (f[x] == kDisparityMeasured && d[x] + doffs > 0) {
           const float depth = fb / (d[x] + doffs);
-          if (depth <= max_depth) v = depth;
+          if (depth <= max_depth) z[x] = depth;
         }
-        z[x] = v;
       }
     }
   });
@@ -1247,6 +1296,8 @@ StatusOr<TrackedFrame> VisualOdometryImpl::process(const StereoFrameSet& frames)
       d.baseline_m = rigs_[k].geometry.baseline_m;
       // The dense map's disparity noise: the matcher's at its own resolution.
       d.sigma_disparity_px = config_.noise.sigma_disparity_px * config_.stereo.downsample;
+      d.depth_full_resolution_m = rig_frames[k].depth_full_resolution_m;
+      d.sigma_disparity_full_resolution_px = config_.noise.sigma_disparity_px;
       out.depth.push_back(std::move(d));
       ff.rigs.push_back(std::move(rig_frames[k].features));
     }
@@ -1418,7 +1469,7 @@ StatusOr<std::unique_ptr<VisualOdometry>> VisualOdometry::create(const VisualOdo
       return Status(rect.status().code(), rect.status().message(),
                     "rigs[" + std::to_string(k) + "].rig." + rect.status().field());
     }
-    RigState rs{std::move(*rect), {}, {}, {}, {}, {}, {}, config.stereo};
+    RigState rs{std::move(*rect), {}, {}, {}, {}, {}, {}, config.stereo, std::nullopt};
     rs.geometry = rs.rectifier.geometry();
     if (config.horopter_from_depth_range) {
       auto horopter = stereoOptionsForDepthRange(config.stereo, rs.geometry, config.min_depth_m,
@@ -1428,6 +1479,15 @@ StatusOr<std::unique_ptr<VisualOdometry>> VisualOdometry::create(const VisualOdo
             "min_depth_m", "rig " + std::to_string(k) + ": " + horopter.status().message());
       }
       rs.stereo = *horopter;
+    }
+    if (config.full_resolution_far_depth_m > 0 && config.stereo.downsample > 1) {
+      // The far band: disparities of depths from full_resolution_far_depth_m out (floor: a
+      // pixel just nearer than the threshold stays coarse).
+      FarBandOptions band;
+      band.max_disparity_px = static_cast<int>(std::floor(
+          rs.geometry.fx_px * rs.geometry.baseline_m / config.full_resolution_far_depth_m -
+          rs.geometry.doffs_px));
+      if (band.max_disparity_px > rs.stereo.min_disparity_px) rs.far_band = band;
     }
     // OpenCV's R1 takes points of the unrectified left camera L into the rectified Cr.
     Eigen::Isometry3d T_L_Cr = Eigen::Isometry3d::Identity();

@@ -202,6 +202,116 @@ TEST(StereoDepth, DownsampledMatchingComesBackAtFullSize) {
   EXPECT_EQ(computeDisparity(left, right, o).status().field(), "downsample");
 }
 
+// Adds seeded Gaussian read noise to an 8-bit image.
+cv::Mat withNoise(const cv::Mat& image, double sigma, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<double> n(0, sigma);
+  cv::Mat out = image.clone();
+  for (int v = 0; v < out.rows; ++v)
+    for (int u = 0; u < out.cols; ++u)
+      out.at<std::uint8_t>(v, u) =
+          cv::saturate_cast<std::uint8_t>(out.at<std::uint8_t>(v, u) + n(rng));
+  return out;
+}
+
+TEST(StereoDepth, FarBandAtFullResolutionHalvesTheFarNoiseAndKeepsNearPixelsOut) {
+  // A far plane at a known disparity of 30.3 px (full resolution) behind a near slab at 70 px,
+  // with read noise. The half-resolution map measures both; the far band [20, 40] px re-matched
+  // at full resolution gives the plane's disparity with less error, leaves the slab (outside the
+  // band) and every pixel the coarse map did not measure alone, and drops a pixel whose coarse
+  // disparity disagrees (an injected 3 px error).
+  const Texture bg(11), fg(12);
+  const int w = 320, h = 160;
+  const double d_bg = 30.3;
+  const int d_fg = 70, fg_begin = 200, fg_end = 300;
+  cv::Mat left(h, w, CV_8UC1), right(h, w, CV_8UC1);
+  for (int v = 0; v < h; ++v)
+    for (int u = 0; u < w; ++u) {
+      const bool in_fg = u >= fg_begin && u < fg_end;
+      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
+      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
+      right.at<std::uint8_t>(v, u) =
+          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
+    }
+  left = withNoise(left, 2.0, 1);
+  right = withNoise(right, 2.0, 2);
+  StereoMatchingOptions o = baseOptions(StereoMatcherKind::kSemiGlobal);
+  o.min_disparity_px = 20;
+  o.max_disparity_px = 90;
+  o.downsample = 2;
+  o.fill_holes = false;
+  auto coarse = computeDisparity(left, right, o);
+  ASSERT_TRUE(coarse.isOk()) << coarse.status().toString();
+  // The injected disagreement: a 3 px error in the coarse map at one interior background pixel.
+  const int iu = 120, iv = 80;
+  ASSERT_EQ(coarse->flags.at<std::uint8_t>(iv, iu), kDisparityMeasured);
+  coarse->disparity_px.at<float>(iv, iu) += 3.0f;
+  FarBandOptions band;
+  band.max_disparity_px = 40;
+  auto far = computeFarBandDisparity(left, right, *coarse, o, band);
+  ASSERT_TRUE(far.isOk()) << far.status().toString();
+  ASSERT_EQ(far->disparity_px.size(), left.size());
+  EXPECT_EQ(far->flags.at<std::uint8_t>(iv, iu), kDisparityNone);
+  int band_pixels = 0, far_measured = 0, outside = 0;
+  double coarse_sq = 0, far_sq = 0;
+  for (int v = 0; v < h; ++v)
+    for (int u = 0; u < w; ++u) {
+      const bool measured = far->flags.at<std::uint8_t>(v, u) == kDisparityMeasured;
+      const bool coarse_band =
+          coarse->flags.at<std::uint8_t>(v, u) == kDisparityMeasured &&
+          coarse->disparity_px.at<float>(v, u) <= static_cast<float>(band.max_disparity_px);
+      if (measured && !coarse_band) ++outside;
+      // The background's interior, clear of the borders and the slab's edges and occlusion.
+      const bool interior = v >= 12 && v < h - 12 && u >= 60 && u < fg_begin - 50;
+      if (!interior || !coarse_band || (u == iu && v == iv)) continue;
+      ++band_pixels;
+      const double ec = coarse->disparity_px.at<float>(v, u) - d_bg;
+      coarse_sq += ec * ec;
+      if (!measured) continue;
+      ++far_measured;
+      const double ef = far->disparity_px.at<float>(v, u) - d_bg;
+      far_sq += ef * ef;
+    }
+  EXPECT_EQ(outside, 0);
+  // The slab's pixels are not in the band, so none is in the result.
+  for (int v = 12; v < h - 12; ++v)
+    for (int u = fg_begin + 8; u < fg_end - 8; ++u)
+      ASSERT_EQ(far->flags.at<std::uint8_t>(v, u), kDisparityNone) << u << "," << v;
+  ASSERT_GT(band_pixels, 1000);
+  const double coarse_rms = std::sqrt(coarse_sq / band_pixels);
+  const double far_rms = std::sqrt(far_sq / std::max(far_measured, 1));
+  std::printf("far band: %d of %d background pixels, rms %.3f px (coarse %.3f px)\n", far_measured,
+              band_pixels, far_rms, coarse_rms);
+  EXPECT_GT(far_measured, 0.95 * band_pixels);
+  EXPECT_LT(far_rms, 0.6 * coarse_rms);
+  EXPECT_EQ(far->measured,
+            static_cast<std::size_t>(cv::countNonZero(far->flags == kDisparityMeasured)));
+  // With the band's own left-right check as well: the same pixels at most, as accurate.
+  FarBandOptions checked = band;
+  checked.left_right_check = true;
+  auto far_lr = computeFarBandDisparity(left, right, *coarse, o, checked);
+  ASSERT_TRUE(far_lr.isOk()) << far_lr.status().toString();
+  EXPECT_EQ(far_lr->flags.at<std::uint8_t>(iv, iu), kDisparityNone);
+  EXPECT_GT(static_cast<double>(far_lr->measured), 0.9 * static_cast<double>(far->measured));
+  double lr_sq = 0;
+  int lr_n = 0;
+  for (int v = 12; v < h - 12; ++v)
+    for (int u = 60; u < fg_begin - 50; ++u)
+      if (far_lr->flags.at<std::uint8_t>(v, u) == kDisparityMeasured) {
+        const double e = far_lr->disparity_px.at<float>(v, u) - d_bg;
+        lr_sq += e * e;
+        ++lr_n;
+      }
+  EXPECT_LT(std::sqrt(lr_sq / std::max(lr_n, 1)), 0.6 * coarse_rms);
+  // Bad input names the field.
+  band.max_disparity_px = 0;
+  EXPECT_EQ(computeFarBandDisparity(left, right, *coarse, o, band).status().field(),
+            "max_disparity_px");
+  band.max_disparity_px = 40;
+  DisparityResult wrong;
+  EXPECT_EQ(computeFarBandDisparity(left, right, wrong, o, band).status().field(), "coarse");
+}
+
 TEST(StereoDepth, PaddingLetsTheLeftBorderBeMatched) {
   // Without padding SGBM leaves the first columns unmatched; with it every column whose match
   // lies inside the right image is measured.

@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <map>
 #include <opencv2/core.hpp>
 #include <random>
@@ -618,6 +619,84 @@ TEST(VisualOdometry, AfterALostFrameTrackingComesBackThroughIt) {
   EXPECT_GE(var2, var1);
   EXPECT_EQ((*vo)->drift().lost, 1u);
   EXPECT_EQ(keyframes.size(), 2u);  // frames 0 and 2; the lost frame is never fused
+}
+
+// The true depth (z in the camera) of pixel (u, v) of a pinhole camera at T_W_C in the corridor.
+double corridorDepth(const mapping::PinholeIntrinsics& k, const Eigen::Isometry3d& T_W_C, int u,
+                     int v) {
+  const Eigen::Vector3d o = T_W_C.translation();
+  const Eigen::Vector3d d =
+      T_W_C.linear() * Eigen::Vector3d((u - k.cx_px) / k.fx_px, (v - k.cy_px) / k.fy_px, 1);
+  double best = std::numeric_limits<double>::infinity();
+  for (const auto& [axis, at] : {std::pair{2, 0.0}, std::pair{2, 3.0}, std::pair{1, 2.0},
+                                 std::pair{1, -2.0}, std::pair{0, 40.0}}) {
+    if (std::abs(d[axis]) < 1e-12) continue;
+    const double t = (at - o[axis]) / d[axis];
+    if (t > 0) best = std::min(best, t);
+  }
+  return best;  // the ray's direction has z = 1 in C, so t is the depth
+}
+
+TEST(VisualOdometry, FarBandIsFusedAtFullResolutionWithItsOwnNoise) {
+  // Half-resolution dense matching with the far band (beyond 3 m) re-matched at full
+  // resolution: the far pixels come in depth_full_resolution_m (disjoint from depth_m, all of
+  // them far, with the full-resolution disparity noise) and are closer to the true corridor
+  // than the half-resolution depth of the same pixels without the band.
+  const Corridor scene;
+  VisualOdometryConfig config = corridorConfig();
+  config.stereo.downsample = 2;
+  const StereoFrameSet set = renderSet(scene, config.rigs[0], bodyPose(0), kPeriod_ns);
+  const auto firstFrame = [&](const VisualOdometryConfig& c) {
+    mapping::TsdfVolume volume(volumeConfig());
+    mapping::KeyframeStore keyframes;
+    LocalTrackingMap map(&volume, &keyframes, c.max_depth_m);
+    auto vo = VisualOdometry::create(c, &map);
+    EXPECT_TRUE(vo.isOk()) << vo.status().toString();
+    auto f = (*vo)->process(set);
+    EXPECT_TRUE(f.isOk()) << f.status().toString();
+    return *f;
+  };
+  const TrackedFrame coarse = firstFrame(config);
+  ASSERT_EQ(coarse.depth.size(), 1u);
+  EXPECT_TRUE(coarse.depth[0].depth_full_resolution_m.empty());
+  VisualOdometryConfig with_band = config;
+  with_band.full_resolution_far_depth_m = 3.0;
+  const TrackedFrame fine = firstFrame(with_band);
+  ASSERT_EQ(fine.depth.size(), 1u);
+  const RigDepth& d = fine.depth[0];
+  ASSERT_EQ(d.depth_full_resolution_m.size(), d.depth_m.size());
+  EXPECT_DOUBLE_EQ(d.sigma_disparity_full_resolution_px, config.noise.sigma_disparity_px);
+  EXPECT_DOUBLE_EQ(d.sigma_disparity_px, 2 * config.noise.sigma_disparity_px);
+  int far_pixels = 0, both = 0, near_ones = 0;
+  double fine_sq = 0, coarse_sq = 0;
+  for (int v = 0; v < d.depth_m.rows; ++v)
+    for (int u = 0; u < d.depth_m.cols; ++u) {
+      const float zf = d.depth_full_resolution_m.at<float>(v, u);
+      if (!std::isfinite(zf)) continue;
+      ++far_pixels;
+      if (std::isfinite(d.depth_m.at<float>(v, u))) ++both;
+      // The band is chosen on the coarse depth (>= 3 m); the full-resolution value agrees within
+      // 1 px (about 0.15 m at 3 m for f b = 65 px m).
+      if (zf < 2.8f) ++near_ones;
+      const float zc = coarse.depth[0].depth_m.at<float>(v, u);
+      const double truth = corridorDepth(d.intrinsics, d.T_W_Cr, u, v);
+      const double ef = (zf - truth) / (truth * truth), ec = (zc - truth) / (truth * truth);
+      fine_sq += ef * ef;
+      coarse_sq += std::isfinite(zc) ? ec * ec : 0;
+    }
+  std::printf("far band: %d pixels, rms depth error / z^2 %.5f (coarse %.5f) 1/m\n", far_pixels,
+              std::sqrt(fine_sq / std::max(far_pixels, 1)),
+              std::sqrt(coarse_sq / std::max(far_pixels, 1)));
+  EXPECT_GT(far_pixels, 2000);
+  EXPECT_EQ(both, 0);
+  EXPECT_EQ(near_ones, 0);
+  EXPECT_LT(fine_sq, 0.5 * coarse_sq);
+  // The same frame's pose: the band is for the map only.
+  EXPECT_TRUE(fine.T_W_B.isApprox(coarse.T_W_B, 1e-12));
+
+  VisualOdometryConfig bad = config;
+  bad.full_resolution_far_depth_m = -1;
+  EXPECT_EQ(bad.validate().field(), "full_resolution_far_depth_m");
 }
 
 TEST(VisualOdometry, ValidatesConfigAndInputAndKeepsItsStateOnRejection) {

@@ -158,6 +158,45 @@ struct DisparityResult {
 StatusOr<DisparityResult> computeDisparity(const cv::Mat& left, const cv::Mat& right,
                                            const StereoMatchingOptions& options = {});
 
+// The far end of the horopter re-matched at full resolution, for a map computed at
+// 1/downsample of it (StereoMatchingOptions::downsample > 1). Beyond 002_520b8a1c6b683a35.txt
+// (Sect. III), which matches at one resolution: depth noise grows as z^2 sigma_d / (f b), so the
+// far surfaces are where half resolution (sigma_d doubled in full-resolution pixels) costs the
+// map most, while their disparities are small, so the band -- a horopter H = [d_min, d_max]
+// of its own (001_5f9b9d9eea81568f.txt Sect. 2.2, Eq. 9) -- costs few disparities to search.
+struct FarBandOptions {
+  // The band: disparities (full-resolution px) in [the matching options' min_disparity_px,
+  // max_disparity_px]. A pixel the coarse map measured at most this far is re-matched.
+  int max_disparity_px = 0;
+  // The full-resolution disparity replaces the coarse one only within this of it (px): a
+  // gross mismatch of the narrow-band search (e.g. a surface just nearer than the band) is not
+  // taken. 1 px is twice the coarse map's 1-sigma at half resolution (0.5 px, StereoNoise).
+  double max_difference_px = 1.0;
+  // false: the full-resolution match is one-way (the left map, speckle-filtered, refined only
+  // at the band's pixels), and the agreement with the coarse map, itself left-right checked,
+  // stands in for the check: about half the cost. true: the full left-right check of
+  // computeDisparity on the band as well.
+  bool left_right_check = false;
+
+  // Names the bad field ("max_disparity_px", "max_difference_px").
+  Status validate() const;
+};
+
+// Full-resolution disparities of the far band: the pair (full size, as for computeDisparity)
+// is matched at full resolution with `options` (its downsample ignored, no hole fill, no probe)
+// over [options.min_disparity_px, band.max_disparity_px + margin], inside the bounding box of
+// the band's coarse pixels only (a tunnel's far surfaces gather around the vanishing point),
+// with the sub-pixel refinement of `options` (and its left-right check when
+// band.left_right_check). A pixel is kDisparityMeasured
+// in the result where `coarse` (computeDisparity's result for the same pair) measured at most
+// band.max_disparity_px and the full-resolution match passed its tests within
+// band.max_difference_px of it; every other pixel is kDisparityNone (NaN). Errors
+// (kInvalidArgument) name "left", "right", "coarse" or the option field.
+StatusOr<DisparityResult> computeFarBandDisparity(const cv::Mat& left, const cv::Mat& right,
+                                                  const DisparityResult& coarse,
+                                                  const StereoMatchingOptions& options,
+                                                  const FarBandOptions& band);
+
 // One-way disparity maps (no LR check, no fill): the left map, and the right map as defined
 // above. Invalid pixels are NaN. Exposed for tests and diagnostics.
 StatusOr<cv::Mat> computeLeftDisparity(const cv::Mat& left, const cv::Mat& right,

@@ -67,6 +67,11 @@ struct RigDepth {
   Eigen::Isometry3d T_W_Cr = Eigen::Isometry3d::Identity();
   // Stereo noise model of this rig (for the mapping library's kStereoNoise weight).
   double focal_px = 0, baseline_m = 0, sigma_disparity_px = 0;
+  // The far band's full-resolution depth (VisualOdometryConfig::full_resolution_far_depth_m),
+  // same camera, pixels disjoint from depth_m's, with its own (smaller) disparity noise; empty
+  // when off.
+  cv::Mat depth_full_resolution_m;
+  double sigma_disparity_full_resolution_px = 0;
 };
 
 enum class TrackingState {
@@ -264,9 +269,10 @@ class DisparityOffsetFilter {
 
 // One rig's depth of a tracked frame into a volume, as LocalTrackingMap::fuse does it: the
 // frame's view id, depths up to max_depth_m, weighted by the rig's stereo depth noise (002
-// Sect. III). T_W_Cr, when given, replaces depth.T_W_Cr (e.g. the true pose, for scoring).
-// kInvalidArgument naming "depth_m" unless it is a continuous CV_32FC1 image (an empty one
-// fuses nothing); the errors of mapping::integrateDepth.
+// Sect. III); depth_full_resolution_m, when present, the same way with its own noise. T_W_Cr, when
+// given, replaces depth.T_W_Cr (e.g. the true pose, for scoring). kInvalidArgument naming "depth_m"
+// unless it is a continuous CV_32FC1 image (an empty one fuses nothing); the errors of
+// mapping::integrateDepth.
 Status fuseRigDepth(mapping::TsdfVolume& volume, const RigDepth& depth, mapping::ViewId view,
                     double max_depth_m, const Eigen::Isometry3d* T_W_Cr = nullptr);
 
@@ -321,6 +327,17 @@ struct VisualOdometryConfig {
   // frames, stay out until enough of them agree. Larger values trade RMS for completion (the
   // same run: 0.02 -> 0.70 at 3.1 cm, 0.0316 -> 0.75 at 3.8 cm; bench/README.md, tunnel_drift).
   double map_max_sigma_m = 0.0141;
+  // With stereo.downsample > 1: the pixels whose dense depth is at least this far are
+  // re-matched at full resolution over the far end of the horopter only
+  // (computeFarBandDisparity; the band [f b / max_depth_m - 1, f b / this] px) and, where the two
+  // agree, fused with the full-resolution disparity noise (noise.sigma_disparity_px instead of
+  // downsample times it: 4x the kStereoNoise weight), so far surfaces seen by fewer frames reach
+  // map_max_sigma_m. The features and the pose keep the coarse map. 0 = off. Measured
+  // (bench/README.md, tunnel_drift, 0.4 m/s, the first 100 frame sets, same tracking): 4 m
+  // gives completion 0.313 -> 0.365 at map RMS 1.58 -> 1.59 cm for 30 % more tracker time;
+  // 5 m 0.348 at 1.62 cm (+19 %); 7 m 0.319 at 1.59 cm (+8 %). Off by default: vo_speed has no
+  // margin for the cost, and it is not yet measured on a full run.
+  double full_resolution_far_depth_m = 0;
   double reference_min_inlier_ratio = 0.7;  // 002 Sect. V: switch the reference below this
   std::size_t min_inliers = 12;             // fewer: the frame is kLost
   RansacOptions ransac;
