@@ -27,7 +27,7 @@
 //   ballbar_bench --data DIR [--placements N (1..10)] [--frames N] [--length-m L]
 //                 [--seed N] [--voxel-mm V] [--outlier-mm D] [--keep] [--cache DIR]
 //                 [--true-scanner-calibration (diagnostics: not the figures)] [--centroid]
-//                 [--gaussian] [--no-field-calibration]
+//                 [--gaussian] [--raw-peak] [--no-field-calibration]
 #include <unistd.h>
 
 #include <algorithm>
@@ -102,7 +102,9 @@ int main(int argc, char** argv) {
   bool true_scanner_calibration = false;
   bool field_calibration = true;  // tracker 1 calibrated in the field first (header comment)
   // --centroid: 004's gray-weight centroid instead of the DoG parabola; --gaussian: the DoG's
-  // detection with Gaussian peak interpolation on the raw profile (LineMethod::kDogGaussian).
+  // detection with Gaussian peak interpolation on the raw profile (LineMethod::kDogGaussian);
+  // --raw-peak: the DoG parabola corrected along the stripe towards the raw profile's peak
+  // (LineMethod::kDogRawPeak).
   LineScannerOptions line_options;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
@@ -112,6 +114,8 @@ int main(int argc, char** argv) {
       line_options.extraction.method = LineMethod::kGrayCentroid;
     else if (a == "--gaussian")
       line_options.extraction.method = LineMethod::kDogGaussian;
+    else if (a == "--raw-peak")
+      line_options.extraction.method = LineMethod::kDogRawPeak;
     else if (a == "--no-field-calibration")
       field_calibration = false;
     else if (a == "--true-scanner-calibration")

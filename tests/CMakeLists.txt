@@ -90,6 +90,11 @@ adit_add_test(api_tests
 target_include_directories(api_tests PRIVATE ${PROJECT_SOURCE_DIR}/api/src)
 
 # LED deblending (split merged LED blobs by a k-PSF fit).
+# Stripe centres on a rendered ball through the stereo triangulation (kDogRawPeak's answer).
+adit_add_test(laser_sphere_tests
+  SOURCES unit/tracking/test_laser_line_sphere.cpp
+  LIBS adit_tracking opencv_core)
+
 adit_add_test(led_deblend_tests
   SOURCES unit/tracking/test_led_deblend.cpp
   LIBS adit_tracking opencv_core)

@@ -101,6 +101,8 @@ Status LineExtractionOptions::validate() const {
     return Status::invalidArgument("noise", "must be kPerImage or kPerRow");
   if (dog_arithmetic != DogArithmetic::kFloat && dog_arithmetic != DogArithmetic::kDouble)
     return Status::invalidArgument("dog_arithmetic", "must be kFloat or kDouble");
+  if (raw_peak_half_rows < 2 || raw_peak_half_rows > 1000)
+    return Status::invalidArgument("raw_peak_half_rows", "must be in [2, 1000]");
   if (noise_row_stride < 1 || noise_row_stride > 4096)
     return Status::invalidArgument("noise_row_stride", "must be in [1, 4096]");
   return Status::ok();
@@ -1059,6 +1061,122 @@ class WindowedSource {
   int first_ = std::numeric_limits<int>::max(), last_ = -1;
 };
 
+// kDogRawPeak's raw peak (see LineMethod): weighted least squares of l = ln(I - background) =
+// a + b t + c t^2 + d t^3 over the five raw samples t = -2..2 around the brightest, weights
+// (I - background)^2 (the inverse variance of l under additive noise); the peak is the root of
+// b + 2 c t + 3 d t^2 next to -b / (2c), by Newton. Why the cubic: a parabola through the
+// logarithms (kDogGaussian) is exact for a Gaussian profile, but a curved surface skews the
+// profile, and on five samples the skew (the t^3 term) would move a parabola's vertex towards
+// the heavier tail (rendered sphere: 0.035-0.06 mm depth bias with the quadratic, 0.005-0.03
+// with the cubic). NaN when a sample is saturated or not above the background, the fit is not a
+// maximum, or the peak is more than 1.5 px from the window's centre.
+template <typename Source>
+double rawPeakFit(const Source& src, int raw_peak, int width, double background,
+                  double saturation_level) {
+  constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+  if (raw_peak < 2 || raw_peak > width - 3) return kNaN;
+  double m[7] = {0, 0, 0, 0, 0, 0, 0};  // sum w t^k
+  double r[4] = {0, 0, 0, 0};           // sum w l t^k
+  for (int t = -2; t <= 2; ++t) {
+    const double v = src.at(raw_peak + t);
+    const double i = v - background;
+    if (!(i > 0) || v >= saturation_level) return kNaN;
+    const double l = std::log(i);
+    double wt = i * i;
+    for (int k = 0; k < 7; ++k, wt *= t) {
+      m[k] += wt;
+      if (k < 4) r[k] += wt * l;
+    }
+  }
+  Eigen::Matrix4d A;
+  for (int j = 0; j < 4; ++j)
+    for (int k = 0; k < 4; ++k) A(j, k) = m[j + k];
+  const Eigen::LDLT<Eigen::Matrix4d> ldlt(A);
+  if (ldlt.info() != Eigen::Success) return kNaN;
+  const Eigen::Vector4d coef = ldlt.solve(Eigen::Vector4d(r[0], r[1], r[2], r[3]));
+  const double b = coef(1), c = coef(2), d = coef(3);
+  if (!(c < 0)) return kNaN;
+  double t0 = -b / (2 * c);
+  for (int it = 0; it < 6; ++it) {
+    const double slope = 2 * c + 6 * d * t0;
+    if (!(slope < 0)) return kNaN;  // not a maximum there
+    const double step = (b + 2 * c * t0 + 3 * d * t0 * t0) / slope;
+    t0 -= step;
+    if (std::abs(step) < 1e-9) break;
+  }
+  if (!(std::abs(t0) <= 1.5)) return kNaN;
+  return raw_peak + t0;
+}
+// The fit re-centred once on the sample nearest its peak when that is not the brightest (a
+// skewed peak between two samples): the five samples then straddle the peak, where the cubic
+// model holds best.
+template <typename Source>
+double rawPeakColumn(const Source& src, int raw_peak, int width, double background,
+                     double saturation_level) {
+  double x = rawPeakFit(src, raw_peak, width, background, saturation_level);
+  const int nearest = std::isfinite(x) ? static_cast<int>(std::lround(x)) : raw_peak;
+  if (nearest != raw_peak) x = rawPeakFit(src, nearest, width, background, saturation_level);
+  return std::abs(x - raw_peak) <= 1.0 ? x : std::numeric_limits<double>::quiet_NaN();
+}
+
+// kDogRawPeak's correction along the stripe (see LineMethod): each point's col_px moves by a
+// robust straight-line fit, evaluated at its row, of raw_offset_px against the row over itself
+// and its contiguous neighbours (consecutive rows, centres at most 2 px apart: the same
+// stripe) within half_rows rows: offsets beyond 3 robust sigmas (1.4826 MAD) of the window's
+// median are dropped first (the five-sample fits' rare gross errors). Why a line, not the
+// median: the offset drifts along the stripe (it grows with the polar angle on a ball) and the
+// windows are one-sided at a stripe's ends, where a median lags behind; a line fitted over a
+// window centred on the row costs no more noise there. Needs at least 5 offsets; the windows
+// are taken on the uncorrected centres.
+void applyRawPeakCorrection(std::vector<LinePoint>& points, int half_rows) {
+  thread_local std::vector<double> shift, sigma, win;
+  const std::size_t n = points.size();
+  shift.assign(n, 0.0);
+  sigma.assign(n, 0.0);
+  const auto linked = [&](std::size_t a, std::size_t b) {  // b = a + 1
+    return points[b].row == points[a].row + 1 &&
+           std::abs(points[b].col_px - points[a].col_px) <= 2.0;
+  };
+  const auto hk = static_cast<std::size_t>(half_rows);
+  for (std::size_t i = 0; i < n; ++i) {
+    std::size_t lo = i, hi = i;
+    while (lo > 0 && i - lo < hk && linked(lo - 1, lo)) --lo;
+    while (hi + 1 < n && hi - i < hk && linked(hi, hi + 1)) ++hi;
+    win.clear();
+    for (std::size_t j = lo; j <= hi; ++j)
+      if (std::isfinite(points[j].raw_offset_px)) win.push_back(points[j].raw_offset_px);
+    if (win.size() < 5) continue;
+    const auto mid = win.begin() + static_cast<std::ptrdiff_t>(win.size() / 2);
+    std::nth_element(win.begin(), mid, win.end());
+    const double med = *mid;
+    for (double& v : win) v = std::abs(v - med);
+    std::nth_element(win.begin(), mid, win.end());
+    const double robust_sigma = 1.4826 * *mid;
+    const double limit = 3 * robust_sigma;
+    // Least-squares line d = a + b k (k = row - this row) over the kept offsets; a is the
+    // correction, its standard error robust_sigma sqrt(S_kk / det).
+    double s0 = 0, s1 = 0, s2 = 0, y0 = 0, y1 = 0;
+    for (std::size_t j = lo; j <= hi; ++j) {
+      const double d = points[j].raw_offset_px;
+      if (!std::isfinite(d) || std::abs(d - med) > limit) continue;
+      const double k = points[j].row - points[i].row;
+      s0 += 1;
+      s1 += k;
+      s2 += k * k;
+      y0 += d;
+      y1 += k * d;
+    }
+    const double det = s0 * s2 - s1 * s1;
+    if (s0 < 5 || !(det > 0)) continue;
+    shift[i] = (s2 * y0 - s1 * y1) / det;
+    sigma[i] = robust_sigma * std::sqrt(s2 / det);
+  }
+  for (std::size_t i = 0; i < n; ++i) {
+    points[i].col_px += shift[i];
+    points[i].sigma_px = std::hypot(points[i].sigma_px, sigma[i]);
+  }
+}
+
 // The method, for either source: the checks in RejectReason's order.
 template <typename Source>
 RowResult extractRowWith(Source& src, int width, int row_index, double saturation_level,
@@ -1193,6 +1311,9 @@ RowResult extractRowWith(Source& src, int width, int row_index, double saturatio
         }
       }
     }
+    if (opt.method == LineMethod::kDogRawPeak)
+      p.raw_offset_px =
+          rawPeakColumn(src, raw_peak, width, p.background_dn, saturation_level) - p.col_px;
   } else {
     // Gray-weight centroid (004_eb51918cca1b8cdd.txt, Sect. 3.2) of the background-subtracted
     // intensities; the window is re-centred on the estimate with fractional edge weights.
@@ -1332,13 +1453,15 @@ Status extractLaserLine(const cv::Mat& image, const LineExtractionOptions& optio
                          scratch, sigma_n);
       add(extractRowWith(src, image.cols, r, sat, kernel, options));
     }
-    return Status::ok();
+  } else {
+    for (int r = options.row_begin; r < row_end; ++r) {
+      toDouble(r);
+      FullRowSource src(buf.data(), image.cols, kernel, sigma_n);
+      add(extractRowWith(src, image.cols, r, sat, kernel, options));
+    }
   }
-  for (int r = options.row_begin; r < row_end; ++r) {
-    toDouble(r);
-    FullRowSource src(buf.data(), image.cols, kernel, sigma_n);
-    add(extractRowWith(src, image.cols, r, sat, kernel, options));
-  }
+  if (options.method == LineMethod::kDogRawPeak)
+    applyRawPeakCorrection(out.points, options.raw_peak_half_rows);
   return Status::ok();
 }
 

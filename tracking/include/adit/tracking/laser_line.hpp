@@ -28,6 +28,7 @@
 #include <array>
 #include <cstddef>
 #include <cstdint>
+#include <limits>
 #include <opencv2/core/mat.hpp>
 #include <vector>
 
@@ -48,7 +49,29 @@ namespace adit::tracking {
 // its centre, 640 px scanner): DoG+parabola 0.02-0.03 px off in opposite directions in the two
 // images (a 0.04-0.05 mm depth bias), three-point Gaussian 0.004 px. Falls back to the
 // parabola where the three samples are not all below saturation and above the background.
-enum class LineMethod { kDogParabola, kGrayCentroid, kDogGaussian };
+// kDogRawPeak: the DoG parabola's centre (its low noise) plus a robust straight line fitted along
+// the stripe, over the row and up to raw_peak_half_rows contiguous neighbours on each side, to
+// (raw-profile peak - DoG centre) per row, the raw peak being the maximum of a weighted
+// least-squares cubic through the logarithms of the five background-subtracted raw samples
+// around the brightest (LinePoint::raw_offset_px). Why: the simulator renders the stripe as
+// the laser's Lambertian irradiance E on the surface, point-sampled at each pixel's ray, so
+// both cameras' raw profiles peak where E peaks along the (nearly epipolar) row: one surface
+// point, off the sheet's centre plane on a curved surface but on the surface, so it
+// triangulates without bias; a DoG peak or a parabola over the skewed profile does not (each
+// camera foreshortens the profile differently). The raw peak needs an estimator that follows
+// the skew (the cubic term) and so is noisier (about 2.6x the parabola per row); the bias it
+// corrects varies slowly along the stripe, so a fit over neighbouring rows keeps the
+// correction's noise small.
+// Ball bar sphere 1 (r = 20.03 mm) rendered at 0.4 m, the sheet 0-16 mm off its centre, 8-bit,
+// true rig (tests/unit/tracking/test_laser_line_sphere.cpp): mean distance of the triangulated
+// points from the sphere at 0-20 / 20-40 / 40-60 / 60-80 deg from the top -0.043 / -0.070 /
+// -0.139 / -0.090 mm with kDogParabola, -0.016 / -0.019 / -0.028 / -0.049 with kDogGaussian,
+// -0.006 / -0.001 / -0.021 / -0.023 with this; per-row noise at 1.5 DN read noise (1.4826 MAD)
+// 0.017, 0.039 and 0.020 px. Not the default: 3.2-3.5x kDogParabola's extraction time per image
+// (the five logarithms and 4x4 solve per row, the window fits per point; not optimised yet).
+// extractRow / extractRowWindowed (one row) return the parabola's centre with raw_offset_px;
+// extractLaserLine applies the along-stripe correction.
+enum class LineMethod { kDogParabola, kGrayCentroid, kDogGaussian, kDogRawPeak };
 
 // Why a row has no stripe centre. The checks run in this order; the first failing one counts.
 enum class RejectReason : int {
@@ -81,6 +104,10 @@ struct LineExtractionOptions {
   double ambiguity_ratio = 0.5;             // second peak (outside the kernel support) / first
   // Sub-pixel fit: least-squares parabola over 2k+1 response samples around the peak (k >= 1).
   int parabola_half_window_px = 1;
+  // kDogRawPeak: neighbouring rows each side whose raw-peak offsets enter a row's line fit (the
+  // run stops at a missing row or where the centre jumps by more than 2 px); a row whose
+  // window holds fewer than 5 usable offsets keeps the parabola's centre.
+  int raw_peak_half_rows = 12;
   // Centroid window half-width; 0 = 1.2 * stripe_width_px. Iterated on the centroid with
   // fractional pixel weights at the window edges, so the truncation stays symmetric.
   double centroid_half_window_px = 0;
@@ -124,8 +151,12 @@ struct LinePoint {
   double snr = 0;       // response / response noise
   // Standard deviation of col_px from the noise sigma_n: parabola: sigma_b / (2 |c|) with b, c the
   // fitted slope and curvature (neighbouring-sample correlation ignored); centroid:
-  // sigma_n * sqrt(sum (x_i - x0)^2) / sum w_i.
+  // sigma_n * sqrt(sum (x_i - x0)^2) / sum w_i. kDogRawPeak: the parabola's combined with the
+  // correction's standard error (the line's intercept, residual sigma 1.4826 MAD).
   double sigma_px = 0;
+  // kDogRawPeak only: this row's raw-profile peak minus the parabola's centre (NaN: the
+  // five-sample fit was not usable). extractLaserLine's correction leaves it as it was.
+  double raw_offset_px = std::numeric_limits<double>::quiet_NaN();
 };
 
 struct LineExtractionResult {
