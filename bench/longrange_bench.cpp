@@ -13,7 +13,8 @@
 //                   [--et-min-leds N (E_t reference with N LEDs, 0 = all; default 6)]
 //                   [--start-m S] [--length-m L] [--window T0] [--max-missed N]
 //                   [--no-deblend] [--no-candidates] [--psf-centroid] [--no-temporal]
-//                   [--temporal-window N] [--temporal-degree D]
+//                   [--temporal-window N] [--temporal-degree D] [--no-chi2-test]
+//                   [--chi2-z Z] [--split-sigmas S] [--split-restart]
 //                   [--verbose (a line per step)]
 //                   [--diagnose (per step and tracker, with counts against the truth)]
 #include <unistd.h>
@@ -107,6 +108,12 @@ int main(int argc, char** argv) {
   double start_m = -1, length_m = -1;  // < 0: the simulator's defaults (2 m, 14 m)
   bool diagnose = false, deblend = true, candidates = true, psf_centroid = false;
   bool temporal = true;
+  // The chi-square test of each blob's one-PSF fit (led_tracking.hpp, DeblendOptions::chi2_test);
+  // the temporal filter's restart on a change between single and split centres is off (tried:
+  // worse at 4 m and 8 m, led_tracking.hpp, restart_on_split_change).
+  bool chi2_test = true, split_restart = false;
+  double chi2_z = DeblendOptions{}.chi2_z;
+  double split_sigmas = DeblendOptions{}.min_separation_sigmas;
   int temporal_window = TemporalFilterOptions{}.window_frames;
   int temporal_degree = TemporalFilterOptions{}.degree;
   int window_frames = LedTrackingOptions{}.window_frames;
@@ -127,6 +134,14 @@ int main(int argc, char** argv) {
       psf_centroid = true;
     else if (a == "--no-temporal")
       temporal = false;
+    else if (a == "--no-chi2-test")
+      chi2_test = false;
+    else if (a == "--split-restart")
+      split_restart = true;
+    else if (i + 1 < argc && a == "--chi2-z")
+      chi2_z = std::stod(argv[++i]);
+    else if (i + 1 < argc && a == "--split-sigmas")
+      split_sigmas = std::stod(argv[++i]);
     else if (a == "--diagnose")
       diagnose = verbose = true;
     else if (i + 1 < argc && a == "--start-m")
@@ -212,6 +227,22 @@ int main(int argc, char** argv) {
   led_options.deblend.enabled = deblend;
   led_options.deblend.psf_centroid = psf_centroid;
   if (psf_centroid) bench::note("  LED centres of unsplit blobs: one-PSF fit");
+  // Each blob's one-PSF fit tested against the sensor's noise (the trackers' read noise as their
+  // noise calibration gives it: the dataset's stated sensor setting; the image's own MAD
+  // estimate is 1.48 DN for 1 DN on 8-bit pixels): merged blobs split or dropped.
+  led_options.deblend.chi2_test = deblend && chi2_test;
+  led_options.deblend.chi2_z = chi2_z;
+  led_options.deblend.min_separation_sigmas = split_sigmas;
+  for (const auto& [key, value] : m.metadata)
+    if (key == "sim.led.read_noise_dn") led_options.deblend.noise_dn = std::stod(value);
+  if (led_options.deblend.chi2_test)
+    bench::note(
+        "  LED blobs: one-PSF chi-square test (read noise %.2f DN, z %.2f), merged ones "
+        "split (components %.1f sigma apart) or dropped",
+        led_options.deblend.noise_dn, led_options.deblend.chi2_z,
+        led_options.deblend.min_separation_sigmas);
+  led_options.temporal.restart_on_split_change =
+      temporal && split_restart && led_options.deblend.chi2_test;
   // The matched LEDs' points filtered over time (led_tracking.hpp, TemporalFilterOptions): the
   // per-frame centroid noise sets E_t far away, and the hand's motion is smooth over seconds.
   led_options.temporal.enabled = temporal;
@@ -265,6 +296,7 @@ int main(int argc, char** argv) {
 
   RunResult r2, r1;
   std::size_t t1_leds_total = 0, t2_leds_total = 0;
+  std::size_t split_total = 0, merged_total = 0, dropped_total = 0;  // blobs, both trackers
   double max_pose_err2 = 0, max_pose_err1 = 0, sum_pose_err2 = 0, sum_pose_err1 = 0;
   std::size_t n_pose2 = 0, n_pose1 = 0;
   const auto t_run = Clock::now();
@@ -287,6 +319,11 @@ int main(int argc, char** argv) {
     }
     t1_leds_total += f1->leds.size();
     t2_leds_total += f2->leds.size();
+    for (const LedFrame* f : {&*f1, &*f2}) {
+      split_total += f->split_blobs;
+      merged_total += f->merged_blobs;
+      dropped_total += f->dropped_blobs;
+    }
     auto p2 = two->update(l1->stamp_ns, {&*f1, &*f2});
     auto p1 = one->update(l1->stamp_ns, {&*f1});
     chain_seconds += std::chrono::duration<double>(Clock::now() - tb).count();
@@ -411,16 +448,17 @@ int main(int argc, char** argv) {
           rej += b;
         }
         bench::note(
-            "  diag t%d: rejected%s split %zu->%zu blobs %zu/%zu tracks %zu/%zu (left aged>=5: "
+            "  diag t%d: rejected%s split %zu->%zu merged %zu dropped %zu blobs %zu/%zu tracks "
+            "%zu/%zu (left aged>=5: "
             "%zu) leds %zu "
             "ambiguous %zu "
             "rejected_depth %zu filter resets %zu row_offset %.3f px; truth: scanner separable %d "
             "triangulated %d, "
             "wrong pairs %d; separation px:%s; led err mm:%s; dy:%s",
-            t + 1, rej.c_str(), f.split_blobs, f.split_components, f.left_blobs, f.right_blobs,
-            f.left_tracks, f.right_tracks, aged, f.leds.size(), f.ambiguous, f.rejected_depth,
-            f.filter_resets, lt.rowOffsetPx(), separable, hit, wrong, seps.c_str(), errs.c_str(),
-            dys.c_str());
+            t + 1, rej.c_str(), f.split_blobs, f.split_components, f.merged_blobs, f.dropped_blobs,
+            f.left_blobs, f.right_blobs, f.left_tracks, f.right_tracks, aged, f.leds.size(),
+            f.ambiguous, f.rejected_depth, f.filter_resets, lt.rowOffsetPx(), separable, hit, wrong,
+            seps.c_str(), errs.c_str(), dys.c_str());
       }
     }
     if (k % 30 == 0 || p2->handed_over || verbose) {
@@ -441,6 +479,10 @@ int main(int argc, char** argv) {
       "%.2f ms/step)",
       steps, wall, 1e3 * led_seconds / static_cast<double>(steps),
       1e3 * chain_seconds / static_cast<double>(steps));
+  bench::note(
+      "blobs (4 images per step): %zu split, %zu dropped as unresolved; %zu failed the "
+      "one-PSF chi-square test",
+      split_total, dropped_total, merged_total);
   bench::note("distance  E_t two trackers (mm)  E_t one tracker (mm)");
   for (int d = 2; d <= 16; ++d) {
     int n2 = 0, n1 = 0;

@@ -93,6 +93,15 @@ std::pair<std::size_t, std::size_t> densestCluster(const std::vector<double>& v,
 
 // ----- Deblending (DeblendOptions) -----
 
+// The chi-square quantile of `dof` degrees of freedom at the one-sided normal level z, by the
+// Wilson-Hilferty cube-root approximation (chi2 / dof)^(1/3) ~ N(1 - 2 / (9 dof), 2 / (9 dof)):
+// within a few per cent of the exact quantile from a handful of degrees of freedom on.
+double chi2Quantile(double dof, double z) {
+  const double a = 2.0 / (9.0 * std::max(dof, 1.0));
+  const double c = std::max(1.0 - a + z * std::sqrt(a), 0.0);
+  return std::max(dof, 1.0) * c * c * c;
+}
+
 double normalCdf(double x) { return 0.5 * std::erfc(-x * 0.5 * std::numbers::sqrt2); }
 double normalPdf(double x) {
   return std::exp(-0.5 * x * x) * 0.5 * std::numbers::sqrt2 * std::numbers::inv_sqrtpi;
@@ -230,6 +239,15 @@ Status DeblendOptions::validate() const {
     return Status::invalidArgument("min_separation_px", "must be >= 0");
   if (iterations < 1 || iterations > 1000)
     return Status::invalidArgument("iterations", "must be in [1, 1000]");
+  if (!std::isfinite(noise_dn) || noise_dn < 0)
+    return Status::invalidArgument("noise_dn", "must be >= 0");
+  if (!std::isfinite(gain_dn) || gain_dn < 0)
+    return Status::invalidArgument("gain_dn", "must be >= 0");
+  if (!std::isfinite(model_error) || model_error < 0 || model_error >= 1)
+    return Status::invalidArgument("model_error", "must be in [0, 1)");
+  if (!std::isfinite(chi2_z)) return Status::invalidArgument("chi2_z", "must be finite");
+  if (!std::isfinite(min_separation_sigmas) || min_separation_sigmas < 0)
+    return Status::invalidArgument("min_separation_sigmas", "must be >= 0");
   return Status::ok();
 }
 
@@ -348,6 +366,56 @@ StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
     if (too_close) *too_close = close;
     return !close;
   };
+  // DeblendOptions::chi2_test: the pixel variance from the sensor's noise model at the model's
+  // value (the fit itself is unweighted: with gain_dn = model_error = 0 the two agree).
+  const double var_read =
+      options.noise_dn > 0 ? options.noise_dn * options.noise_dn + 1.0 / 12.0 : n2;
+  const auto chi2Of = [&](const Eigen::VectorXd& p) {
+    Eigen::VectorXd m;
+    fit.cost(p, &m, nullptr);
+    double x2 = 0;
+    for (std::size_t i = 0; i < z.size(); ++i) {
+      const double mi = std::max(m(static_cast<Eigen::Index>(i)), 0.0);
+      const double var =
+          var_read + options.gain_dn * mi + options.model_error * options.model_error * mi * mi;
+      const double r = z[i] - m(static_cast<Eigen::Index>(i));
+      x2 += r * r / var;
+    }
+    return x2;
+  };
+  // The parameters' covariance at p: (J^T J)^-1 times the residual variance (at least the
+  // noise's); the Cramer-Rao bound of the model when the fit passes its chi-square test.
+  const auto covarianceOf = [&](const Eigen::VectorXd& p) {
+    Eigen::MatrixXd J;
+    const double c = fit.cost(p, nullptr, &J);
+    const double dof = std::max(1.0, N - static_cast<double>(p.size()));
+    const double res_var = std::max(options.chi2_test ? var_read : n2, c / dof);
+    const Eigen::MatrixXd H = J.transpose() * J;
+    return Eigen::MatrixXd(H.ldlt().solve(Eigen::MatrixXd::Identity(p.size(), p.size())) * res_var);
+  };
+  // chi2_test: every two components at least min_separation_sigmas of the fit's sigma of their
+  // separation (along it) apart: closer ones trade energy and position with each other, their
+  // centres are not two LEDs' measurements.
+  const auto separated = [&](const Eigen::VectorXd& p) {
+    const Eigen::Index k = (p.size() - 1) / 3;
+    const Eigen::MatrixXd C = covarianceOf(p);
+    for (Eigen::Index a = 0; a < k; ++a)
+      for (Eigen::Index b = 0; b < a; ++b) {
+        const Eigen::Vector2d d(p(2 + 3 * a) - p(2 + 3 * b), p(3 + 3 * a) - p(3 + 3 * b));
+        const double len = d.norm();
+        if (!(len > 0)) return false;
+        const Eigen::Vector2d u = d / len;
+        const Eigen::Matrix2d Cd =
+            C.block<2, 2>(2 + 3 * a, 2 + 3 * a) + C.block<2, 2>(2 + 3 * b, 2 + 3 * b) -
+            C.block<2, 2>(2 + 3 * a, 2 + 3 * b) - C.block<2, 2>(2 + 3 * b, 2 + 3 * a);
+        const double var = u.dot(Cd * u);
+        if (!std::isfinite(var) || len * len < options.min_separation_sigmas *
+                                                   options.min_separation_sigmas *
+                                                   std::max(var, 0.0))
+          return false;
+      }
+    return true;
+  };
   BlobDeblend out;
   out.pixels = static_cast<int>(px.size());
   std::vector<Eigen::VectorXd> best_p;
@@ -401,6 +469,21 @@ StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
     if (!std::isfinite(bc)) break;
     best_p.push_back(best);
     best_c.push_back(bc);
+    if (options.chi2_test) {
+      const double x2 = chi2Of(best);
+      const double bound = chi2Quantile(N - static_cast<double>(best.size()), options.chi2_z);
+      out.chi2.push_back(x2);
+      out.chi2_bound.push_back(bound);
+      if (k == 1) {
+        if (x2 <= bound) break;  // one LED
+        out.merged = true;
+        continue;
+      }
+      if (!(x2 <= bound)) continue;  // not k LEDs either: try k + 1
+      // k PSFs explain the blob: its components if they are valid and apart, else no centre.
+      if (valid(best, nullptr) && separated(best)) chosen = best_p.size() - 1;
+      break;
+    }
     out.chi2.push_back(bc / n2);
     if (k == 1) continue;
     // k replaces k - 1 (and k + 1 is tried) only when it is a valid split that explains the blob
@@ -419,17 +502,11 @@ StatusOr<BlobDeblend> deblendBlob(const cv::Mat& image, const Blob& blob,
     chosen = best_p.size() - 1;
   }
   if (best_p.empty()) return Status(StatusCode::kNotFound, "fit failed", "blob");
+  if (options.chi2_test && out.merged && chosen == 0) out.unresolved = true;
   const Eigen::VectorXd& p = best_p[chosen];
   const Eigen::Index k = (p.size() - 1) / 3;
   out.psf_sigma_px = p(0);
-  // The centres' covariance: (J^T J)^-1 times the residual variance (at least the noise's).
-  Eigen::MatrixXd J;
-  const double c = fit.cost(p, nullptr, &J);
-  const double dof = std::max(1.0, N - static_cast<double>(p.size()));
-  const double res_var = std::max(n2, c / dof);
-  const Eigen::MatrixXd H = J.transpose() * J;
-  const Eigen::MatrixXd cov =
-      H.ldlt().solve(Eigen::MatrixXd::Identity(p.size(), p.size())) * res_var;
+  const Eigen::MatrixXd cov = covarianceOf(p);
   for (Eigen::Index j = 0; j < k; ++j) {
     PsfComponent pc;
     pc.energy_dn = p(1 + 3 * j);
@@ -601,7 +678,7 @@ StatusOr<LedCentres> detectLedCentres(const cv::Mat& image, const LedTrackingOpt
   if (!d) return d.status();
   // The image's single-LED width: the median sigma_px of its round blobs.
   double typical_sigma = 0;
-  if (db.enabled) {
+  if (db.enabled && !db.chi2_test) {
     std::vector<double> sig;
     for (const Blob& b : d->blobs)
       if (b.elongation <= db.min_elongation && !b.saturated) sig.push_back(b.sigma_px);
@@ -614,11 +691,18 @@ StatusOr<LedCentres> detectLedCentres(const cv::Mat& image, const LedTrackingOpt
   LedCentres out;
   for (const Blob& b : d->blobs) {
     const bool elongated = b.elongation > options.blobs.max_elongation;
-    const bool suspect = db.enabled && (db.split_saturated || !b.saturated) &&
-                         (b.elongation > db.min_elongation ||
-                          (typical_sigma > 0 && b.sigma_px > db.sigma_factor * typical_sigma));
+    // With the chi-square test every blob the fit can model is tested (a pair 1 px apart looks
+    // round); without it, only those whose shape says "more than one LED".
+    const bool fittable = db.enabled && (db.split_saturated || !b.saturated);
+    const bool suspect =
+        fittable &&
+        (db.chi2_test ? b.area_px <= db.max_area_px
+                      : (b.elongation > db.min_elongation ||
+                         (typical_sigma > 0 && b.sigma_px > db.sigma_factor * typical_sigma)));
     if (suspect) {
       StatusOr<BlobDeblend> fit = deblendBlob(image, b, *d, db);
+      if (fit) ++out.tested_blobs;
+      if (fit && fit->merged) ++out.merged_blobs;
       if (fit && fit->components.size() > 1) {
         ++out.split_blobs;
         for (const PsfComponent& c : fit->components) {
@@ -704,6 +788,8 @@ StatusOr<LedFrame> LedStereoTracker::process(std::int64_t stamp_ns, const cv::Ma
     if (!c) return Status(c.status().code(), c.status().message(), field);
     split_blobs_ += c->split_blobs;
     split_components_ += c->split_components;
+    dropped_blobs_ += c->unresolved_blobs;
+    merged_blobs_ += c->merged_blobs;
     std::vector<Eigen::Vector2d> raw;
     for (const LedCentre& lc : c->centres) raw.push_back(lc.px);
     const std::vector<Eigen::Vector2d> rect = rectifyPoints(camera, R, P, raw);
@@ -715,13 +801,15 @@ StatusOr<LedFrame> LedStereoTracker::process(std::int64_t stamp_ns, const cv::Ma
     return Status::ok();
   };
   std::vector<RectifiedBlob> lb, rb;
-  split_blobs_ = split_components_ = 0;
+  split_blobs_ = split_components_ = dropped_blobs_ = merged_blobs_ = 0;
   if (Status s = detect(left, rig_.left, "left", rect_.R1, rect_.P1, lb); !s) return s;
   if (Status s = detect(right, rig_.right, "right", rect_.R2, rect_.P2, rb); !s) return s;
   StatusOr<LedFrame> f = processBlobs(stamp_ns, lb, rb);
   if (f) {
     f->split_blobs = split_blobs_;
     f->split_components = split_components_;
+    f->dropped_blobs = dropped_blobs_;
+    f->merged_blobs = merged_blobs_;
   }
   return f;
 }
@@ -895,13 +983,14 @@ bool LedStereoTracker::filterPair(Track& l, const Track& r, std::uint64_t frame,
   const auto window = static_cast<std::uint64_t>(tf.window_frames);
   auto& hist = l.filter;
   // Adds one point, first gated against the fit of the points before it; true: restarted.
-  const auto add = [&](std::uint64_t f, const Eigen::Vector3d& p, const Eigen::Matrix3d& C) {
+  const auto add = [&](std::uint64_t f, const Eigen::Vector3d& p, const Eigen::Matrix3d& C,
+                       bool split) {
     while (!hist.empty() && hist.front().frame + window <= f) hist.pop_front();
-    bool reset = false;
+    bool reset = tf.restart_on_split_change && !hist.empty() && hist.back().split != split;
     LedTrajectoryFit pred;
     // The gate needs a prediction of the full degree (fewer points cannot extrapolate the
     // motion: a point's one predecessor predicts no velocity) with a degree of freedom to spare.
-    if (static_cast<int>(hist.size()) >= tf.degree + 2 &&
+    if (!reset && static_cast<int>(hist.size()) >= tf.degree + 2 &&
         fitLedTrajectory(hist, f, tf.degree, pred)) {
       const double scale = static_cast<int>(hist.size()) >= tf.min_scale_frames
                                ? std::max(l.filter_scale, tf.min_scale)
@@ -916,7 +1005,7 @@ bool LedStereoTracker::filterPair(Track& l, const Track& r, std::uint64_t frame,
       hist.clear();
       l.filter_scale = 1;
     }
-    hist.push_back({f, p, C});
+    hist.push_back({f, p, C, split});
     return reset;
   };
   o.raw_p_T = o.p_T;
@@ -937,10 +1026,10 @@ bool LedStereoTracker::filterPair(Track& l, const Track& r, std::uint64_t frame,
       if (!triangulateRectifiedLed(geometry_, rect_.R1, sl.px, ir->px, sl.sigma_px, ir->sigma_px, p,
                                    C))
         continue;
-      add(sl.frame, p, C);
+      add(sl.frame, p, C, sl.split || ir->split);
     }
   }
-  bool reset = add(frame, o.p_T, o.cov_T);
+  bool reset = add(frame, o.p_T, o.cov_T, l.samples.back().split || r.samples.back().split);
   LedTrajectoryFit fit;
   if (!fitLedTrajectory(hist, frame, tf.degree, fit)) {
     o.filtered_frames = 1;

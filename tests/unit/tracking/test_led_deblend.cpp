@@ -253,6 +253,127 @@ TEST(LedDeblend, ForcedFitsOfSingleLedsPickOneComponent) {
   EXPECT_EQ(split, 0);
 }
 
+// ----- The chi-square test of the one-PSF fit (DeblendOptions::chi2_test) -----
+
+LedTrackingOptions chi2On(double z = DeblendOptions{}.chi2_z) {
+  LedTrackingOptions o = deblendOn();
+  o.deblend.chi2_test = true;
+  o.deblend.noise_dn = 1.0;  // the renderer's read noise (its quantisation the test adds)
+  o.deblend.chi2_z = z;
+  return o;
+}
+
+// Single LEDs, faint to bright (peak 10-250 DN), 0.8-1.2 px wide: the one-PSF fit fails its test
+// at the rate its level says (z 1.645: 5 %), and at the default level (z 3.5: 2.3e-4) none of
+// 600 does. The image's own noise estimate (1.4826 MAD = 1.48 DN for these integer pixels)
+// would make the test blind: no false merge at the 5 % level at all.
+TEST(LedDeblendChi2, SingleLedsFailAtTheTestsLevel) {
+  std::mt19937 rng(21);
+  std::uniform_real_distribution<double> U(0, 1);
+  const LedTrackingOptions loose = chi2On(1.645), strict = chi2On();
+  LedTrackingOptions mad = loose;
+  mad.deblend.noise_dn = 0;
+  int n = 0, fail_loose = 0, fail_strict = 0, fail_mad = 0;
+  for (int rep = 0; rep < 600; ++rep) {
+    const double sigma = 0.8 + 0.4 * U(rng);
+    const double energy = std::exp(std::log(200.0) + (std::log(3000.0) - std::log(200.0)) * U(rng));
+    const std::vector<Spot> spots = {{Eigen::Vector2d(40 + 10 * U(rng), 30 + 10 * U(rng)), energy}};
+    const cv::Mat img = render(spots, sigma, 1.0, rng);
+    auto d = detectBlobs(img, BlobOptions{});
+    ASSERT_TRUE(d.isOk());
+    ASSERT_LE(d->blobs.size(), 1u);
+    if (d->blobs.empty()) continue;  // the faintest, widest may stay below the threshold
+    const Blob& b = d->blobs[0];
+    auto a = deblendBlob(img, b, *d, loose.deblend);
+    auto s = deblendBlob(img, b, *d, strict.deblend);
+    auto m = deblendBlob(img, b, *d, mad.deblend);
+    ASSERT_TRUE(a.isOk() && s.isOk() && m.isOk());
+    ASSERT_EQ(a->chi2.size(), a->chi2_bound.size());
+    ++n;
+    fail_loose += a->merged ? 1 : 0;
+    fail_strict += s->merged ? 1 : 0;
+    fail_mad += m->merged ? 1 : 0;
+    // A single that fails at 5 % is still never split: at most dropped (it fits one LED).
+    EXPECT_EQ(a->components.size(), 1u);
+  }
+  std::printf(
+      "single LEDs: one-PSF test failed %d (5 %% level), %d (z 3.5), %d (MAD noise) of %d\n",
+      fail_loose, fail_strict, fail_mad, n);
+  // 5 % of 600 = 30, binomial sigma 5.3.
+  EXPECT_GE(fail_loose, 14);
+  EXPECT_LE(fail_loose, 46);
+  EXPECT_LE(fail_strict, 1);
+  EXPECT_EQ(fail_mad, 0);
+}
+
+// Two LEDs of one body 0.5 / 1.0 / 1.5 / 3 px apart, 300-600 DN each and 0.9 px wide (the
+// scanner's LEDs 8 m from a 5 MP tracker): from 1 px on the one-PSF fit fails its test every
+// time, and the blob either splits into two centres or gives none; never one centre between the
+// two LEDs. 3 px apart it always splits. The split centres are unbiased (the mean of their errors
+// along the pair's axis, in units of their own sigma, within 3 / sqrt(n) of 0) and their sigma
+// is honest (chi-square per axis near 1).
+TEST(LedDeblendChi2, MergedPairsAreSplitOrDroppedNeverAveraged) {
+  std::mt19937 rng(23);
+  std::uniform_real_distribution<double> U(0, 1);
+  LedTrackingOptions o = chi2On();
+  o.min_centroid_sigma_px = 0;
+  for (double sep : {0.5, 1.0, 1.5, 3.0}) {
+    int merged = 0, split = 0, dropped = 0, single = 0, n = 0;
+    double sum_norm = 0, sum_norm2 = 0, sum2 = 0;
+    const int reps = 60;
+    for (int rep = 0; rep < reps; ++rep) {
+      const double a = 2 * M_PI * U(rng);
+      const Eigen::Vector2d dir(std::cos(a), std::sin(a));
+      const Eigen::Vector2d c0(48 + U(rng), 36 + U(rng));
+      const std::vector<Spot> spots = {{c0 - 0.5 * sep * dir, 300 + 300 * U(rng)},
+                                       {c0 + 0.5 * sep * dir, 300 + 300 * U(rng)}};
+      const cv::Mat img = render(spots, 0.9, 1.0, rng);
+      auto r = detectLedCentres(img, o);
+      ASSERT_TRUE(r.isOk());
+      ASSERT_EQ(r->tested_blobs, 1u) << sep;
+      merged += static_cast<int>(r->merged_blobs);
+      if (r->split_blobs == 1) {
+        ++split;
+        ASSERT_EQ(r->centres.size(), 2u);
+        for (const LedCentre& c : r->centres) {
+          const Spot& s =
+              (c.px - spots[0].c).norm() < (c.px - spots[1].c).norm() ? spots[0] : spots[1];
+          const Spot& other = &s == &spots[0] ? spots[1] : spots[0];
+          const Eigen::Vector2d out = (s.c - other.c).normalized();
+          const Eigen::Vector2d e = c.px - s.c;
+          sum_norm += e.dot(out) / c.sigma_px;
+          sum_norm2 += e.squaredNorm() / (c.sigma_px * c.sigma_px);
+          sum2 += e.squaredNorm();
+          ++n;
+        }
+      } else if (r->unresolved_blobs == 1) {
+        ++dropped;
+        EXPECT_TRUE(r->centres.empty());
+      } else {
+        ++single;
+      }
+    }
+    std::printf(
+        "pairs %.1f px apart: %d of %d failed the one-PSF test, %d split, %d dropped, %d "
+        "one centre; split centres rms %.4f px, mean outward error %.2f sigma, chi2 per "
+        "axis %.2f\n",
+        sep, merged, reps, split, dropped, single, n ? std::sqrt(sum2 / n) : 0.0,
+        n ? sum_norm / n : 0.0, n ? sum_norm2 / (2.0 * n) : 0.0);
+    if (sep >= 1.0) {
+      EXPECT_EQ(merged, reps) << sep;
+      EXPECT_EQ(single, 0) << sep;
+    }
+    if (sep >= 3.0) {
+      EXPECT_EQ(split, reps);
+    }
+    if (n >= 20) {
+      EXPECT_LT(std::abs(sum_norm / n), 3.0 / std::sqrt(n)) << sep;
+      EXPECT_GT(sum_norm2 / (2.0 * n), 0.5) << sep;
+      EXPECT_LT(sum_norm2 / (2.0 * n), 2.0) << sep;
+    }
+  }
+}
+
 TEST(LedDeblend, BadOptionsAreNamed) {
   LedTrackingOptions o = deblendOn();
   o.deblend.max_components = 0;
@@ -262,6 +383,15 @@ TEST(LedDeblend, BadOptionsAreNamed) {
   o = deblendOn();
   o.deblend.min_fraction = 0.6;
   EXPECT_EQ(o.validate().field(), "deblend.min_fraction");
+  o = deblendOn();
+  o.deblend.noise_dn = -1;
+  EXPECT_EQ(o.validate().field(), "deblend.noise_dn");
+  o = deblendOn();
+  o.deblend.model_error = 1.5;
+  EXPECT_EQ(o.validate().field(), "deblend.model_error");
+  o = deblendOn();
+  o.deblend.min_separation_sigmas = -1;
+  EXPECT_EQ(o.validate().field(), "deblend.min_separation_sigmas");
 }
 
 }  // namespace

@@ -212,6 +212,54 @@ TEST(LedTemporal, AJumpRestartsTheFilterASplitAloneDoesNot) {
   }
 }
 
+// With restart_on_split_change (for DeblendOptions::chi2_test) a centre that turns from a single
+// blob's into a split blob's restarts the fit, so a split centre is never averaged with single
+// ones, and so does the turn back; frames in which the LED's blob was dropped (no blob: a gap)
+// do not restart it.
+TEST(LedTemporal, ASplitChangeRestartsTheFilterWhenAskedAGapDoesNot) {
+  LedStereoTracker raw = makeTracker(false);
+  LedTrackingOptions o = makeTracker(true).options();
+  o.temporal.restart_on_split_change = true;
+  auto made = LedStereoTracker::create(raw.rig(), o);
+  ASSERT_TRUE(made.isOk());
+  LedStereoTracker filt = std::move(made).value();
+  const Eigen::Vector3d p(0.2, -0.1, 6.0);
+  std::mt19937_64 rng(9);
+  int since = 0;  // the frame of the last restart
+  for (int k = 0; k < 90; ++k) {
+    std::vector<RectifiedBlob> l, r;
+    noisyBlobs(raw, {p}, 0.02, rng, l, r);
+    const bool split = k >= 40 && k < 70;
+    l[0].split = split;
+    const bool gap = k == 20 || k == 50;  // the blob dropped in both images
+    if (gap) {
+      l.clear();
+      r.clear();
+    }
+    auto fr = raw.processBlobs(k, l, r);
+    auto ff = filt.processBlobs(k, l, r);
+    ASSERT_TRUE(fr.isOk() && ff.isOk());
+    if (gap) {
+      EXPECT_TRUE(ff->leds.empty()) << k;
+      continue;
+    }
+    ASSERT_EQ(ff->leds.size(), 1u) << k;
+    ASSERT_EQ(fr->leds.size(), 1u) << k;
+    const bool restart = k == 40 || k == 70;
+    EXPECT_EQ(ff->filter_resets, restart ? 1u : 0u) << k;
+    // The window holds the points of the last 30 frames since the restart (a gap is a frame
+    // without one).
+    if (restart) since = k;
+    int expected = 0;
+    for (int j = std::max(since, k - 29); j <= k; ++j) expected += j == 20 || j == 50 ? 0 : 1;
+    EXPECT_EQ(ff->leds[0].filtered_frames, expected) << k;
+    EXPECT_EQ(ff->leds[0].from_split, split) << k;
+    if (restart) {
+      EXPECT_LT((ff->leds[0].p_T - fr->leds[0].p_T).norm(), 1e-12) << k;
+    }
+  }
+}
+
 // Points that scatter about their fit far more than their covariances say (here the centres' noise
 // is three times the stated sigma: the track is not one LED on a smooth path as far as the fit can
 // tell) are not filtered: each frame's own point, whose covariance the chain's gates can trust.

@@ -11,7 +11,9 @@
 // Pipeline per stereo frame (LedStereoTracker::process):
 //  1. detectBlobs (markers.hpp) on the raw images; the centres optionally refined by the
 //     Gaussian-weighted centroid (gaussian_centroid_iterations), merged LEDs optionally split by
-//     a k-PSF fit (deblend, see DeblendOptions; detectLedCentres), and rectified point by point
+//     a k-PSF fit (deblend, see DeblendOptions; detectLedCentres), optionally told from single
+//     LEDs by a chi-square test of each blob's one-PSF fit (DeblendOptions::chi2_test: merged
+//     blobs that do not split cleanly are dropped), and rectified point by point
 //     (rectifyPoints, laser_line.hpp) instead of remapping whole images.
 //  2. Per camera, blobs are associated with tracks in rectified pixels. The paper uses KLT; the
 //     detected centroids are already sub-pixel and an LED is a blob, not a texture patch, so we
@@ -95,6 +97,31 @@ struct DeblendOptions {
   double min_fraction = 0.1;
   double min_separation_px = 1.0;
   int iterations = 40;
+  // --- The chi-square test per blob (off by default; needs enabled). Replaces the shape trigger
+  // and the BIC-like margin above: every blob (saturated ones only with split_saturated, none
+  // larger than max_area_px) is fitted with one PSF, and its chi-square, the sum over the fitted
+  // pixels of r_i^2 / var_i, var_i = noise^2 + 1/12 (quantisation) + gain_dn * m_i +
+  // (model_error * m_i)^2 (m_i the model's value), is compared with the chi-square quantile of
+  // N - 4 degrees of freedom at the one-sided normal level chi2_z (Wilson-Hilferty). Within it:
+  // one LED (its centre as without the test). Above it: more than one LED (or no LED's image),
+  // and k = 2 .. max_components PSFs are fitted; the first k whose chi-square is within its own
+  // bound (N - 1 - 3 k dof), whose components are valid as above (min_fraction, min_separation_px)
+  // and every two of which are at least min_separation_sigmas of the fit's own sigma of their
+  // separation apart, gives the components; else the blob is dropped (no centre: BlobDeblend::
+  // unresolved). Why: the shape trigger misses two LEDs 0.7-1.2 px apart (elongation about 1.15),
+  // whose one-PSF centre lies between them, and the flicker of a blob between "split" and
+  // "single" from frame to frame left the temporal filter averaging the two (bench longrange,
+  // 8 m: 0.77 -> 2.37 mm with the filter); the residual of the one-PSF fit tells a merged blob
+  // from a single LED at the noise the sensor really has.
+  bool chi2_test = false;
+  // Read noise (1-sigma, DN) of the sensor, as its noise calibration (dark frames) gives it;
+  // 0: the image's own estimate (BlobDetection::noise_dn, 1.4826 MAD: coarse on integer images,
+  // 1.48 DN for a true 1 DN, which makes the test blind).
+  double noise_dn = 0;
+  double gain_dn = 0;      // shot noise: variance per DN of signal (DN per electron); 0: none
+  double model_error = 0;  // PSF model error, 1-sigma, as a fraction of the model's value
+  double chi2_z = 3.5;     // 2.3e-4 false merges per single LED
+  double min_separation_sigmas = 5.0;
   Status validate() const;  // names the bad field
 };
 
@@ -112,8 +139,12 @@ struct BlobDeblend {
   int pixels = 0;                        // N
   // Two components explain the blob better by the margin but lie closer than min_separation_px:
   // more than one LED whose centres cannot be told apart (components then holds the one-PSF fit;
-  // detectLedCentres drops such blobs).
+  // detectLedCentres drops such blobs). With chi2_test: the one-PSF fit failed its test and no
+  // split passed.
   bool unresolved = false;
+  // chi2_test: the bound per k tried (parallel to chi2), and whether the one-PSF fit failed it.
+  std::vector<double> chi2_bound;
+  bool merged = false;
 };
 
 // Fits `blob` (from detectBlobs on `image` with `detection`'s background, noise and threshold) as
@@ -163,6 +194,14 @@ struct TemporalFilterOptions {
   int min_scale_frames = 8;
   double min_scale = 0.01;  // lower bound of the reduced chi-square that scales the gate
   double max_reduced_chi2 = 4.0;
+  // Restart the fit when the pair's state changes between "both centres from single blobs" and
+  // "a centre from a split blob" (off; tried with DeblendOptions::chi2_test, which drops the
+  // merged blobs that flickered between a biased one-PSF centre and a split, so that a dropped
+  // blob is a gap to the filter: a track missing a frame adds no point). Not kept on: with the
+  // test the single and split centres are both unbiased, and restarting at each change leaves
+  // less to filter (bench longrange, first 250 steps: E_t at 4 m 0.25 -> 0.51 mm, 8 m 0.67 ->
+  // 0.77 mm, mean 0.30 -> 0.32 mm).
+  bool restart_on_split_change = false;
   Status validate() const;  // names the bad field
 };
 
@@ -282,6 +321,9 @@ struct LedFrame {
   std::size_t split_blobs = 0;       // blobs (both images) split by deblending into ...
   std::size_t split_components = 0;  // ... this many components
   std::size_t filter_resets = 0;     // temporal filters restarted by their gate this frame
+  // DeblendOptions (both images): blobs dropped as more than one LED that did not split, and with
+  // chi2_test the blobs whose one-PSF fit failed the test (split or dropped).
+  std::size_t dropped_blobs = 0, merged_blobs = 0;
 };
 
 // Step 1 of the pipeline on one raw image: detectBlobs, then per blob its centre (detectBlobs',
@@ -297,6 +339,9 @@ struct LedCentres {
   std::vector<LedCentre> centres;
   std::size_t split_blobs = 0, split_components = 0;
   std::size_t unresolved_blobs = 0;  // dropped: BlobDeblend::unresolved
+  // DeblendOptions::chi2_test: blobs fitted, and those whose one-PSF fit failed the test (split
+  // or dropped).
+  std::size_t tested_blobs = 0, merged_blobs = 0;
 };
 StatusOr<LedCentres> detectLedCentres(const cv::Mat& image, const LedTrackingOptions& options);
 
@@ -352,6 +397,7 @@ class LedStereoTracker {
       std::uint64_t frame = 0;
       Eigen::Vector3d p_T = Eigen::Vector3d::Zero();
       Eigen::Matrix3d cov_T = Eigen::Matrix3d::Identity();
+      bool split = false;  // either centre from a split blob
     };
     std::deque<FilterSample> filter;
     std::uint64_t filter_partner = 0;
@@ -399,6 +445,7 @@ class LedStereoTracker {
   bool have_stamp_ = false;
   std::int64_t last_stamp_ns_ = 0;
   std::size_t split_blobs_ = 0, split_components_ = 0;  // of the current process() call
+  std::size_t dropped_blobs_ = 0, merged_blobs_ = 0;
 };
 
 // The triangulation of step 4 alone: rectified left/right pixels (same row up to noise) and
