@@ -53,6 +53,20 @@ StereoMatchingOptions baseOptions(StereoMatcherKind kind) {
   return o;
 }
 
+// Renders TwoLayerPair's scene (below) into left and right (allocated 8-bit images); the
+// background's disparity may be fractional.
+void renderTwoLayers(const Texture& bg, const Texture& fg, int fg_begin, int fg_end, double d_bg,
+                     int d_fg, cv::Mat& left, cv::Mat& right) {
+  for (int v = 0; v < left.rows; ++v)
+    for (int u = 0; u < left.cols; ++u) {
+      const bool in_fg = u >= fg_begin && u < fg_end;
+      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
+      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
+      right.at<std::uint8_t>(v, u) =
+          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
+    }
+}
+
 // Two fronto-parallel layers: background texture at disparity d_bg everywhere, a foreground slab
 // at d_fg over left columns [fg_begin, fg_end). The slab covers right columns [fg_begin - d_fg,
 // fg_end - d_fg), so the background left pixels just left of the slab, whose match it hides,
@@ -71,14 +85,7 @@ struct TwoLayerPair {
         d_fg(d_fg_px),
         left(h_px, w_px, CV_8UC1),
         right(h_px, w_px, CV_8UC1) {
-    for (int v = 0; v < h; ++v)
-      for (int u = 0; u < w; ++u) {
-        const bool in_fg = u >= fg_begin && u < fg_end;
-        left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
-        const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
-        right.at<std::uint8_t>(v, u) =
-            cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
-      }
+    renderTwoLayers(bg, fg, fg_begin, fg_end, d_bg, d_fg, left, right);
   }
   // The occluded background columns, one pixel in from each end: [begin, end).
   int occludedBegin() const { return fg_begin - (d_fg - d_bg) + 1; }
@@ -225,14 +232,7 @@ TEST(StereoDepth, FarBandAtFullResolutionHalvesTheFarNoiseAndKeepsNearPixelsOut)
   const double d_bg = 30.3;
   const int d_fg = 70, fg_begin = 200, fg_end = 300;
   cv::Mat left(h, w, CV_8UC1), right(h, w, CV_8UC1);
-  for (int v = 0; v < h; ++v)
-    for (int u = 0; u < w; ++u) {
-      const bool in_fg = u >= fg_begin && u < fg_end;
-      left.at<std::uint8_t>(v, u) = cv::saturate_cast<std::uint8_t>(in_fg ? fg(u, v) : bg(u, v));
-      const bool right_fg = u + d_fg >= fg_begin && u + d_fg < fg_end;
-      right.at<std::uint8_t>(v, u) =
-          cv::saturate_cast<std::uint8_t>(right_fg ? fg(u + d_fg, v) : bg(u + d_bg, v));
-    }
+  renderTwoLayers(bg, fg, fg_begin, fg_end, d_bg, d_fg, left, right);
   left = withNoise(left, 2.0, 1);
   right = withNoise(right, 2.0, 2);
   StereoMatchingOptions o = baseOptions(StereoMatcherKind::kSemiGlobal);
